@@ -1,0 +1,276 @@
+"""Fused motion-mask + Gaussian-blur kernels behind :class:`MotionMaskAugment`.
+
+Two implementations compute the same thing on flattened frames ``[N, C, H, W]``:
+
+* a Numba kernel for CPU tensors that reads each frame and its predecessor once,
+  computes the mask once for all sigmas, blurs each plane with a separable
+  reflect-101 Gaussian in a cache-resident buffer and writes the composed output
+  directly (no intermediate full-size tensors, no dtype round trip for uint8);
+* a PyTorch kernel (two 1-D convolutions, every sigma in one call) for CUDA and
+  any device Numba cannot reach.
+
+``benchmarks/augment.py`` measures both against a per-frame ``cv2.GaussianBlur``
+loop; the CPU default is the one the numbers favour.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Sequence
+from functools import lru_cache
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+BACKENDS = ("auto", "numba", "torch")
+
+# Numba's default (workqueue) threading layer aborts on concurrent launches from
+# two Python threads; serialising the calls is cheap next to the kernel itself.
+_NUMBA_LOCK = threading.Lock()
+
+
+def default_kernel_size(sigma: float) -> int:
+    """Odd kernel size covering +-3 sigma: ``2 * ceil(3 * sigma) + 1``."""
+    return 2 * math.ceil(3 * sigma) + 1
+
+
+def gaussian_kernel_1d(sigma: float, size: int) -> torch.Tensor:
+    """Normalised 1-D Gaussian taps (float64), as ``cv2.getGaussianKernel``."""
+    radius = size // 2
+    x = torch.arange(-radius, radius + 1, dtype=torch.float64)
+    taps = torch.exp(-(x**2) / (2.0 * sigma**2))
+    return taps / taps.sum()
+
+
+@lru_cache(maxsize=64)
+def _half_kernels(
+    sigmas: tuple[float, ...], sizes: tuple[int, ...]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric half-kernels ``[K, rmax + 1]`` (centre first) and radii ``[K]``."""
+    radii = np.array([s // 2 for s in sizes], dtype=np.int64)
+    weights = np.zeros((len(sigmas), int(radii.max()) + 1), dtype=np.float32)
+    for k, (sigma, size) in enumerate(zip(sigmas, sizes, strict=True)):
+        taps = gaussian_kernel_1d(sigma, size).numpy()
+        weights[k, : radii[k] + 1] = taps[radii[k] :]
+    return weights, radii
+
+
+def _full_kernels(
+    sigmas: Sequence[float], sizes: Sequence[int], device: torch.device
+) -> torch.Tensor:
+    """Centred taps ``[K, 2 * rmax + 1]`` (float32), zero beyond each radius."""
+    rmax = max(sizes) // 2
+    weights = torch.zeros(len(sigmas), 2 * rmax + 1, dtype=torch.float64)
+    for k, (sigma, size) in enumerate(zip(sigmas, sizes, strict=True)):
+        r = size // 2
+        weights[k, rmax - r : rmax + r + 1] = gaussian_kernel_1d(sigma, size)
+    return weights.to(device=device, dtype=torch.float32)
+
+
+@lru_cache(maxsize=1)
+def _numba_kernel():
+    import numba
+
+    @numba.njit(parallel=True, fastmath=True, cache=True, nogil=True)
+    def fused(
+        cur, ref, ref_idx, weights, radii, threshold, blur_moving, round_to_uint8, out, mask_out
+    ):
+        n_frames, n_channels, height, width = cur.shape
+        n_sigmas = weights.shape[0]
+        rmax = radii.max()
+        write_mask = mask_out.shape[0] > 0
+        rows = np.empty(height + 2 * rmax, np.int64)
+        for i in range(height + 2 * rmax):
+            q = abs(i - rmax)
+            if q >= height:
+                q = 2 * (height - 1) - q
+            rows[i] = q
+        for n in numba.prange(n_frames):
+            mask = np.zeros((height, width), np.bool_)
+            j = ref_idx[n]
+            if j >= 0:
+                for c in range(n_channels):
+                    for h in range(height):
+                        for w in range(width):
+                            d = np.float32(cur[n, c, h, w]) - np.float32(ref[j, c, h, w])
+                            if abs(d) > threshold:
+                                mask[h, w] = True
+            if write_mask:
+                for h in range(height):
+                    for w in range(width):
+                        mask_out[n, h, w] = mask[h, w]
+            plane = np.empty((height, width), np.float32)
+            padded = np.empty((height, width + 2 * rmax), np.float32)
+            acc = np.empty(width, np.float32)
+            for c in range(n_channels):
+                for h in range(height):
+                    for w in range(width):
+                        plane[h, w] = cur[n, c, h, w]
+                for k in range(n_sigmas):
+                    r = radii[k]
+                    w0 = weights[k, 0]
+                    # Vertical pass, rows written with reflect-101 margins.
+                    for h in range(height):
+                        for w in range(width):
+                            acc[w] = w0 * plane[h, w]
+                        for i in range(1, r + 1):
+                            wt = weights[k, i]
+                            above = rows[h - i + rmax]
+                            below = rows[h + i + rmax]
+                            for w in range(width):
+                                acc[w] += wt * (plane[above, w] + plane[below, w])
+                        for w in range(width):
+                            padded[h, r + w] = acc[w]
+                        for i in range(1, r + 1):
+                            padded[h, r - i] = acc[i]
+                            padded[h, r + width - 1 + i] = acc[width - 1 - i]
+                    # Horizontal pass fused with the masked compose.
+                    for h in range(height):
+                        for w in range(width):
+                            acc[w] = w0 * padded[h, r + w]
+                        for i in range(1, r + 1):
+                            wt = weights[k, i]
+                            for w in range(width):
+                                acc[w] += wt * (padded[h, r + w - i] + padded[h, r + w + i])
+                        for w in range(width):
+                            v = acc[w] if mask[h, w] == blur_moving else plane[h, w]
+                            if round_to_uint8:
+                                v = min(
+                                    max(v + np.float32(0.5), np.float32(0.0)), np.float32(255.0)
+                                )
+                            out[n, k, c, h, w] = v
+
+    return fused
+
+
+def numba_available() -> bool:
+    """Whether the Numba CPU kernel can be used."""
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _augment_numba(cur, ref, ref_idx, sigmas, sizes, threshold, blur_moving, want_mask):
+    import numba
+
+    n, c, h, w = cur.shape
+    weights, radii = _half_kernels(tuple(sigmas), tuple(sizes))
+    out = torch.empty((n, len(sigmas), c, h, w), dtype=cur.dtype)
+    mask = torch.empty((n, h, w) if want_mask else (0, 0, 0), dtype=torch.bool)
+    kernel = _numba_kernel()
+    with _NUMBA_LOCK:
+        threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+        numba.set_num_threads(threads)
+        kernel(
+            cur.numpy(),
+            ref.numpy(),
+            ref_idx.numpy(),
+            weights,
+            radii,
+            np.float32(threshold),
+            bool(blur_moving),
+            cur.dtype == torch.uint8,
+            out.numpy(),
+            mask.numpy(),
+        )
+    return out, (mask.unsqueeze(1) if want_mask else None)
+
+
+def _blur_torch(frames: torch.Tensor, sigmas, sizes) -> torch.Tensor:
+    """Separable reflect-101 blur of float frames ``[N, C, H, W]`` -> ``[N, K, C, H, W]``."""
+    n, c, h, w = frames.shape
+    taps = _full_kernels(sigmas, sizes, frames.device)
+    k, size = taps.shape
+    r = size // 2
+    planes = frames.reshape(n * c, 1, h, w)
+    vertical = F.conv2d(F.pad(planes, (0, 0, r, r), mode="reflect"), taps.view(k, 1, size, 1))
+    both = F.conv2d(
+        F.pad(vertical, (r, r, 0, 0), mode="reflect"), taps.view(k, 1, 1, size), groups=k
+    )
+    return both.view(n, c, k, h, w).transpose(1, 2)
+
+
+def _augment_torch(cur, ref, ref_idx, sigmas, sizes, threshold, blur_moving, want_mask):
+    has_ref = ref_idx >= 0
+    predecessor = ref.index_select(0, ref_idx.clamp(min=0).to(ref.device))
+    if cur.dtype == torch.uint8:
+        # max - min avoids the wrap-around of uint8 subtraction.
+        diff = torch.maximum(cur, predecessor) - torch.minimum(cur, predecessor)
+        moved = (diff > threshold).any(dim=1, keepdim=True)
+    else:
+        moved = ((cur - predecessor).abs() > threshold).any(dim=1, keepdim=True)
+    moved &= has_ref.to(cur.device).view(-1, 1, 1, 1)
+    blurred = _blur_torch(cur.float(), sigmas, sizes)
+    if cur.dtype == torch.uint8:
+        blurred = torch.floor(blurred + 0.5).clamp_(0, 255).to(torch.uint8)
+    else:
+        blurred = blurred.to(cur.dtype)
+    use_blur = moved if blur_moving else ~moved
+    out = torch.where(use_blur.unsqueeze(1), blurred, cur.unsqueeze(1))
+    return out, (moved if want_mask else None)
+
+
+def augment_frames(
+    cur: torch.Tensor,
+    ref: torch.Tensor,
+    ref_idx: torch.Tensor,
+    sigmas: Sequence[float],
+    kernel_sizes: Sequence[int],
+    threshold: float,
+    blur_moving: bool,
+    want_mask: bool,
+    backend: str = "auto",
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Motion-masked blur of flattened frames.
+
+    Args:
+        cur: frames ``[N, C, H, W]`` (uint8 or floating point).
+        ref: frames the predecessors are read from, same trailing shape as ``cur``.
+        ref_idx: int64 ``[N]``; ``ref[ref_idx[n]]`` precedes ``cur[n]``, ``-1``
+            marks a first frame (empty mask, copied unchanged).
+        sigmas: blur standard deviations, one output copy each.
+        kernel_sizes: odd kernel size per sigma.
+        threshold: a pixel moved where any channel differs by more than this.
+        blur_moving: blur where the mask is 1 (the paper's equation) if True,
+            the complement otherwise.
+        want_mask: also return the boolean mask ``[N, 1, H, W]``.
+        backend: ``"numba"``, ``"torch"`` or ``"auto"`` (Numba on CPU when installed).
+
+    Returns:
+        The augmented copies ``[N, K, C, H, W]`` in ``cur``'s dtype, and the mask or None.
+    """
+    if backend == "auto":
+        backend = "numba" if cur.device.type == "cpu" and numba_available() else "torch"
+    if backend == "numba":
+        if cur.device.type != "cpu":
+            raise ValueError(f"backend='numba' runs on CPU tensors only, got device {cur.device}.")
+        native = cur.dtype in (torch.uint8, torch.float32)
+        work_cur = cur if native else cur.float()
+        work_ref = ref if native else ref.float()
+        out, mask = _augment_numba(
+            work_cur.contiguous(),
+            work_ref.contiguous(),
+            ref_idx.to(torch.int64).contiguous(),
+            sigmas,
+            kernel_sizes,
+            threshold,
+            blur_moving,
+            want_mask,
+        )
+        return (out if native else out.to(cur.dtype)), mask
+    if backend == "torch":
+        return _augment_torch(
+            cur,
+            ref,
+            ref_idx.to(torch.int64),
+            sigmas,
+            kernel_sizes,
+            threshold,
+            blur_moving,
+            want_mask,
+        )
+    raise ValueError(f"Unknown backend {backend!r}; expected one of {BACKENDS}.")

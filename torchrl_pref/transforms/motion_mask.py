@@ -1,0 +1,406 @@
+"""MotionMaskAugment: the state augmentation of Verma & Kambhampati (2023)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase, unravel_key
+from tensordict.utils import NestedKey
+from torchrl.data import Binary, Composite, TensorSpec
+from torchrl.envs.transforms import Transform
+
+from torchrl_pref.transforms._motion_kernels import BACKENDS, augment_frames, default_kernel_size
+
+Region = Literal["moving", "static"]
+REGIONS = ("moving", "static")
+
+DEFAULT_SIGMAS = (1.0, 2.0)
+
+
+class MotionMaskAugment(Transform):
+    """Blurs the pixels that moved between consecutive frames, one copy per sigma.
+
+    For a frame ``I_t`` and its predecessor ``I_{t-1}`` of the same episode the
+    motion mask is ``M = 1`` where any channel differs by more than
+    ``threshold``, and each augmented frame is
+
+    * ``region="moving"`` (the paper's equation): ``I * (1 - M) + G(I, sigma) * M``,
+    * ``region="static"`` (the paper's prose, perturbing the unchanged "style"
+      pixels): ``I * M + G(I, sigma) * (1 - M)``,
+
+    with ``G`` a per-channel Gaussian blur (reflect-101 border, as OpenCV's
+    default). The first frame of an episode has no predecessor: its mask is empty
+    and, for ``region="moving"``, it is copied unchanged (the paper's ``tau_g``
+    keeps ``s_0``).
+
+    The transform works on three layouts:
+
+    * **segments** (``time_dim`` an int, the default ``-1``): a tensordict with
+      batch ``[*B, T]`` whose ``in_key`` holds ``[*B, T, C, H, W]``. Frame ``t``
+      is diffed with frame ``t - 1``; frame 0, any frame flagged by ``init_key``
+      and any frame whose predecessor is flagged by ``done_key`` start a new
+      episode. Writes ``out_key`` ``[*B, T, K, C, H, W]``.
+    * **transitions** (``time_dim=None``): ``("next", in_key)`` is diffed with
+      ``in_key`` and ``("next", out_key)`` is written, e.g. on transition
+      samples from a replay buffer.
+    * **inside an environment** (``TransformedEnv``): each step diffs the new
+      frame with the previous one; on reset the frame is copied, so a rollout's
+      ``out_key`` equals the segment layout applied to its ``in_key``.
+
+    Frame-stacked pixels (``C = stack * channels``) are handled like any other
+    channel layout: every channel is blurred and the mask is the union over
+    channels.
+
+    Args:
+        sigmas: blur standard deviations in pixels, one augmented copy each
+            (``K = len(sigmas)``). Defaults to ``(1.0, 2.0)``: on 84x84 frames
+            this softens the edges of moving objects without erasing them (a
+            sigma of 3 spreads a 10-pixel car over a 19-pixel kernel).
+        in_keys: pixel entries to augment. Defaults to ``["pixels"]``.
+        out_keys: where the copies are written. Defaults to ``in_key + "_aug"``.
+        mask_key: if given, the boolean mask ``[..., 1, H, W]`` is written there
+            (one ``in_key`` only).
+        threshold: a pixel moved where any channel differs by more than this,
+            in the image's own units (uint8 levels or float units). Defaults to
+            0, the paper's exact inequality.
+        region: ``"moving"`` or ``"static"``, see above.
+        kernel_size: odd kernel size, one for all sigmas or one per sigma.
+            Defaults to ``2 * ceil(3 * sigma) + 1``.
+        time_dim: the batch dimension that is time in the segment layout, or
+            ``None`` for the transition layout. Defaults to ``-1``.
+        init_key: boolean entry marking the first step of an episode (as
+            written by :class:`~torchrl.envs.InitTracker`); ignored if absent.
+        done_key: boolean entry marking the last step of an episode; ignored if
+            absent. Defaults to ``("next", "done")``.
+        backend: ``"auto"`` (a fused Numba kernel on CPU, PyTorch elsewhere),
+            ``"numba"`` or ``"torch"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_pref import MotionMaskAugment
+        >>> frames = torch.zeros(4, 10, 3, 84, 84, dtype=torch.uint8)
+        >>> frames[..., 20:30, 20:30] = 255  # a square...
+        >>> frames[:, 5:, ..., 20:30, 20:30] = 0
+        >>> frames[:, 5:, ..., 25:35, 25:35] = 255  # ...that moves at step 5
+        >>> segment = TensorDict(pixels=frames, batch_size=[4, 10])
+        >>> aug = MotionMaskAugment(sigmas=(1.0, 2.0), mask_key="motion_mask")
+        >>> segment = aug(segment)
+        >>> segment["pixels_aug"].shape
+        torch.Size([4, 10, 2, 3, 84, 84])
+        >>> segment["motion_mask"][:, 5].any().item(), segment["motion_mask"][:, 4].any().item()
+        (True, False)
+        >>> bool((segment["pixels_aug"][:, 0] == frames[:, 0, None]).all())
+        True
+    """
+
+    def __init__(
+        self,
+        sigmas: Sequence[float] = DEFAULT_SIGMAS,
+        in_keys: Sequence[NestedKey] | None = None,
+        out_keys: Sequence[NestedKey] | None = None,
+        mask_key: NestedKey | None = None,
+        threshold: float = 0.0,
+        region: Region = "moving",
+        kernel_size: int | Sequence[int] | None = None,
+        time_dim: int | None = -1,
+        init_key: NestedKey = "is_init",
+        done_key: NestedKey = ("next", "done"),
+        backend: Literal["auto", "numba", "torch"] = "auto",
+    ) -> None:
+        if in_keys is None:
+            in_keys = ["pixels"]
+        in_keys = [unravel_key(k) for k in _as_list(in_keys)]
+        if out_keys is None:
+            out_keys = [_suffixed(k, "_aug") for k in in_keys]
+        out_keys = [unravel_key(k) for k in _as_list(out_keys)]
+        if len(in_keys) != len(out_keys):
+            raise ValueError(
+                f"in_keys {in_keys} and out_keys {out_keys} must have the same length."
+            )
+        if mask_key is not None and len(in_keys) != 1:
+            raise ValueError(f"mask_key needs exactly one in_key, got in_keys={in_keys}.")
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        self.sigmas = _check_sigmas(sigmas)
+        self.kernel_sizes = _check_kernel_sizes(kernel_size, self.sigmas)
+        if region not in REGIONS:
+            raise ValueError(f"Unknown region={region!r}; expected one of {REGIONS}.")
+        if not (
+            isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold >= 0
+        ):
+            raise ValueError(f"threshold must be a finite number >= 0, got {threshold!r}.")
+        if backend not in BACKENDS:
+            raise ValueError(f"Unknown backend={backend!r}; expected one of {BACKENDS}.")
+        if time_dim is not None and not isinstance(time_dim, int):
+            raise TypeError(f"time_dim must be an int or None, got {time_dim!r}.")
+        self.region = region
+        self.threshold = float(threshold)
+        self.time_dim = time_dim
+        self.mask_key = None if mask_key is None else unravel_key(mask_key)
+        self.init_key = unravel_key(init_key)
+        self.done_key = unravel_key(done_key)
+        self.backend = backend
+
+    @property
+    def num_copies(self) -> int:
+        """K, the number of augmented copies (one per sigma)."""
+        return len(self.sigmas)
+
+    # ------------------------------------------------------------------ core
+    def _augment(
+        self, key: NestedKey, cur: torch.Tensor, ref: torch.Tensor, ref_idx: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Augments flattened frames ``[N, C, H, W]`` given predecessor indices."""
+        height, width = cur.shape[-2:]
+        largest = max(self.kernel_sizes) // 2
+        if largest >= min(height, width):
+            raise ValueError(
+                f"'{key}': kernel size {max(self.kernel_sizes)} needs frames larger than "
+                f"{2 * largest}x{2 * largest} for a reflect-101 border, got {height}x{width}."
+            )
+        return augment_frames(
+            cur,
+            ref,
+            ref_idx,
+            self.sigmas,
+            self.kernel_sizes,
+            self.threshold,
+            blur_moving=self.region == "moving",
+            want_mask=self.mask_key is not None,
+            backend=self.backend,
+        )
+
+    def _augment_pair(
+        self, key: NestedKey, current: torch.Tensor, previous: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Augments ``current [*B, C, H, W]`` against ``previous`` (None: first frames)."""
+        batch = current.shape[:-3]
+        cur = current.reshape(-1, *current.shape[-3:])
+        if previous is None:
+            ref, ref_idx = cur, torch.full((cur.shape[0],), -1, dtype=torch.int64)
+        else:
+            ref = previous.reshape(-1, *previous.shape[-3:])
+            ref_idx = torch.arange(cur.shape[0], dtype=torch.int64)
+        out, mask = self._augment(key, cur, ref, ref_idx)
+        out = out.view(*batch, *out.shape[1:])
+        return out, (None if mask is None else mask.view(*batch, *mask.shape[1:]))
+
+    def _write(self, td: TensorDictBase, out_key, mask, out) -> None:
+        td.set(out_key, out)
+        if self.mask_key is not None:
+            td.set(self._mask_out_key(out_key), mask)
+
+    def _mask_out_key(self, out_key: NestedKey) -> NestedKey:
+        if isinstance(out_key, tuple) and out_key[0] == "next":
+            return unravel_key(("next", self.mask_key))
+        return self.mask_key
+
+    # ----------------------------------------------------------- env hooks
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
+            frames = self._get_frames(tensordict_reset, in_key, tensordict_reset.batch_dims)
+            if frames is None:
+                continue
+            out, mask = self._augment_pair(in_key, frames, None)
+            self._write(tensordict_reset, out_key, mask, out)
+        return tensordict_reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
+            current = self._get_frames(next_tensordict, in_key, next_tensordict.batch_dims)
+            if current is None:
+                continue
+            previous = self._get_frames(tensordict, in_key, tensordict.batch_dims)
+            if previous is None:
+                raise KeyError(
+                    f"{type(self).__name__}: '{in_key}' is in the step output but not in the "
+                    "tensordict of the previous step; cannot compute the motion mask."
+                )
+            out, mask = self._augment_pair(in_key, current, previous)
+            self._write(next_tensordict, out_key, mask, out)
+        return next_tensordict
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        # Only _step has the previous frame; a bare _call cannot compute a mask.
+        raise RuntimeError(
+            f"{type(self).__name__} needs the previous frame: use it inside a TransformedEnv "
+            "(step/reset) or call it on a segment or transition tensordict."
+        )
+
+    # ------------------------------------------------------- offline use
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.time_dim is None:
+            return self._forward_transitions(tensordict)
+        return self._forward_segments(tensordict)
+
+    def _forward_transitions(self, tensordict: TensorDictBase) -> TensorDictBase:
+        for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
+            next_key = unravel_key(("next", in_key))
+            current = self._get_frames(tensordict, next_key, tensordict.batch_dims)
+            if current is None:
+                continue
+            previous = self._get_frames(tensordict, in_key, tensordict.batch_dims)
+            if previous is None:
+                raise KeyError(
+                    f"{type(self).__name__}: transition layout needs '{in_key}' beside "
+                    f"'{next_key}'; it is missing from {tensordict}."
+                )
+            out, mask = self._augment_pair(in_key, current, previous)
+            self._write(tensordict, unravel_key(("next", out_key)), mask, out)
+        return tensordict
+
+    def _forward_segments(self, tensordict: TensorDictBase) -> TensorDictBase:
+        ndim = tensordict.batch_dims
+        if ndim == 0:
+            raise ValueError(
+                f"{type(self).__name__}: the segment layout needs a time batch dimension, "
+                f"got a tensordict with batch_size {tuple(tensordict.batch_size)}. Set the "
+                "tensordict's batch_size to [*B, T], or use time_dim=None for transitions."
+            )
+        time_dim = self.time_dim if self.time_dim >= 0 else self.time_dim + ndim
+        if not 0 <= time_dim < ndim:
+            raise ValueError(
+                f"time_dim={self.time_dim} is out of range for batch_size "
+                f"{tuple(tensordict.batch_size)}."
+            )
+        starts = self._episode_starts(tensordict, time_dim)
+        for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
+            frames = self._get_frames(tensordict, in_key, ndim)
+            if frames is None:
+                continue
+            frames = frames.movedim(time_dim, ndim - 1)
+            steps = frames.shape[ndim - 1]
+            cur = frames.reshape(-1, *frames.shape[-3:])
+            ref_idx = torch.arange(cur.shape[0], dtype=torch.int64) - 1
+            ref_idx[starts.movedim(time_dim, ndim - 1).reshape(-1).cpu()] = -1
+            ref_idx[::steps] = -1
+            out, mask = self._augment(in_key, cur, cur, ref_idx)
+            batch = frames.shape[:ndim]
+            out = out.view(*batch, *out.shape[1:]).movedim(ndim - 1, time_dim)
+            if mask is not None:
+                mask = mask.view(*batch, *mask.shape[1:]).movedim(ndim - 1, time_dim)
+            self._write(tensordict, out_key, mask, out)
+        return tensordict
+
+    def _episode_starts(self, tensordict: TensorDictBase, time_dim: int) -> torch.Tensor:
+        """Boolean ``batch_size`` tensor: True where a frame has no predecessor."""
+        starts = torch.zeros(tensordict.batch_size, dtype=torch.bool, device=tensordict.device)
+        init = self._get_flag(tensordict, self.init_key)
+        if init is not None:
+            starts = starts | init
+        done = self._get_flag(tensordict, self.done_key)
+        if done is not None:
+            after_done = torch.zeros_like(starts)
+            steps = tensordict.batch_size[time_dim]
+            after_done.narrow(time_dim, 1, steps - 1).copy_(done.narrow(time_dim, 0, steps - 1))
+            starts = starts | after_done
+        return starts
+
+    def _get_flag(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor | None:
+        flag = tensordict.get(key, None)
+        if flag is None:
+            return None
+        batch = tensordict.batch_size
+        if flag.shape[: len(batch)] != batch or flag[(0,) * len(batch)].numel() != 1:
+            raise ValueError(
+                f"'{key}' must have shape {tuple(batch)} or {(*batch, 1)} to mark episode "
+                f"boundaries, got {tuple(flag.shape)}."
+            )
+        return flag.reshape(batch).to(torch.bool)
+
+    def _get_frames(
+        self, tensordict: TensorDictBase, key: NestedKey, batch_dims: int
+    ) -> torch.Tensor | None:
+        frames = tensordict.get(key, None)
+        if frames is None:
+            if self.missing_tolerance:
+                return None
+            raise KeyError(f"{type(self).__name__}: '{key}' not found in {tensordict}.")
+        if not isinstance(frames, torch.Tensor):
+            raise TypeError(f"'{key}' must be a tensor, got {type(frames).__name__}.")
+        if frames.dtype != torch.uint8 and not frames.is_floating_point():
+            raise TypeError(
+                f"'{key}' must hold images as uint8 or floating point, got dtype {frames.dtype}."
+            )
+        if frames.ndim != batch_dims + 3:
+            raise ValueError(
+                f"'{key}' must have shape [*batch, C, H, W] with batch "
+                f"{tuple(tensordict.batch_size)}, got {tuple(frames.shape)} "
+                f"({frames.ndim} dims, expected {batch_dims + 3})."
+            )
+        return frames
+
+    # ---------------------------------------------------------------- specs
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
+            if in_key not in observation_spec.keys(True, True):
+                if self.missing_tolerance:
+                    continue
+                raise KeyError(f"{type(self).__name__}: '{in_key}' not in {observation_spec}.")
+            spec = observation_spec[in_key]
+            if len(spec.shape) < 3:
+                raise ValueError(
+                    f"'{in_key}' spec must have shape [*batch, C, H, W], got {tuple(spec.shape)}."
+                )
+            observation_spec[out_key] = self._augmented_spec(spec)
+            if self.mask_key is not None:
+                shape = (*spec.shape[:-3], 1, *spec.shape[-2:])
+                observation_spec[self.mask_key] = Binary(
+                    n=shape[-1], shape=shape, device=spec.device, dtype=torch.bool
+                )
+        return observation_spec
+
+    def _augmented_spec(self, spec: TensorSpec) -> TensorSpec:
+        shape = (*spec.shape[:-3], self.num_copies, *spec.shape[-3:])
+        return spec.unsqueeze(-4).expand(shape).clone()
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(sigmas={self.sigmas}, kernel_sizes={self.kernel_sizes}, "
+            f"region={self.region!r}, threshold={self.threshold}, in_keys={self.in_keys}, "
+            f"out_keys={self.out_keys}, mask_key={self.mask_key}, time_dim={self.time_dim})"
+        )
+
+
+def _as_list(keys) -> list:
+    if isinstance(keys, (str, tuple)):
+        return [keys]
+    return list(keys)
+
+
+def _suffixed(key: NestedKey, suffix: str) -> NestedKey:
+    if isinstance(key, tuple):
+        return (*key[:-1], key[-1] + suffix)
+    return key + suffix
+
+
+def _check_sigmas(sigmas: Sequence[float]) -> tuple[float, ...]:
+    if isinstance(sigmas, (int, float)):
+        sigmas = (sigmas,)
+    sigmas = tuple(float(s) for s in sigmas)
+    if not sigmas:
+        raise ValueError("sigmas must hold at least one blur standard deviation.")
+    bad = [s for s in sigmas if not (math.isfinite(s) and s > 0)]
+    if bad:
+        raise ValueError(f"every sigma must be a finite number > 0, got sigmas={sigmas}.")
+    return sigmas
+
+
+def _check_kernel_sizes(
+    kernel_size: int | Sequence[int] | None, sigmas: tuple[float, ...]
+) -> tuple[int, ...]:
+    if kernel_size is None:
+        return tuple(default_kernel_size(s) for s in sigmas)
+    sizes = (kernel_size,) * len(sigmas) if isinstance(kernel_size, int) else tuple(kernel_size)
+    if len(sizes) != len(sigmas):
+        raise ValueError(
+            f"kernel_size needs one value per sigma: got {len(sizes)} for sigmas={sigmas}."
+        )
+    if any(not isinstance(k, int) or k < 1 or k % 2 == 0 for k in sizes):
+        raise ValueError(f"kernel_size must be odd positive integers, got {sizes}.")
+    return sizes
