@@ -15,7 +15,9 @@ loop; the CPU default is the one the numbers favour.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import mmap
 import threading
 from collections.abc import Sequence
 from functools import lru_cache
@@ -45,15 +47,14 @@ def gaussian_kernel_1d(sigma: float, size: int) -> torch.Tensor:
 
 
 @lru_cache(maxsize=64)
-def _half_kernels(
+def _centred_kernels(
     sigmas: tuple[float, ...], sizes: tuple[int, ...]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Symmetric half-kernels ``[K, rmax + 1]`` (centre first) and radii ``[K]``."""
+    """Taps ``[K, 2 * rmax + 1]`` (each kernel left-aligned) and radii ``[K]``."""
     radii = np.array([s // 2 for s in sizes], dtype=np.int64)
-    weights = np.zeros((len(sigmas), int(radii.max()) + 1), dtype=np.float32)
+    weights = np.zeros((len(sigmas), 2 * int(radii.max()) + 1), dtype=np.float32)
     for k, (sigma, size) in enumerate(zip(sigmas, sizes, strict=True)):
-        taps = gaussian_kernel_1d(sigma, size).numpy()
-        weights[k, : radii[k] + 1] = taps[radii[k] :]
+        weights[k, :size] = gaussian_kernel_1d(sigma, size).numpy()
     return weights, radii
 
 
@@ -71,8 +72,24 @@ def _full_kernels(
 
 @lru_cache(maxsize=1)
 def _numba_kernel():
+    import os
+
     import numba
 
+    if "NUMBA_THREADING_LAYER" not in os.environ:
+        # GNU OpenMP, Numba's usual pick, kills forked children (ParallelEnv, collectors).
+        numba.config.THREADING_LAYER = "forksafe"
+
+    @numba.njit(inline="always")
+    def reflect101(i, n):
+        if i < 0:
+            return -i
+        if i >= n:
+            return 2 * (n - 1) - i
+        return i
+
+    # Loop shapes were chosen by measurement (benchmarks/augment.py): full taps with an
+    # inlined reflect ran 2-3x faster here than symmetric tap pairs with an index table.
     @numba.njit(parallel=True, fastmath=True, cache=True, nogil=True)
     def fused(
         cur, ref, ref_idx, weights, radii, threshold, blur_moving, round_to_uint8, out, mask_out
@@ -81,12 +98,6 @@ def _numba_kernel():
         n_sigmas = weights.shape[0]
         rmax = radii.max()
         write_mask = mask_out.shape[0] > 0
-        rows = np.empty(height + 2 * rmax, np.int64)
-        for i in range(height + 2 * rmax):
-            q = abs(i - rmax)
-            if q >= height:
-                q = 2 * (height - 1) - q
-            rows[i] = q
         for n in numba.prange(n_frames):
             mask = np.zeros((height, width), np.bool_)
             j = ref_idx[n]
@@ -101,8 +112,15 @@ def _numba_kernel():
                 for h in range(height):
                     for w in range(width):
                         mask_out[n, h, w] = mask[h, w]
+            # Rows without a pixel to blur are copied: motion is sparse in real frames.
+            blur_row = np.zeros(height, np.bool_)
+            for h in range(height):
+                for w in range(width):
+                    if mask[h, w] == blur_moving:
+                        blur_row[h] = True
+                        break
             plane = np.empty((height, width), np.float32)
-            padded = np.empty((height, width + 2 * rmax), np.float32)
+            padded = np.empty(width + 2 * rmax, np.float32)
             acc = np.empty(width, np.float32)
             for c in range(n_channels):
                 for h in range(height):
@@ -110,30 +128,31 @@ def _numba_kernel():
                         plane[h, w] = cur[n, c, h, w]
                 for k in range(n_sigmas):
                     r = radii[k]
-                    w0 = weights[k, 0]
-                    # Vertical pass, rows written with reflect-101 margins.
                     for h in range(height):
-                        for w in range(width):
-                            acc[w] = w0 * plane[h, w]
-                        for i in range(1, r + 1):
-                            wt = weights[k, i]
-                            above = rows[h - i + rmax]
-                            below = rows[h + i + rmax]
+                        if not blur_row[h]:
                             for w in range(width):
-                                acc[w] += wt * (plane[above, w] + plane[below, w])
+                                out[n, k, c, h, w] = cur[n, c, h, w]
+                            continue
+                        # Vertical pass for this row, with reflect-101 margins...
                         for w in range(width):
-                            padded[h, r + w] = acc[w]
-                        for i in range(1, r + 1):
-                            padded[h, r - i] = acc[i]
-                            padded[h, r + width - 1 + i] = acc[width - 1 - i]
-                    # Horizontal pass fused with the masked compose.
-                    for h in range(height):
-                        for w in range(width):
-                            acc[w] = w0 * padded[h, r + w]
-                        for i in range(1, r + 1):
+                            acc[w] = 0.0
+                        for i in range(2 * r + 1):
+                            src = reflect101(h + i - r, height)
                             wt = weights[k, i]
                             for w in range(width):
-                                acc[w] += wt * (padded[h, r + w - i] + padded[h, r + w + i])
+                                acc[w] += wt * plane[src, w]
+                        for w in range(width):
+                            padded[r + w] = acc[w]
+                        for i in range(1, r + 1):
+                            padded[r - i] = acc[i]
+                            padded[r + width - 1 + i] = acc[width - 1 - i]
+                        # ...then the horizontal pass fused with the masked compose.
+                        for w in range(width):
+                            acc[w] = 0.0
+                        for i in range(2 * r + 1):
+                            wt = weights[k, i]
+                            for w in range(width):
+                                acc[w] += wt * padded[w + i]
                         for w in range(width):
                             v = acc[w] if mask[h, w] == blur_moving else plane[h, w]
                             if round_to_uint8:
@@ -154,12 +173,30 @@ def numba_available() -> bool:
     return True
 
 
+# Above this size the output is backed by transparent huge pages where the OS
+# allows it: page faults on a fresh [32, 50, 3, 3, 84, 84] float32 output cost as
+# much as the blur itself here (benchmarks/augment.py: 14.7k -> 24.4k frames/s).
+_HUGE_PAGE_MIN_BYTES = 4 << 20
+
+
+def empty_cpu(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialised CPU tensor, on huge pages when it is large and the OS supports it."""
+    nbytes = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+    advice = getattr(mmap, "MADV_HUGEPAGE", None)
+    if nbytes < _HUGE_PAGE_MIN_BYTES or advice is None:
+        return torch.empty(shape, dtype=dtype)
+    buffer = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    with contextlib.suppress(OSError):  # without the advice it is a small-page buffer
+        buffer.madvise(advice)
+    return torch.frombuffer(buffer, dtype=dtype).view(shape)
+
+
 def _augment_numba(cur, ref, ref_idx, sigmas, sizes, threshold, blur_moving, want_mask):
     import numba
 
     n, c, h, w = cur.shape
-    weights, radii = _half_kernels(tuple(sigmas), tuple(sizes))
-    out = torch.empty((n, len(sigmas), c, h, w), dtype=cur.dtype)
+    weights, radii = _centred_kernels(tuple(sigmas), tuple(sizes))
+    out = empty_cpu((n, len(sigmas), c, h, w), cur.dtype)
     mask = torch.empty((n, h, w) if want_mask else (0, 0, 0), dtype=torch.bool)
     kernel = _numba_kernel()
     with _NUMBA_LOCK:

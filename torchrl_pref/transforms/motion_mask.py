@@ -121,6 +121,12 @@ class MotionMaskAugment(Transform):
             raise ValueError(
                 f"in_keys {in_keys} and out_keys {out_keys} must have the same length."
             )
+        clashes = [k for k in out_keys if k in in_keys]
+        if clashes:
+            raise ValueError(
+                f"out_keys {clashes} overwrite in_keys: the next frame's mask needs the "
+                "un-augmented frame, so write the copies to another key."
+            )
         if mask_key is not None and len(in_keys) != 1:
             raise ValueError(f"mask_key needs exactly one in_key, got in_keys={in_keys}.")
         super().__init__(in_keys=in_keys, out_keys=out_keys)
@@ -158,8 +164,8 @@ class MotionMaskAugment(Transform):
         largest = max(self.kernel_sizes) // 2
         if largest >= min(height, width):
             raise ValueError(
-                f"'{key}': kernel size {max(self.kernel_sizes)} needs frames larger than "
-                f"{2 * largest}x{2 * largest} for a reflect-101 border, got {height}x{width}."
+                f"'{key}': kernel size {max(self.kernel_sizes)} needs frames of at least "
+                f"{largest + 1}x{largest + 1} for a reflect-101 border, got {height}x{width}."
             )
         return augment_frames(
             cur,

@@ -1,0 +1,22 @@
+"""Shared pytest fixtures and headless-rendering settings."""
+
+from __future__ import annotations
+
+import functools
+import os
+
+# Headless rendering for pygame (MountainCar) and MuJoCo (dm_control, Meta-World);
+# set before any of them is imported.
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+os.environ.setdefault("WANDB_MODE", "offline")
+
+import pytest
+from torchrl.envs import ParallelEnv
+
+
+@pytest.fixture
+def maybe_fork_ParallelEnv():
+    """ParallelEnv with fork start method: workers inherit the test module's classes."""
+    return functools.partial(ParallelEnv, mp_start_method="fork")

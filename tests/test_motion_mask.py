@@ -1,0 +1,507 @@
+"""Tests of torchrl_pref.transforms.motion_mask (TorchRL's transform battery + reference checks)."""
+
+from __future__ import annotations
+
+import math
+import pickle
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler, TensorDictReplayBuffer
+from torchrl.envs import (
+    CatFrames,
+    Compose,
+    GymEnv,
+    InitTracker,
+    PermuteTransform,
+    SerialEnv,
+    TransformedEnv,
+)
+from torchrl.envs.utils import check_env_specs
+
+from tests._envs import MovingSquareEnv, textured_background
+from torchrl_pref import MotionMaskAugment
+
+SIGMAS = (1.0, 2.0)
+
+
+# --------------------------------------------------------------------- references
+def reference_augment(
+    frames: np.ndarray,
+    sigmas,
+    threshold=0.0,
+    region="moving",
+    starts=None,
+    kernel_sizes=None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame NumPy/OpenCV reference for one segment ``[T, C, H, W]``.
+
+    Returns ``([T, K, C, H, W], mask [T, 1, H, W])``. The blur is
+    ``cv2.GaussianBlur`` on float32 frames (reflect-101), rounded for uint8.
+    """
+    steps = frames.shape[0]
+    starts = np.zeros(steps, bool) if starts is None else np.asarray(starts, bool)
+    if kernel_sizes is None:
+        kernel_sizes = [2 * math.ceil(3 * s) + 1 for s in sigmas]
+    out = np.empty((steps, len(sigmas), *frames.shape[1:]), frames.dtype)
+    masks = np.zeros((steps, 1, *frames.shape[2:]), bool)
+    for t in range(steps):
+        frame = frames[t].astype(np.float64)
+        if t > 0 and not starts[t]:
+            masks[t, 0] = (np.abs(frame - frames[t - 1].astype(np.float64)) > threshold).any(0)
+        use_blur = masks[t] if region == "moving" else ~masks[t]
+        hwc = np.ascontiguousarray(frames[t].transpose(1, 2, 0).astype(np.float32))
+        for k, (sigma, size) in enumerate(zip(sigmas, kernel_sizes, strict=True)):
+            blurred = cv2.GaussianBlur(
+                hwc, (size, size), sigma, borderType=cv2.BORDER_REFLECT_101
+            ).reshape(hwc.shape)
+            blurred = blurred.transpose(2, 0, 1)
+            if frames.dtype == np.uint8:
+                blurred = np.clip(np.floor(blurred + 0.5), 0, 255)
+            out[t, k] = np.where(use_blur, blurred, frames[t]).astype(frames.dtype)
+    return out, masks
+
+
+def moving_square_frames(steps=8, channels=3, size=32, seed=0, dtype=torch.uint8):
+    """A square that moves one pixel right per step over a static texture."""
+    background = textured_background(size, size, channels, seed)
+    frames = background.expand(steps, channels, size, size).clone()
+    for t in range(steps):
+        frames[t, :, 8:14, 4 + t : 10 + t] = 255
+    return frames.to(dtype)
+
+
+def assert_close_levels(actual: torch.Tensor, expected: np.ndarray, dtype) -> None:
+    diff = np.abs(actual.double().numpy() - expected.astype(np.float64))
+    if dtype == torch.uint8:
+        assert diff.max() <= 1, f"max difference {diff.max()} uint8 levels"
+    else:
+        assert diff.max() <= 1e-3, f"max difference {diff.max()}"
+
+
+def make_env(**kwargs):
+    return TransformedEnv(MovingSquareEnv(), MotionMaskAugment(**kwargs))
+
+
+# ------------------------------------------------------------------ the battery
+class TestMotionMaskAugment:
+    """TorchRL's TransformBase battery, plus correctness against references."""
+
+    def test_single_trans_env_check(self):
+        check_env_specs(make_env())
+        check_env_specs(make_env(mask_key="motion_mask", region="static"))
+        env = make_env(out_keys=["aug"], mask_key="m")
+        assert env.observation_spec["aug"].shape == (2, 3, 32, 32)
+        assert env.observation_spec["aug"].dtype == torch.uint8
+        assert env.observation_spec["m"].shape == (1, 32, 32)
+
+    def test_serial_trans_env_check(self):
+        env = SerialEnv(2, lambda: make_env(mask_key="motion_mask"))
+        try:
+            check_env_specs(env)
+        finally:
+            env.close()
+
+    def test_parallel_trans_env_check(self, maybe_fork_ParallelEnv):
+        env = maybe_fork_ParallelEnv(2, lambda: make_env(mask_key="motion_mask"))
+        try:
+            check_env_specs(env)
+            rollout = env.rollout(5)
+            assert rollout["next", "pixels_aug"].shape == (2, 5, 2, 3, 32, 32)
+        finally:
+            env.close()
+
+    def test_trans_serial_env_check(self):
+        env = TransformedEnv(SerialEnv(2, MovingSquareEnv), MotionMaskAugment(mask_key="m"))
+        try:
+            check_env_specs(env)
+        finally:
+            env.close()
+
+    def test_trans_parallel_env_check(self, maybe_fork_ParallelEnv):
+        env = TransformedEnv(
+            maybe_fork_ParallelEnv(2, MovingSquareEnv), MotionMaskAugment(mask_key="m")
+        )
+        try:
+            check_env_specs(env)
+        finally:
+            env.close()
+
+    @pytest.mark.parametrize("dtype", [torch.uint8, torch.float32])
+    def test_transform_no_env(self, dtype):
+        frames = torch.stack([moving_square_frames(seed=s, dtype=dtype) for s in range(3)])
+        td = TensorDict(pixels=frames, batch_size=frames.shape[:2])
+        out = MotionMaskAugment(sigmas=SIGMAS, mask_key="mask")(td)
+        assert out["pixels_aug"].shape == (3, 8, 2, 3, 32, 32)
+        assert out["pixels_aug"].dtype == dtype
+        assert out["mask"].shape == (3, 8, 1, 32, 32) and out["mask"].dtype == torch.bool
+        for b in range(3):
+            expected, mask = reference_augment(frames[b].numpy(), SIGMAS)
+            assert_close_levels(out["pixels_aug"][b], expected, dtype)
+            assert (out["mask"][b].numpy() == mask).all()
+
+    def test_transform_compose(self):
+        frames = moving_square_frames()[None]
+        td = TensorDict(pixels=frames, batch_size=[1, 8])
+        direct = MotionMaskAugment()(td.clone())
+        composed = Compose(MotionMaskAugment())(td.clone())
+        assert torch.equal(direct["pixels_aug"], composed["pixels_aug"])
+
+    def test_transform_env(self):
+        """A real env: MountainCarContinuous rendered by pygame (400x600)."""
+        base = GymEnv("MountainCarContinuous-v0", from_pixels=True, pixels_only=False)
+        env = TransformedEnv(
+            base,
+            Compose(
+                PermuteTransform((-1, -3, -2), in_keys=["pixels"]),
+                MotionMaskAugment(sigmas=SIGMAS, mask_key="motion_mask"),
+            ),
+        )
+        try:
+            env.set_seed(0)
+            check_env_specs(env)
+            reset = env.reset()
+            # reset: no predecessor, so the copies are the frame itself
+            assert reset["pixels_aug"].shape == (2, 3, 400, 600)
+            assert torch.equal(reset["pixels_aug"], reset["pixels"].expand(2, -1, -1, -1))
+            assert not reset["motion_mask"].any()
+            step = env.rand_step(reset)["next"]
+            expected, mask = reference_augment(
+                torch.stack([reset["pixels"], step["pixels"]]).numpy(), SIGMAS
+            )
+            assert (step["motion_mask"].numpy() == mask[1]).all()
+            assert step["motion_mask"].any()  # the car moves
+            assert step["motion_mask"].float().mean() < 0.05  # the hills do not
+            assert_close_levels(step["pixels_aug"], expected[1], torch.uint8)
+        finally:
+            env.close()
+
+    def test_transform_model(self):
+        frames = moving_square_frames()[None]
+        td = TensorDict(pixels=frames, batch_size=[1, 8])
+        reader = TensorDictModule(
+            lambda x: x.float().mean(dim=(-1, -2, -3)), in_keys=["pixels_aug"], out_keys=["mean"]
+        )
+        model = nn.Sequential(MotionMaskAugment(), reader)
+        out = model(td)
+        assert out["mean"].shape == (1, 8, 2)
+        assert torch.allclose(out["mean"][0, 0], frames[0, 0].float().mean().expand(2))
+
+    @pytest.mark.parametrize("rbclass", [ReplayBuffer, TensorDictReplayBuffer])
+    def test_transform_rb(self, rbclass):
+        """Transition samples: ("next", pixels) is diffed with pixels."""
+        env = TransformedEnv(MovingSquareEnv(), InitTracker())
+        env.set_seed(1)
+        data = env.rollout(30, break_when_any_done=False)
+        rb = rbclass(
+            storage=LazyTensorStorage(100),
+            transform=MotionMaskAugment(time_dim=None, mask_key="mask"),
+            batch_size=16,
+        )
+        rb.extend(data)
+        sample = rb.sample()
+        assert sample["next", "pixels_aug"].shape == (16, 2, 3, 32, 32)
+        for i in range(16):
+            pair = torch.stack([sample["pixels"][i], sample["next", "pixels"][i]]).numpy()
+            expected, mask = reference_augment(pair, SIGMAS)
+            assert_close_levels(sample["next", "pixels_aug"][i], expected[1], torch.uint8)
+            assert (sample["next", "mask"][i].numpy() == mask[1]).all()
+        # frames are stored once, un-augmented: the storage holds no copies
+        assert "pixels_aug" not in rb[:].keys(True)
+
+    def test_transform_rb_segments(self):
+        """Segments drawn by a SliceSampler, reshaped to [num_slices, T] before augmenting."""
+        env = TransformedEnv(MovingSquareEnv(), InitTracker())
+        env.set_seed(2)
+        data = env.rollout(60, break_when_any_done=False)
+        data["episode"] = data["is_init"].squeeze(-1).cumsum(0)
+        rb = ReplayBuffer(
+            storage=LazyTensorStorage(100),
+            sampler=SliceSampler(slice_len=10, traj_key="episode"),
+            batch_size=40,
+            transform=Compose(lambda td: td.reshape(4, 10), MotionMaskAugment(mask_key="mask")),
+        )
+        rb.extend(data)
+        sample = rb.sample()
+        assert sample.batch_size == (4, 10)
+        for b in range(4):
+            assert (sample["episode"][b] == sample["episode"][b, 0]).all()
+            expected, mask = reference_augment(sample["pixels"][b].numpy(), SIGMAS)
+            assert_close_levels(sample["pixels_aug"][b], expected, torch.uint8)
+            assert (sample["mask"][b].numpy() == mask).all()
+
+    def test_transform_inverse(self):
+        pytest.skip("MotionMaskAugment is not invertible: it only adds entries.")
+
+    def test_inverse_is_identity(self):
+        td = TensorDict(action=torch.ones(3, 2), batch_size=[3])
+        assert MotionMaskAugment().inv(td.clone())["action"].equal(td["action"])
+
+    # ------------------------------------------------------------ semantics
+    def test_rollout_matches_segment_layout(self):
+        """Inside an env the copies equal the segment layout applied to the rollout."""
+        env = TransformedEnv(
+            MovingSquareEnv(max_steps=7), Compose(InitTracker(), MotionMaskAugment(mask_key="m"))
+        )
+        env.set_seed(3)
+        rollout = env.rollout(30, break_when_any_done=False)
+        assert rollout["is_init"].sum() == 5  # four resets inside the rollout
+        segment = rollout.exclude("pixels_aug", "m", "next")
+        offline = MotionMaskAugment(mask_key="m")(segment)
+        assert torch.equal(offline["pixels_aug"], rollout["pixels_aug"])
+        assert torch.equal(offline["m"], rollout["m"])
+        starts = rollout["is_init"].squeeze(-1)
+        assert not rollout["m"][starts].any()
+
+    def test_partial_resets_in_batched_env(self):
+        """Each sub-env's copies follow its own episodes when only some envs reset."""
+        env = TransformedEnv(
+            SerialEnv(2, [lambda: MovingSquareEnv(max_steps=4), lambda: MovingSquareEnv()]),
+            Compose(InitTracker(), MotionMaskAugment()),
+        )
+        env.set_seed(4)
+        rollout = env.rollout(12, break_when_any_done=False)
+        for b in range(2):
+            traj = rollout[b]
+            starts = traj["is_init"].squeeze(-1).numpy()
+            expected, _ = reference_augment(traj["pixels"].numpy(), SIGMAS, starts=starts)
+            assert_close_levels(traj["pixels_aug"], expected, torch.uint8)
+        assert rollout["is_init"][0].sum() == 3 and rollout["is_init"][1].sum() == 1
+        env.close()
+
+    def test_first_frame_identity(self):
+        frames = moving_square_frames(dtype=torch.float32)[None]
+        out = MotionMaskAugment(sigmas=(1.0, 2.0, 3.0))(
+            TensorDict(pixels=frames, batch_size=[1, 8])
+        )
+        assert torch.equal(out["pixels_aug"][0, 0], frames[0, 0].expand(3, -1, -1, -1))
+
+    @pytest.mark.parametrize("flag", ["is_init", "done"])
+    def test_episode_boundaries(self, flag):
+        frames = moving_square_frames()[None]
+        td = TensorDict(pixels=frames, batch_size=[1, 8])
+        if flag == "is_init":
+            td["is_init"] = torch.zeros(1, 8, 1, dtype=torch.bool)
+            td["is_init"][0, 4] = True
+        else:
+            td["next", "done"] = torch.zeros(1, 8, 1, dtype=torch.bool)
+            td["next", "done"][0, 3] = True  # step 3 ends an episode: 4 starts one
+        out = MotionMaskAugment(mask_key="m")(td)
+        starts = np.zeros(8, bool)
+        starts[4] = True
+        expected, mask = reference_augment(frames[0].numpy(), SIGMAS, starts=starts)
+        assert (out["m"][0].numpy() == mask).all()
+        assert not out["m"][0, 4].any() and out["m"][0, 5].any()
+        assert torch.equal(out["pixels_aug"][0, 4], frames[0, 4].expand(2, -1, -1, -1))
+        assert_close_levels(out["pixels_aug"][0], expected, torch.uint8)
+
+    @pytest.mark.parametrize("dtype", [torch.uint8, torch.float32])
+    def test_regions_are_complementary(self, dtype):
+        frames = moving_square_frames(dtype=dtype)[None]
+        td = TensorDict(pixels=frames, batch_size=[1, 8])
+        moving = MotionMaskAugment(mask_key="m")(td.clone())
+        static = MotionMaskAugment(mask_key="m", region="static")(td.clone())
+        mask = moving["m"].unsqueeze(2)  # broadcast over K and C
+        x = frames.unsqueeze(2)
+        # where the mask is off, "moving" keeps the frame; where on, "static" does
+        everywhere = x.expand_as(moving["pixels_aug"])
+        assert torch.equal(torch.where(mask, everywhere, moving["pixels_aug"]), everywhere)
+        assert torch.equal(torch.where(mask, static["pixels_aug"], everywhere), everywhere)
+        # together they make the fully blurred frame
+        full = torch.where(mask, moving["pixels_aug"], static["pixels_aug"])
+        expected_static, _ = reference_augment(frames[0].numpy(), SIGMAS, region="static")
+        assert_close_levels(static["pixels_aug"][0], expected_static, dtype)
+        assert not torch.equal(full[0, 1:], x[0, 1:].expand_as(full[0, 1:]))
+
+    def test_cv2_uint8_reference(self):
+        """Against cv2.GaussianBlur on the uint8 frames themselves: within 1 level."""
+        frames = moving_square_frames(steps=4)
+        out = MotionMaskAugment(sigmas=SIGMAS, region="static")(
+            TensorDict(pixels=frames[None], batch_size=[1, 4])
+        )["pixels_aug"][0]
+        # frame 0 has an empty mask, so region="static" blurs all of it
+        hwc = frames[0].permute(1, 2, 0).numpy()
+        for k, sigma in enumerate(SIGMAS):
+            size = 2 * math.ceil(3 * sigma) + 1
+            ref = cv2.GaussianBlur(hwc, (size, size), sigma, borderType=cv2.BORDER_REFLECT_101)
+            diff = np.abs(out[0, k].permute(1, 2, 0).numpy().astype(int) - ref.astype(int))
+            assert diff.max() <= 1
+
+    @pytest.mark.parametrize("dtype", [torch.uint8, torch.float32])
+    def test_threshold_mask_is_exact(self, dtype):
+        gen = torch.Generator().manual_seed(0)
+        frames = torch.randint(0, 256, (1, 6, 3, 20, 24), generator=gen, dtype=torch.uint8)
+        frames[0, 1:] = frames[0, :1]
+        noise = torch.randint(-20, 21, (5, 3, 20, 24), generator=gen)
+        frames[0, 1:] = (frames[0, 1:].int() + noise).clamp(0, 255).to(torch.uint8)
+        frames = frames.to(dtype)
+        out = MotionMaskAugment(threshold=10, mask_key="m")(
+            TensorDict(pixels=frames, batch_size=[1, 6])
+        )
+        _, mask = reference_augment(frames[0].numpy(), SIGMAS, threshold=10)
+        assert (out["m"][0].numpy() == mask).all()
+        assert 0.1 < mask[1:].mean() < 0.9
+
+    def test_frame_stacked_pixels(self):
+        """CatFrames output (C = stack x channels): each channel blurred, mask is the union."""
+        env = TransformedEnv(
+            MovingSquareEnv(),
+            Compose(
+                CatFrames(N=2, dim=-3, in_keys=["pixels"], out_keys=["stacked"]),
+                MotionMaskAugment(in_keys=["stacked"], mask_key="m"),
+            ),
+        )
+        env.set_seed(5)
+        check_env_specs(env)
+        rollout = env.rollout(6)
+        assert rollout["stacked_aug"].shape == (6, 2, 6, 32, 32)
+        expected, mask = reference_augment(rollout["stacked"].numpy(), SIGMAS)
+        assert_close_levels(rollout["stacked_aug"], expected, torch.uint8)
+        assert (rollout["m"].numpy() == mask).all()
+
+    def test_time_dim_not_last(self):
+        frames = torch.stack([moving_square_frames(seed=s) for s in range(2)])  # [B, T]
+        seg = MotionMaskAugment()(TensorDict(pixels=frames, batch_size=[2, 8]))
+        tb = TensorDict(pixels=frames.transpose(0, 1), batch_size=[8, 2])
+        out = MotionMaskAugment(time_dim=0)(tb)
+        assert torch.equal(out["pixels_aug"].transpose(0, 1), seg["pixels_aug"])
+
+    def test_kernel_size_option(self):
+        frames = moving_square_frames(dtype=torch.float32)
+        out = MotionMaskAugment(sigmas=(2.0,), kernel_size=5)(
+            TensorDict(pixels=frames[None], batch_size=[1, 8])
+        )["pixels_aug"][0]
+        expected, _ = reference_augment(frames.numpy(), (2.0,), kernel_sizes=[5])
+        assert_close_levels(out, expected, torch.float32)
+
+    @pytest.mark.parametrize("dtype", [torch.uint8, torch.float32, torch.float64, torch.bfloat16])
+    def test_backends_agree(self, dtype):
+        frames = torch.stack([moving_square_frames(seed=s, dtype=dtype) for s in range(2)])
+        td = TensorDict(pixels=frames, batch_size=[2, 8])
+        a = MotionMaskAugment(backend="numba", mask_key="m")(td.clone())
+        b = MotionMaskAugment(backend="torch", mask_key="m")(td.clone())
+        assert a["pixels_aug"].dtype == b["pixels_aug"].dtype == dtype
+        assert torch.equal(a["m"], b["m"])
+        tol = {torch.uint8: 1, torch.bfloat16: 2.0}.get(dtype, 1e-4)
+        assert (a["pixels_aug"].double() - b["pixels_aug"].double()).abs().max() <= tol
+
+    def test_deterministic(self):
+        frames = moving_square_frames(dtype=torch.float32)[None]
+        td = TensorDict(pixels=frames, batch_size=[1, 8])
+        aug = MotionMaskAugment()
+        assert torch.equal(aug(td.clone())["pixels_aug"], aug(td.clone())["pixels_aug"])
+
+    def test_state_dict_pickle_clone(self):
+        aug = MotionMaskAugment(sigmas=(1.5, 2.5), region="static", threshold=3, mask_key="m")
+        assert aug.state_dict() == {}
+        MotionMaskAugment().load_state_dict(aug.state_dict())
+        frames = moving_square_frames()[None]
+        td = TensorDict(pixels=frames, batch_size=[1, 8])
+        expected = aug(td.clone())
+        for copy in (pickle.loads(pickle.dumps(aug)), aug.clone()):
+            assert copy.sigmas == aug.sigmas and copy.region == "static"
+            assert torch.equal(copy(td.clone())["pixels_aug"], expected["pixels_aug"])
+            assert torch.equal(copy(td.clone())["m"], expected["m"])
+
+    def test_missing_key_tolerated(self):
+        aug = MotionMaskAugment()
+        td = TensorDict(other=torch.zeros(2, 4), batch_size=[2, 4])
+        with pytest.raises(KeyError, match="pixels"):
+            aug(td.clone())
+        aug.set_missing_tolerance(True)
+        assert "pixels_aug" not in aug(td.clone())
+
+    @pytest.mark.parametrize(
+        "kwargs, error, match",
+        [
+            ({"sigmas": (1.0, 0.0)}, ValueError, "sigma"),
+            ({"sigmas": (-1.0,)}, ValueError, "sigma"),
+            ({"sigmas": ()}, ValueError, "sigmas"),
+            ({"region": "edges"}, ValueError, "region='edges'"),
+            ({"threshold": -1}, ValueError, "threshold"),
+            ({"kernel_size": 4}, ValueError, "kernel_size"),
+            ({"kernel_size": (3, 5, 7)}, ValueError, "kernel_size"),
+            ({"backend": "cuda"}, ValueError, "backend='cuda'"),
+            ({"in_keys": ["a", "b"], "out_keys": ["c"]}, ValueError, "out_keys"),
+            ({"in_keys": ["a", "b"], "mask_key": "m"}, ValueError, "mask_key"),
+            ({"time_dim": 1.5}, TypeError, "time_dim"),
+            ({"out_keys": ["pixels"]}, ValueError, "overwrite"),
+        ],
+    )
+    def test_bad_options(self, kwargs, error, match):
+        with pytest.raises(error, match=match):
+            MotionMaskAugment(**kwargs)
+
+    @pytest.mark.parametrize(
+        "pixels, batch, match",
+        [
+            (torch.zeros(2, 5, 32, 32, dtype=torch.uint8), [2, 5], r"'pixels'.*\(2, 5, 32, 32\)"),
+            (torch.zeros(2, 5, 3, 32, 32, dtype=torch.int64), [2, 5], "dtype torch.int64"),
+            (torch.zeros(2, 5, 3, 32, 32, dtype=torch.bool), [2, 5], "dtype torch.bool"),
+            (torch.zeros(5, 3, 32, 32), [], "batch_size"),
+            (torch.zeros(1, 5, 3, 6, 9), [1, 5], r"kernel size 13.*7x7.*6x9"),
+        ],
+    )
+    def test_bad_input(self, pixels, batch, match):
+        with pytest.raises((ValueError, TypeError), match=match):
+            MotionMaskAugment()(TensorDict(pixels=pixels, batch_size=batch))
+
+    def test_bad_flag_shape(self):
+        td = TensorDict(pixels=moving_square_frames()[None], batch_size=[1, 8])
+        td["is_init"] = torch.zeros(1, 8, 2, dtype=torch.bool)
+        with pytest.raises(ValueError, match="'is_init'"):
+            MotionMaskAugment()(td)
+
+    def test_transition_missing_root_key(self):
+        td = TensorDict({("next", "pixels"): moving_square_frames()}, batch_size=[8])
+        with pytest.raises(KeyError, match="'pixels'"):
+            MotionMaskAugment(time_dim=None)(td)
+
+    @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+    @pytest.mark.parametrize("dtype", [torch.uint8, torch.float32])
+    def test_cuda_matches_cpu(self, dtype):
+        frames = torch.stack([moving_square_frames(seed=s, dtype=dtype) for s in range(2)])
+        td = TensorDict(pixels=frames, batch_size=[2, 8])
+        cpu = MotionMaskAugment(mask_key="m")(td.clone())
+        gpu = MotionMaskAugment(mask_key="m")(td.clone().to("cuda"))
+        assert gpu["pixels_aug"].device.type == "cuda"
+        assert torch.equal(gpu["m"].cpu(), cpu["m"])
+        tol = 1 if dtype == torch.uint8 else 1e-3
+        assert (gpu["pixels_aug"].cpu().double() - cpu["pixels_aug"].double()).abs().max() <= tol
+
+
+# ------------------------------------------------------------- property test
+@settings(max_examples=25, deadline=None)
+@given(
+    batch=st.integers(1, 3),
+    steps=st.integers(1, 5),
+    channels=st.sampled_from([1, 3, 4]),
+    height=st.integers(8, 20),
+    width=st.integers(8, 20),
+    region=st.sampled_from(["moving", "static"]),
+    uint8=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
+def test_property_random_shapes(batch, steps, channels, height, width, region, uint8, seed):
+    gen = torch.Generator().manual_seed(seed)
+    frames = torch.randint(0, 256, (batch, steps, channels, height, width), generator=gen)
+    # a static half, so both mask values occur
+    frames[:, :, :, : height // 2] = frames[:, :1, :, : height // 2]
+    frames = frames.to(torch.uint8 if uint8 else torch.float32)
+    sigmas = (1.0, 1.2)
+    out = MotionMaskAugment(sigmas=sigmas, region=region, mask_key="m")(
+        TensorDict(pixels=frames, batch_size=[batch, steps])
+    )
+    assert out["pixels_aug"].shape == (batch, steps, 2, channels, height, width)
+    assert out["pixels_aug"].dtype == frames.dtype
+    for b in range(batch):
+        expected, mask = reference_augment(frames[b].numpy(), sigmas, region=region)
+        assert (out["m"][b].numpy() == mask).all()
+        assert_close_levels(out["pixels_aug"][b], expected, frames.dtype)
