@@ -1,0 +1,171 @@
+"""Render real frames from the paper's three domains and draw MotionMaskAugment on them.
+
+Writes a PNG grid: one row per domain (MountainCarContinuous-v0, dm_control
+quadruped-walk, Meta-World sweep-into-v3), columns = previous frame, frame,
+motion mask, then one augmented copy per sigma for ``region="moving"`` (the
+paper's equation) and for ``region="static"`` (its prose).
+
+Usage::
+
+    python scripts/augmentation_picture.py --out docs/img/augmentation.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import cv2
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from torchrl_pref import MotionMaskAugment
+
+DOMAINS = ("mountaincar", "quadruped-walk", "sweep-into")
+
+
+def _fast_render(model) -> None:
+    # Shadows and anti-aliasing off before the first render: ~5x faster on CPU.
+    model.vis.quality.shadowsize = 0
+    model.vis.quality.offsamples = 0
+
+
+def render_segment(domain: str, steps: int, size: int, seed: int) -> np.ndarray:
+    """Frames ``[steps, size, size, 3]`` uint8 of one episode under random actions."""
+    rng = np.random.default_rng(seed)
+    frames = []
+    if domain == "mountaincar":
+        import gymnasium as gym
+
+        env = gym.make("MountainCarContinuous-v0", render_mode="rgb_array")
+        env.reset(seed=seed)
+        for _ in range(steps):
+            frame = env.render()
+            frames.append(cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA))
+            env.step(np.array([1.0 if rng.random() < 0.8 else -1.0], np.float32))
+        env.close()
+    elif domain == "quadruped-walk":
+        from dm_control import suite
+
+        env = suite.load("quadruped", "walk", task_kwargs={"random": seed})
+        _fast_render(env.physics.model)
+        env.reset()
+        spec = env.action_spec()
+        for _ in range(steps):
+            frames.append(env.physics.render(height=size, width=size, camera_id=2))
+            env.step(rng.uniform(spec.minimum, spec.maximum))
+        env.close()
+    elif domain == "sweep-into":
+        import gymnasium as gym
+        import metaworld  # noqa: F401  (registers the Meta-World envs)
+
+        env = gym.make(
+            "Meta-World/MT1",
+            env_name="sweep-into-v3",
+            seed=seed,
+            render_mode="rgb_array",
+            camera_name="corner",
+            width=size,
+            height=size,
+        )
+        _fast_render(env.unwrapped.model)
+        env.reset(seed=seed)
+        for _ in range(steps):
+            frames.append(env.render()[::-1, ::-1].copy())  # Meta-World renders upside down
+            env.step(rng.uniform(-1, 1, size=env.action_space.shape).astype(np.float32))
+        env.close()
+    else:
+        raise ValueError(f"Unknown domain {domain!r}; expected one of {DOMAINS}.")
+    return np.stack(frames)
+
+
+def _render_worker(args) -> np.ndarray:
+    return render_segment(*args)
+
+
+def render_all(domains, steps: int, size: int, seed: int) -> dict[str, np.ndarray]:
+    # One process per domain: dm_control's and Meta-World's EGL contexts clash in one process.
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(min(len(domains), 2)) as pool:
+        segments = pool.map(_render_worker, [(d, steps, size, seed) for d in domains])
+    return dict(zip(domains, segments, strict=True))
+
+
+def label(tile: np.ndarray, text: str) -> np.ndarray:
+    out = tile.copy()
+    cv2.putText(out, text, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(out, text, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def draw_grid(segments: dict[str, np.ndarray], sigmas, scale: int) -> np.ndarray:
+    rows = []
+    for domain, frames in segments.items():
+        chw = torch.from_numpy(frames).permute(0, 3, 1, 2).unsqueeze(0)  # [1, T, C, H, W]
+        td = TensorDict(pixels=chw, batch_size=chw.shape[:2])
+        moving = MotionMaskAugment(sigmas=sigmas, mask_key="mask")(td.clone())
+        static = MotionMaskAugment(sigmas=sigmas, region="static")(td.clone())
+        motion = moving["mask"][0, :, 0].flatten(1).float().mean(1)
+        t = int(motion.argmax())  # the step with the most motion
+        tiles = [
+            (frames[t - 1], f"{domain} t-1"),
+            (frames[t], "t"),
+            (np.repeat(moving["mask"][0, t, 0].numpy()[..., None] * 255, 3, -1), "mask M"),
+        ]
+        for k, sigma in enumerate(sigmas):
+            tiles.append(
+                (moving["pixels_aug"][0, t, k].permute(1, 2, 0).numpy(), f"moving s={sigma:g}")
+            )
+        for k, sigma in enumerate(sigmas):
+            tiles.append(
+                (static["pixels_aug"][0, t, k].permute(1, 2, 0).numpy(), f"static s={sigma:g}")
+            )
+        big = [
+            label(
+                cv2.resize(
+                    np.ascontiguousarray(img).astype(np.uint8),
+                    None,
+                    fx=scale,
+                    fy=scale,
+                    interpolation=cv2.INTER_NEAREST,
+                ),
+                text,
+            )
+            for img, text in tiles
+        ]
+        rows.append(np.concatenate(big, axis=1))
+    return np.concatenate(rows, axis=0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("docs/img/augmentation.png"))
+    parser.add_argument("--sigmas", type=float, nargs="+", default=[1.0, 2.0, 3.0])
+    parser.add_argument("--steps", type=int, default=40)
+    parser.add_argument("--size", type=int, default=84)
+    parser.add_argument("--scale", type=int, default=2, help="nearest-neighbour upscaling")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--domains", nargs="+", default=list(DOMAINS), choices=DOMAINS)
+    args = parser.parse_args()
+
+    start = time.perf_counter()
+    segments = render_all(args.domains, args.steps, args.size, args.seed)
+    grid = draw_grid(segments, args.sigmas, args.scale)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(args.out), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
+    print(
+        f"wrote {args.out} ({grid.shape[1]}x{grid.shape[0]} px, domains {args.domains}, "
+        f"sigmas {args.sigmas}) in {time.perf_counter() - start:.1f} s"
+    )
+
+
+if __name__ == "__main__":
+    main()
