@@ -20,3 +20,13 @@ from torchrl.envs import ParallelEnv
 def maybe_fork_ParallelEnv():
     """ParallelEnv with fork start method: workers inherit the test module's classes."""
     return functools.partial(ParallelEnv, mp_start_method="fork")
+
+
+@pytest.fixture(autouse=True)
+def _seed_global_rngs():
+    """Random-policy actions come from torch's global RNG: seed it for every test."""
+    import numpy as np
+    import torch
+
+    torch.manual_seed(0)
+    np.random.seed(0)  # noqa: NPY002  (third-party code draws from the legacy global RNG)

@@ -172,14 +172,17 @@ class TestMotionMaskAugment:
             assert reset["pixels_aug"].shape == (2, 3, 400, 600)
             assert torch.equal(reset["pixels_aug"], reset["pixels"].expand(2, -1, -1, -1))
             assert not reset["motion_mask"].any()
-            step = env.rand_step(reset)["next"]
+            # full throttle: after a few steps the car moves by whole pixels
+            rollout = env.rollout(15, policy=lambda td: td.set("action", torch.ones(1)))
+            step = rollout[-1]
             expected, mask = reference_augment(
-                torch.stack([reset["pixels"], step["pixels"]]).numpy(), SIGMAS
+                torch.stack([step["pixels"], step["next", "pixels"]]).numpy(), SIGMAS
             )
-            assert (step["motion_mask"].numpy() == mask[1]).all()
-            assert step["motion_mask"].any()  # the car moves
-            assert step["motion_mask"].float().mean() < 0.05  # the hills do not
-            assert_close_levels(step["pixels_aug"], expected[1], torch.uint8)
+            moved = step["next", "motion_mask"]
+            assert (moved.numpy() == mask[1]).all()
+            assert moved.any()  # the car moves
+            assert moved.float().mean() < 0.05  # the hills do not
+            assert_close_levels(step["next", "pixels_aug"], expected[1], torch.uint8)
         finally:
             env.close()
 
