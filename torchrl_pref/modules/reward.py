@@ -1,0 +1,277 @@
+"""CNN reward models on pixels: one member, and the ensemble PEBBLE trains."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+Encoder = Literal["nature", "drq"]
+Precision = Literal["float32", "bfloat16"]
+ENCODERS = ("nature", "drq")
+PRECISIONS = ("float32", "bfloat16")
+
+
+def nature_cnn(in_channels: int) -> nn.Sequential:
+    """The Nature-DQN convolutions (Mnih et al., 2015): 8x8/4, 4x4/2, 3x3/1."""
+    return nn.Sequential(
+        nn.Conv2d(in_channels, 32, 8, stride=4),
+        nn.ReLU(),
+        nn.Conv2d(32, 64, 4, stride=2),
+        nn.ReLU(),
+        nn.Conv2d(64, 64, 3, stride=1),
+        nn.ReLU(),
+        nn.Flatten(),
+    )
+
+
+def drq_cnn(in_channels: int) -> nn.Sequential:
+    """The DrQ / SAC-AE encoder convolutions: four 3x3 layers of 32 channels."""
+    return nn.Sequential(
+        nn.Conv2d(in_channels, 32, 3, stride=2),
+        nn.ReLU(),
+        nn.Conv2d(32, 32, 3, stride=1),
+        nn.ReLU(),
+        nn.Conv2d(32, 32, 3, stride=1),
+        nn.ReLU(),
+        nn.Conv2d(32, 32, 3, stride=1),
+        nn.ReLU(),
+        nn.Flatten(),
+    )
+
+
+class PixelRewardNet(nn.Module):
+    """One reward network ``r(s, a)`` on pixels, tanh-bounded as in PEBBLE.
+
+    Args:
+        frame_shape: ``(C, H, W)`` of the frames it reads.
+        action_dim: size of the action it also reads; 0 for a frames-only ``r(s)``.
+        encoder: ``"nature"`` (Nature-DQN convolutions, the default) or ``"drq"``.
+        feature_dim: width of the linear layer after the convolutions.
+        hidden_dim: width of the head that also reads the action.
+
+    Examples:
+        >>> import torch
+        >>> net = PixelRewardNet((3, 84, 84), action_dim=2)
+        >>> r = net(torch.rand(5, 3, 84, 84), torch.zeros(5, 2))  # frames scaled to [0, 1]
+        >>> r.shape
+        torch.Size([5])
+    """
+
+    def __init__(
+        self,
+        frame_shape: Sequence[int],
+        action_dim: int = 0,
+        encoder: Encoder = "nature",
+        feature_dim: int = 512,
+        hidden_dim: int = 256,
+    ) -> None:
+        super().__init__()
+        if len(frame_shape) != 3:
+            raise ValueError(f"frame_shape must be (C, H, W), got {tuple(frame_shape)}.")
+        if encoder not in ENCODERS:
+            raise ValueError(f"Unknown encoder={encoder!r}; expected one of {ENCODERS}.")
+        channels = frame_shape[0]
+        convs = nature_cnn(channels) if encoder == "nature" else drq_cnn(channels)
+        try:
+            with torch.no_grad():
+                flat = convs(torch.zeros(1, *frame_shape)).shape[-1]
+        except RuntimeError as err:
+            raise ValueError(
+                f"frame_shape {tuple(frame_shape)} is too small for the {encoder!r} encoder "
+                "(the Nature CNN needs frames of at least 36x36, DrQ 15x15)."
+            ) from err
+        self.frame_shape = tuple(frame_shape)
+        self.action_dim = action_dim
+        self.convs = convs
+        self.features = nn.Sequential(nn.Linear(flat, feature_dim), nn.ReLU())
+        self.head = nn.Sequential(
+            nn.Linear(feature_dim + action_dim, hidden_dim),
+            nn.ReLU(),
+            nn.Linear(hidden_dim, 1),
+            nn.Tanh(),
+        )
+
+    def forward(self, frames: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
+        """Rewards ``[N]`` of already scaled float frames ``[N, C, H, W]``."""
+        features = self.features(self.convs(frames))
+        if self.action_dim:
+            features = torch.cat([features, action.to(features.dtype)], dim=-1)
+        return self.head(features).squeeze(-1)
+
+
+class RewardEnsemble(nn.Module):
+    """An ensemble of pixel reward networks: ``[*B, C, H, W]`` (+ action) -> ``[*B, E]``.
+
+    uint8 frames are scaled to ``[0, 1]`` inside; float frames are taken as they
+    are. The members run one after another in a Python loop: on the 2-core CPU
+    this was measured 2.4x faster than ``torch.func``/``EnsembleModule`` vmap
+    (``benchmarks/reward.py``).
+
+    Args:
+        frame_shape: ``(C, H, W)``.
+        action_dim: action size read beside the frames (PEBBLE's ``r(s, a)``, the
+            default use); 0 leaves it out.
+        num_members: ensemble size ``E`` (PEBBLE: 3).
+        encoder: ``"nature"`` or ``"drq"``.
+        precision: ``"float32"`` or ``"bfloat16"`` (autocast for the convolutions
+            and linear layers; the parameters stay float32).
+        channels_last: run the convolutions in NHWC memory format.
+        feature_dim: see :class:`PixelRewardNet`.
+        hidden_dim: see :class:`PixelRewardNet`.
+
+    Examples:
+        >>> import torch
+        >>> ensemble = RewardEnsemble((3, 84, 84), action_dim=2, num_members=3)
+        >>> frames = torch.randint(0, 256, (4, 10, 3, 84, 84), dtype=torch.uint8)
+        >>> rewards = ensemble(frames, torch.zeros(4, 10, 2))
+        >>> rewards.shape, ensemble.mean(rewards).shape
+        (torch.Size([4, 10, 3]), torch.Size([4, 10]))
+    """
+
+    def __init__(
+        self,
+        frame_shape: Sequence[int],
+        action_dim: int = 0,
+        num_members: int = 3,
+        encoder: Encoder = "nature",
+        precision: Precision = "float32",
+        channels_last: bool = True,
+        feature_dim: int = 512,
+        hidden_dim: int = 256,
+    ) -> None:
+        super().__init__()
+        if num_members < 1:
+            raise ValueError(f"num_members must be >= 1, got {num_members}.")
+        if precision not in PRECISIONS:
+            raise ValueError(f"Unknown precision={precision!r}; expected one of {PRECISIONS}.")
+        self.frame_shape = tuple(frame_shape)
+        self.action_dim = action_dim
+        self.precision = precision
+        self.channels_last = channels_last
+        self.members = nn.ModuleList(
+            PixelRewardNet(frame_shape, action_dim, encoder, feature_dim, hidden_dim)
+            for _ in range(num_members)
+        )
+        if channels_last:
+            self.to(memory_format=torch.channels_last)
+
+    @property
+    def num_members(self) -> int:
+        return len(self.members)
+
+    def _prepare(self, frames: torch.Tensor) -> torch.Tensor:
+        if frames.shape[-3:] != self.frame_shape:
+            raise ValueError(
+                f"frames must end with {self.frame_shape} (C, H, W), got {tuple(frames.shape)}."
+            )
+        if frames.dtype != torch.uint8 and not frames.is_floating_point():
+            raise TypeError(f"frames must be uint8 or floating point, got {frames.dtype}.")
+        flat = frames.reshape(-1, *self.frame_shape)
+        if self.channels_last:
+            # Reorder while still uint8 (a quarter of the float bytes), then convert once.
+            flat = flat.contiguous(memory_format=torch.channels_last)
+        if flat.dtype == torch.uint8:
+            dtype = torch.bfloat16 if self.precision == "bfloat16" else torch.float32
+            flat = flat.to(dtype).mul_(1.0 / 255.0)
+        return flat
+
+    def _autocast(self, device: torch.device):
+        if self.precision == "bfloat16":
+            return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def forward(
+        self,
+        frames: torch.Tensor,
+        action: torch.Tensor | None = None,
+        members: Sequence[int] | None = None,
+    ) -> torch.Tensor:
+        """Per-member rewards ``[*B, E]`` (or ``[*B, len(members)]``).
+
+        Args:
+            frames: ``[*B, C, H, W]`` uint8 or float.
+            action: ``[*B, A]``, required when ``action_dim > 0``.
+            members: evaluate only these members (default: all).
+        """
+        batch = frames.shape[:-3]
+        if self.action_dim:
+            if action is None:
+                raise ValueError(
+                    f"this ensemble reads an action of size {self.action_dim}; pass `action` "
+                    "or build it with action_dim=0."
+                )
+            if action.shape != (*batch, self.action_dim):
+                raise ValueError(
+                    f"action must have shape {(*batch, self.action_dim)} to match frames "
+                    f"{tuple(frames.shape)}, got {tuple(action.shape)}."
+                )
+            action = action.reshape(-1, self.action_dim)
+        flat = self._prepare(frames)
+        indices = range(self.num_members) if members is None else members
+        with self._autocast(flat.device):
+            outputs = [self.members[i](flat, action) for i in indices]
+        return torch.stack(outputs, dim=-1).float().view(*batch, len(outputs))
+
+    @staticmethod
+    def mean(rewards: torch.Tensor) -> torch.Tensor:
+        """The ensemble's reward, the mean over the last (member) dim."""
+        return rewards.mean(-1)
+
+    @staticmethod
+    def std(rewards: torch.Tensor) -> torch.Tensor:
+        """Disagreement between members, the std over the last (member) dim."""
+        return rewards.std(-1, unbiased=False) if rewards.shape[-1] > 1 else rewards[..., 0] * 0
+
+
+class RewardModel(TensorDictModuleBase):
+    """TensorDict face of a :class:`RewardEnsemble` for TorchRL pipelines.
+
+    Reads ``pixels`` (and ``action``), writes the per-member rewards
+    ``[*B, E]`` and their mean ``[*B, 1]`` (the learned RL reward).
+
+    Args:
+        ensemble: the networks.
+        pixels_key: frames entry.
+        action_key: action entry (ignored when the ensemble reads no action).
+        member_rewards_key: where the per-member rewards go.
+        reward_key: where the mean goes.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> model = RewardModel(RewardEnsemble((3, 84, 84), action_dim=1))
+        >>> td = TensorDict(pixels=torch.zeros(6, 3, 84, 84, dtype=torch.uint8),
+        ...                 action=torch.zeros(6, 1), batch_size=[6])
+        >>> model(td)["learned_reward"].shape
+        torch.Size([6, 1])
+    """
+
+    def __init__(
+        self,
+        ensemble: RewardEnsemble,
+        pixels_key: NestedKey = "pixels",
+        action_key: NestedKey = "action",
+        member_rewards_key: NestedKey = "member_rewards",
+        reward_key: NestedKey = "learned_reward",
+    ) -> None:
+        super().__init__()
+        self.ensemble = ensemble
+        self.pixels_key, self.action_key = pixels_key, action_key
+        self.member_rewards_key, self.reward_key = member_rewards_key, reward_key
+        self.in_keys = [pixels_key] + ([action_key] if ensemble.action_dim else [])
+        self.out_keys = [member_rewards_key, reward_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        frames = tensordict.get(self.pixels_key)
+        action = tensordict.get(self.action_key) if self.ensemble.action_dim else None
+        rewards = self.ensemble(frames, action)
+        tensordict.set(self.member_rewards_key, rewards)
+        tensordict.set(self.reward_key, self.ensemble.mean(rewards).unsqueeze(-1))
+        return tensordict
