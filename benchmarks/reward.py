@@ -168,8 +168,8 @@ def main() -> None:
     segments = data["segments"].reshape(-1, args.steps)
     aug_only = timed(lambda: augment(segments.select("pixels").clone(False)), args.repeats)
     print(
-        f"augmentation (K={augment.num_copies}): {aug_only * 1e3:.1f} ms of a {with_aug * 1e3:.1f} ms "
-        f"training step = {aug_only / with_aug:.1%}"
+        f"augmentation (K={augment.num_copies}): {aug_only * 1e3:.1f} ms of a "
+        f"{with_aug * 1e3:.1f} ms training step = {aug_only / with_aug:.1%}"
     )
     fastest = max(r[1] for r in results.values() if r[1] == r[1])
     print(

@@ -141,7 +141,7 @@ class RewardEnsemble(nn.Module):
         action_dim: int = 0,
         num_members: int = 3,
         encoder: Encoder = "nature",
-        precision: Precision = "float32",
+        precision: Precision = "bfloat16",
         channels_last: bool = True,
         feature_dim: int = 512,
         hidden_dim: int = 256,
