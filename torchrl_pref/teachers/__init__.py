@@ -1,0 +1,6 @@
+"""Teachers: who answers the preference queries."""
+
+from torchrl_pref.teachers.base import FeedbackCounts, Teacher
+from torchrl_pref.teachers.simulated import PRESETS, SimulatedTeacher
+
+__all__ = ["PRESETS", "FeedbackCounts", "SimulatedTeacher", "Teacher"]

@@ -1,0 +1,51 @@
+"""The teacher interface: ``label(pairs) -> (labels, mask)``."""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import asdict, dataclass
+
+import torch
+from tensordict import TensorDictBase
+
+
+@dataclass
+class FeedbackCounts:
+    """What a teacher was asked and what it answered.
+
+    ``asked`` counts every query shown, ``labelled`` those answered (equal
+    included), ``skipped`` those left unanswered, ``equal`` the 0.5 answers.
+    """
+
+    asked: int = 0
+    labelled: int = 0
+    equal: int = 0
+
+    @property
+    def skipped(self) -> int:
+        return self.asked - self.labelled
+
+    def add(self, asked: int, labelled: int, equal: int = 0) -> None:
+        self.asked += asked
+        self.labelled += labelled
+        self.equal += equal
+
+    def as_dict(self) -> dict[str, int]:
+        return {**asdict(self), "skipped": self.skipped}
+
+
+class Teacher(abc.ABC):
+    """Answers preference queries.
+
+    A teacher receives a batch ``[B]`` of pairs (two segments under
+    ``segments``, batch ``[B, 2, T]``) and returns ``labels [B]`` in ``[0, 1]``
+    (the probability that segment 1 is preferred, 0.5 for equal) and
+    ``mask [B]`` (False where the query was skipped; its label is meaningless).
+    Simulated teachers read the true reward; a human teacher shows the clips.
+    """
+
+    counts: FeedbackCounts
+
+    @abc.abstractmethod
+    def label(self, pairs: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Labels ``[B]`` and the answered mask ``[B]`` for ``pairs``."""
