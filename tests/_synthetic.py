@@ -1,0 +1,49 @@
+"""Synthetic preference data: a square moving over a static texture, rewarded for its column."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+
+from tests._envs import textured_background
+from torchrl_pref import SimulatedTeacher
+
+
+def square_trajectories(
+    n: int, steps: int, size: int, square: int, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random walks of a bright square: frames ``[n, T, 3, S, S]`` uint8 and rewards ``[n, T]``.
+
+    The true reward of a step is the square's column over the largest column, so it
+    depends on the object's position only, never on the (static) background.
+    """
+    background = textured_background(size, size, 3, seed=0)
+    start = torch.randint(0, size - square + 1, (n, 2), generator=generator)
+    moves = torch.randint(-3, 4, (n, steps, 2), generator=generator)
+    position = (start[:, None] + moves.cumsum(1)).clamp(0, size - square)
+    pixels = torch.arange(size)
+    in_rows = (pixels >= position[..., :1]) & (pixels < position[..., :1] + square)
+    in_cols = (pixels >= position[..., 1:]) & (pixels < position[..., 1:] + square)
+    inside = in_rows[..., :, None] & in_cols[..., None, :]  # [n, T, S, S]
+    frames = background.expand(n, steps, 3, size, size)
+    frames = torch.where(inside[:, :, None], torch.tensor(230, dtype=torch.uint8), frames)
+    return frames.contiguous(), position[..., 1].float() / (size - square)
+
+
+def labelled_square_pairs(
+    n: int, steps: int = 10, size: int = 64, square: int = 8, seed: int = 0
+) -> TensorDict:
+    """``n`` pairs of square trajectories labelled by the oracle teacher."""
+    generator = torch.Generator().manual_seed(seed)
+    frames, reward = square_trajectories(2 * n, steps, size, square, generator)
+    pairs = TensorDict(
+        segments=TensorDict(
+            pixels=frames.view(n, 2, steps, 3, size, size),
+            true_reward=reward.view(n, 2, steps),
+            batch_size=[n, 2, steps],
+        ),
+        batch_size=[n],
+    )
+    labels, _ = SimulatedTeacher().label(pairs)
+    pairs["label"] = labels
+    return pairs
