@@ -71,13 +71,13 @@ def test_k_center_greedy_is_vectorised_and_distinct():
 def test_kcenter_after_score(cls):
     features = clustered()
     probs = torch.full((40, 2), 0.99)
-    informative = torch.tensor([0, 1, 10, 11, 20, 21, 30, 31])  # two per cluster...
+    informative = torch.tensor([0, 1, 2, 3, 10, 11, 20, 21, 22, 23, 30, 31])  # in every cluster...
     probs[informative] = torch.tensor([0.3, 0.7])  # ...disagree and are uncertain
     probs[12:20] = torch.tensor([0.45, 0.55])  # cluster 1 holds more uncertain pairs
     cands = TensorDict(features=features, member_probs=probs, batch_size=[40])
     picks = cls().select(cands, 4)
     assert sorted((picks // 10).tolist()) == [0, 1, 2, 3]  # spread over clusters...
-    scored = set(informative.tolist()) | set(range(12, 20))  # the rest score lowest
+    scored = set(informative.tolist()) | set(range(12, 20))  # 20 of 40; the rest score lowest
     assert set(picks.tolist()) <= scored  # ...among the better-scored half
 
 

@@ -71,7 +71,7 @@ def test_skip_counts_and_threshold():
     rewards = torch.zeros(4, 2, 10)
     rewards[0, 1] = 0.5  # best return 5 > 1: asked
     rewards[1, 0] = 0.05  # best return 0.5 < 1: skipped
-    labels, mask = teacher.label(pairs_from_rewards(rewards))
+    _, mask = teacher.label(pairs_from_rewards(rewards))
     assert mask.tolist() == [True, False, False, False]
     assert teacher.counts.as_dict() == {"asked": 4, "labelled": 1, "equal": 0, "skipped": 3}
 
@@ -117,7 +117,7 @@ def test_bad_options(kwargs, match):
 
 
 def test_bad_input():
-    with pytest.raises(ValueError, match="unknown|Unknown"):
+    with pytest.raises(ValueError, match="Unknown teacher preset"):
         SimulatedTeacher.from_preset("lazy")
     with pytest.raises(KeyError, match="true_reward"):
         SimulatedTeacher().label(TensorDict(batch_size=[2]))
