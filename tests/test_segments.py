@@ -106,7 +106,7 @@ def test_errors():
         TrajectoryStore(capacity=10, storage="disk")
     store = TrajectoryStore(capacity=100)
     store.extend(episodes([5, 8]))
-    with pytest.raises(ValueError, match="length 10.*longest stored: 8"):
+    with pytest.raises(ValueError, match=r"length 10 \(longest stored: 8 steps\)"):
         store.sample_segments(2, length=10)
     with pytest.raises(ValueError, match=r"\[T\] or \[B, T\]"):
         store.extend(episodes([4]).expand(2, 2, 4))
