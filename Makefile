@@ -11,7 +11,7 @@ export PYOPENGL_PLATFORM ?= egl
 export SDL_VIDEODRIVER ?= dummy
 export WANDB_MODE ?= offline
 
-.PHONY: install demo test lint format bench picture clean
+.PHONY: install demo test lint format bench bench-reward clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -40,6 +40,9 @@ format: install
 
 bench: install
 	$(BIN)/python benchmarks/augment.py
+
+bench-reward: install
+	$(BIN)/python benchmarks/reward.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

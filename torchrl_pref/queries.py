@@ -153,7 +153,15 @@ class UniformSelector(QuerySelector):
 
 
 class DisagreementSelector(QuerySelector):
-    """Pairs on which the ensemble members disagree most (std of their ``P[1 > 0]``)."""
+    """Pairs on which the ensemble members disagree most (std of their ``P[1 > 0]``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> probs = torch.tensor([[0.5, 0.5], [0.1, 0.9], [0.4, 0.6]])
+        >>> DisagreementSelector().select(TensorDict(member_probs=probs, batch_size=[3]), 1)
+        tensor([1])
+    """
 
     def select(self, candidates, k, labelled=None):
         return _top_k(self._probs(candidates).std(-1, unbiased=False), k)
@@ -166,14 +174,31 @@ def preference_entropy(probs: torch.Tensor) -> torch.Tensor:
 
 
 class EntropySelector(QuerySelector):
-    """Pairs whose predicted preference is most uncertain (largest entropy)."""
+    """Pairs whose predicted preference is most uncertain (largest entropy).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> probs = torch.tensor([[0.99, 0.98], [0.5, 0.55], [0.1, 0.05]])
+        >>> EntropySelector().select(TensorDict(member_probs=probs, batch_size=[3]), 1)
+        tensor([1])
+    """
 
     def select(self, candidates, k, labelled=None):
         return _top_k(preference_entropy(self._probs(candidates)), k)
 
 
 class KCenterSelector(QuerySelector):
-    """Pairs that cover the feature space (greedy k-center, labelled pairs as centres)."""
+    """Pairs that cover the feature space (greedy k-center, labelled pairs as centres).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> features = torch.tensor([[0.0, 0.0], [0.1, 0.0], [5.0, 5.0], [5.1, 5.0]])
+        >>> picks = KCenterSelector().select(TensorDict(features=features, batch_size=[4]), 2)
+        >>> sorted(int(i) // 2 for i in picks)  # one pair from each cluster
+        [0, 1]
+    """
 
     def _centers(self, labelled):
         if labelled is None or labelled.batch_size[0] == 0:
@@ -224,7 +249,12 @@ SELECTORS: dict[str, type[QuerySelector]] = {
 
 
 def make_selector(name: str, **kwargs) -> QuerySelector:
-    """A selector by name: one of :data:`SELECTORS`."""
+    """A selector by name: one of :data:`SELECTORS`.
+
+    Examples:
+        >>> make_selector("kcenter_disagreement", large_batch=5).num_candidates(10)
+        50
+    """
     if name not in SELECTORS:
         raise ValueError(f"Unknown query selector {name!r}; expected one of {list(SELECTORS)}.")
     return SELECTORS[name](**kwargs)
