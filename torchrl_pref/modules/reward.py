@@ -110,9 +110,9 @@ class RewardEnsemble(nn.Module):
     """An ensemble of pixel reward networks: ``[*B, C, H, W]`` (+ action) -> ``[*B, E]``.
 
     uint8 frames are scaled to ``[0, 1]`` inside; float frames are taken as they
-    are. The members run one after another in a Python loop: on the 2-core CPU
-    this was measured 2.4x faster than ``torch.func``/``EnsembleModule`` vmap
-    (``benchmarks/reward.py``).
+    are. The members run one after another in a Python loop: on a 2-core CPU
+    this was as fast as or faster than ``torch.func`` vmap over stacked members
+    (what ``EnsembleModule`` does; ``benchmarks/reward.py``).
 
     Args:
         frame_shape: ``(C, H, W)``.
@@ -120,9 +120,11 @@ class RewardEnsemble(nn.Module):
             default use); 0 leaves it out.
         num_members: ensemble size ``E`` (PEBBLE: 3).
         encoder: ``"nature"`` or ``"drq"``.
-        precision: ``"float32"`` or ``"bfloat16"`` (autocast for the convolutions
-            and linear layers; the parameters stay float32).
-        channels_last: run the convolutions in NHWC memory format.
+        precision: ``"bfloat16"`` (default: autocast for the convolutions and
+            linear layers, the parameters stay float32; 2.7x faster training than
+            fp32 NCHW on a 2-core CPU with the same held-out accuracy) or
+            ``"float32"``.
+        channels_last: run the convolutions in NHWC memory format (default).
         feature_dim: see :class:`PixelRewardNet`.
         hidden_dim: see :class:`PixelRewardNet`.
 
