@@ -1,0 +1,80 @@
+"""Tests of torchrl_pref.envs: the three domains on pixels."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_pref.envs import DOMAINS, make_env
+
+
+@pytest.fixture(scope="module")
+def envs():
+    made = {domain: make_env(domain, seed=0) for domain in DOMAINS}
+    yield made
+    for env in made.values():
+        env.close()
+
+
+@pytest.mark.parametrize("domain", DOMAINS)
+def test_specs_and_entries(envs, domain):
+    env = envs[domain]
+    check_env_specs(env)
+    rollout = env.rollout(5)
+    assert rollout["pixels"].shape == (5, 3, 84, 84) and rollout["pixels"].dtype == torch.uint8
+    assert rollout["observation"].dtype == torch.float32
+    assert rollout["next", "reward"].dtype == torch.float32
+    for key in ("terminated", "truncated", "done", "is_init", "step_count"):
+        assert key in rollout["next"]
+    assert rollout["pixels"].float().std() > 5  # a real picture, not a blank frame
+    if domain == "sweep_into":
+        assert rollout["next", "success"].shape == (5, 1)
+
+
+def test_interleaved_mujoco_renderers_stay_correct(envs):
+    """dm_control and Meta-World share EGL in one thread: neither may blank the other."""
+    for _ in range(2):
+        for domain in ("quadruped_walk", "sweep_into"):
+            frames = envs[domain].rollout(2)["next", "pixels"].float()
+            assert frames.std() > 10, f"{domain} rendered a blank frame"
+
+
+@pytest.mark.parametrize("domain", DOMAINS)
+def test_seeding_is_reproducible(domain):
+    def run(seed):
+        env = make_env(domain, seed=seed)
+        torch.manual_seed(123)
+        out = env.rollout(4)
+        env.close()
+        return out
+
+    a, b, c = run(1), run(1), run(2)
+    assert torch.equal(a["next", "pixels"], b["next", "pixels"])
+    assert torch.equal(a["action"], b["action"])
+    assert not torch.equal(a["observation"], c["observation"])
+
+
+def test_grayscale_and_frame_stack():
+    env = make_env("mountaincar", grayscale=True, frame_stack=3, size=64)
+    check_env_specs(env)
+    rollout = env.rollout(4)
+    assert rollout["pixels"].shape == (4, 3, 64, 64)  # 3 stacked grayscale frames
+    # stacking: the newest frame of step t is the middle one of step t + 1
+    assert torch.equal(rollout["next", "pixels"][:-1, 2], rollout["next", "pixels"][1:, 1])
+    env.close()
+
+
+def test_mountaincar_truncates_at_999_steps():
+    env = make_env("mountaincar")
+    rollout = env.rollout(1200, policy=lambda td: td.set("action", torch.zeros(1)))
+    assert rollout.shape == (999,)
+    assert rollout["next", "truncated"][-1] and not rollout["next", "terminated"][-1]
+    env.close()
+
+
+def test_bad_options():
+    with pytest.raises(ValueError, match="Unknown domain"):
+        make_env("cartpole")
+    with pytest.raises(ValueError, match="frame_stack"):
+        make_env("mountaincar", frame_stack=0)

@@ -1,0 +1,237 @@
+"""Environment factories for the paper's three domains, on rendered pixels.
+
+Every factory returns a TorchRL env with:
+
+* ``pixels``: uint8 ``[C, size, size]`` frames (RGB or grayscale, optionally
+  stacked along channels), what the reward model sees;
+* ``observation``: the float32 low-dimensional state, what a state policy sees;
+* ``reward``: the environment's true reward, float32 (kept for the teacher and
+  the evaluation; the learned reward is written elsewhere by the recipe);
+* ``terminated`` apart from ``truncated``: episodes of these domains end by time
+  limit, and ``SACLoss`` bootstraps through truncation only if told apart;
+* for sweep-into, ``success`` from Meta-World's info.
+
+``fast_render`` (default on) turns MuJoCo's shadows and anti-aliasing off
+before the first render (about 5x faster on CPU; later it has no effect); it
+applies to training and evaluation alike, so the reward model sees one style.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from typing import Literal
+
+import numpy as np
+import torch
+from torchrl.data import Unbounded
+from torchrl.envs import (
+    CatFrames,
+    CatTensors,
+    Compose,
+    DoubleToFloat,
+    EnvBase,
+    InitTracker,
+    StepCounter,
+    TransformedEnv,
+)
+
+from torchrl_pref.transforms.frames import PrepareFrames
+
+Domain = Literal["mountaincar", "quadruped_walk", "sweep_into"]
+DOMAINS = ("mountaincar", "quadruped_walk", "sweep_into")
+
+#: Episode lengths (steps) of each domain's time limit.
+EPISODE_LENGTHS = {"mountaincar": 999, "quadruped_walk": 1000, "sweep_into": 500}
+
+
+def _headless() -> None:
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+
+def _fast_render(model) -> None:
+    model.vis.quality.shadowsize = 0
+    model.vis.quality.offsamples = 0
+
+
+def seed_everything(seed: int) -> None:
+    """Seed torch and numpy: random-policy actions come from torch's global RNG."""
+    torch.manual_seed(seed)
+    np.random.seed(seed)  # noqa: NPY002  (gymnasium and dm_control draw from it)
+
+
+def _mountaincar(seed: int, size: int) -> EnvBase:
+    from torchrl.envs import GymEnv
+
+    env = GymEnv("MountainCarContinuous-v0", from_pixels=True, pixels_only=False)
+    env.set_seed(seed)
+    return env
+
+
+def _quadruped_walk(seed: int, size: int, fast_render: bool) -> EnvBase:
+    from dm_control import suite
+    from torchrl.envs import DMControlWrapper
+
+    base = suite.load("quadruped", "walk", task_kwargs={"random": seed})
+    if fast_render:
+        _fast_render(base.physics.model)
+    # DMControlEnv renders a fixed 240x320: the wrapper takes the render size.
+    return DMControlWrapper(
+        base,
+        from_pixels=True,
+        pixels_only=False,
+        render_kwargs={"height": size, "width": size},
+        camera_id=2,  # the tracking view; 0 is far away, 1 too close
+    )
+
+
+@contextlib.contextmanager
+def _restore_egl_context():
+    """Puts back whichever EGL context was current (no-op unless MUJOCO_GL=egl)."""
+    if os.environ.get("MUJOCO_GL") != "egl":
+        yield
+        return
+    from OpenGL import EGL
+
+    display = EGL.eglGetCurrentDisplay()
+    context = EGL.eglGetCurrentContext()
+    draw = EGL.eglGetCurrentSurface(EGL.EGL_DRAW)
+    read = EGL.eglGetCurrentSurface(EGL.EGL_READ)
+    try:
+        yield
+    finally:
+        if context != EGL.EGL_NO_CONTEXT:
+            # The previous context may belong to an env closed since: nothing to restore.
+            with contextlib.suppress(EGL.EGLError):
+                EGL.eglMakeCurrent(display, draw, read, context)
+
+
+def _metaworld_fixes(env, size: int, camera: str = "corner", info_keys=("success",)):
+    """Gymnasium wrapper for what TorchRL cannot take from Meta-World as it is.
+
+    * its ``info`` holds Python floats, which TorchRL's info reader cannot read;
+    * gymnasium's MuJoCo renderer makes its EGL context current once, at creation,
+      so a dm_control env (or another Meta-World env) rendering in the same
+      thread leaves it drawing black frames. Frames are rendered with
+      ``mujoco.Renderer``, which makes its context current at every render, and
+      the previously current context is restored (dm_control caches it).
+    """
+    import gymnasium as gym
+    import mujoco
+
+    class MetaWorldFixes(gym.Wrapper):
+        renderer = None
+
+        def step(self, action):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            info = {k: np.asarray([info.get(k, 0.0)], dtype=np.float32) for k in info_keys}
+            return obs, reward, terminated, truncated, info
+
+        def reset(self, **kwargs):
+            obs, _ = self.env.reset(**kwargs)
+            return obs, {k: np.zeros(1, np.float32) for k in info_keys}
+
+        def render(self):
+            base = self.env.unwrapped
+            with _restore_egl_context():
+                if self.renderer is None:
+                    self.renderer = mujoco.Renderer(base.model, height=size, width=size)
+                self.renderer.update_scene(base.data, camera=camera)
+                return self.renderer.render()
+
+        def close(self):
+            if self.renderer is not None:
+                with _restore_egl_context():
+                    self.renderer.close()
+                self.renderer = None
+            super().close()
+
+    return MetaWorldFixes(env)
+
+
+def _sweep_into(seed: int, size: int, fast_render: bool) -> EnvBase:
+    import gymnasium as gym
+    import metaworld  # noqa: F401  (registers Meta-World/MT1)
+    from torchrl.envs import GymWrapper
+    from torchrl.envs.libs.gym import default_info_dict_reader
+
+    raw = gym.make(
+        "Meta-World/MT1",
+        env_name="sweep-into-v3",
+        seed=seed,
+        render_mode="rgb_array",
+        camera_name="corner",
+        width=size,
+        height=size,
+    )
+    if fast_render:
+        _fast_render(raw.unwrapped.model)
+    wrapped = _metaworld_fixes(raw, size)
+    # Its declared bounds have low == high on 3 dims and are left by real states.
+    wrapped.observation_space = gym.spaces.Box(
+        -np.inf, np.inf, raw.observation_space.shape, np.float64
+    )
+    env = GymWrapper(wrapped, from_pixels=True, pixels_only=False)
+    reader = default_info_dict_reader(
+        ["success"], spec={"success": Unbounded((1,), dtype=torch.float32)}
+    )
+    env.set_info_dict_reader(reader)
+    env.set_seed(seed)
+    return env
+
+
+def make_env(
+    domain: Domain = "mountaincar",
+    seed: int = 0,
+    size: int = 84,
+    grayscale: bool = False,
+    frame_stack: int = 1,
+    fast_render: bool = True,
+    device: str | torch.device = "cpu",
+) -> TransformedEnv:
+    """One of the paper's domains on pixels, with the state, as a TorchRL env.
+
+    Args:
+        domain: ``"mountaincar"`` (gymnasium MountainCarContinuous-v0, pygame renders
+            400x600), ``"quadruped_walk"`` (dm_control, camera 2) or
+            ``"sweep_into"`` (Meta-World sweep-into-v3, corner camera).
+        seed: seeds torch, numpy and the env.
+        size: frame height and width.
+        grayscale: one channel instead of RGB.
+        frame_stack: frames stacked along channels (``C = frame_stack * channels``).
+        fast_render: MuJoCo shadows and anti-aliasing off (the two MuJoCo domains).
+        device: device of the output tensordicts.
+
+    Examples:
+        >>> env = make_env("mountaincar", seed=0)
+        >>> td = env.reset()
+        >>> td["pixels"].shape, td["pixels"].dtype, td["observation"].shape
+        (torch.Size([3, 84, 84]), torch.uint8, torch.Size([2]))
+    """
+    if domain not in DOMAINS:
+        raise ValueError(f"Unknown domain {domain!r}; expected one of {DOMAINS}.")
+    if frame_stack < 1:
+        raise ValueError(f"frame_stack must be >= 1, got {frame_stack}.")
+    _headless()
+    seed_everything(seed)
+    transforms = []
+    if domain == "mountaincar":
+        base = _mountaincar(seed, size)
+    elif domain == "quadruped_walk":
+        base = _quadruped_walk(seed, size, fast_render)
+        state_keys = [k for k in base.observation_spec if k != "pixels"]
+        transforms.append(CatTensors(in_keys=state_keys, out_key="observation"))
+    else:
+        base = _sweep_into(seed, size, fast_render)
+    transforms += [
+        PrepareFrames(size=size, grayscale=grayscale, flip=domain == "sweep_into"),
+        DoubleToFloat(),
+        InitTracker(),
+        StepCounter(),  # the wrapped envs enforce their own time limits
+    ]
+    if frame_stack > 1:
+        transforms.append(CatFrames(N=frame_stack, dim=-3, in_keys=["pixels"]))
+    env = TransformedEnv(base, Compose(*transforms), device=device)
+    return env
