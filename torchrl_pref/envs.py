@@ -12,8 +12,11 @@ Every factory returns a TorchRL env with:
 * for sweep-into, ``success`` from Meta-World's info.
 
 ``fast_render`` (default on) turns MuJoCo's shadows and anti-aliasing off
-before the first render (about 5x faster on CPU; later it has no effect); it
-applies to training and evaluation alike, so the reward model sees one style.
+before the first render (later it has no effect); it applies to training and
+evaluation alike, so the reward model sees one style. Measured with random
+actions on a 2-core CPU (Mesa EGL), whole env steps including the frame:
+quadruped-walk 22 -> 91 steps/s, sweep-into 11 -> 55 steps/s; MountainCar
+(pygame, resized from 400x600) runs at ~250 steps/s.
 """
 
 from __future__ import annotations
