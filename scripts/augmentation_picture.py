@@ -13,14 +13,11 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import os
 import time
 from pathlib import Path
 
-os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import cv2
 import numpy as np
@@ -28,75 +25,34 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_pref import MotionMaskAugment
+from torchrl_pref.envs import DOMAINS, make_env
 
-DOMAINS = ("mountaincar", "quadruped-walk", "sweep-into")
-
-
-def _fast_render(model) -> None:
-    # Shadows and anti-aliasing off before the first render: ~5x faster on CPU.
-    model.vis.quality.shadowsize = 0
-    model.vis.quality.offsamples = 0
+TITLES = {
+    "mountaincar": "mountaincar",
+    "quadruped_walk": "quadruped-walk",
+    "sweep_into": "sweep-into",
+}
 
 
 def render_segment(domain: str, steps: int, size: int, seed: int) -> np.ndarray:
     """Frames ``[steps, size, size, 3]`` uint8 of one episode under random actions."""
-    rng = np.random.default_rng(seed)
-    frames = []
-    if domain == "mountaincar":
-        import gymnasium as gym
+    env = make_env(domain, seed=seed, size=size)
+    gen = torch.Generator().manual_seed(seed)
+    low, high = env.action_spec.space.low, env.action_spec.space.high
 
-        env = gym.make("MountainCarContinuous-v0", render_mode="rgb_array")
-        env.reset(seed=seed)
-        for _ in range(steps):
-            frame = env.render()
-            frames.append(cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA))
-            env.step(np.array([1.0 if rng.random() < 0.8 else -1.0], np.float32))
-        env.close()
-    elif domain == "quadruped-walk":
-        from dm_control import suite
+    def policy(td):
+        if domain == "mountaincar":  # mostly full throttle, so the car moves visibly
+            push = 1.0 if torch.rand((), generator=gen) < 0.8 else -1.0
+            return td.set("action", torch.full_like(low, push))
+        return td.set("action", low + (high - low) * torch.rand(low.shape, generator=gen))
 
-        env = suite.load("quadruped", "walk", task_kwargs={"random": seed})
-        _fast_render(env.physics.model)
-        env.reset()
-        spec = env.action_spec()
-        for _ in range(steps):
-            frames.append(env.physics.render(height=size, width=size, camera_id=2))
-            env.step(rng.uniform(spec.minimum, spec.maximum))
-        env.close()
-    elif domain == "sweep-into":
-        import gymnasium as gym
-        import metaworld  # noqa: F401  (registers the Meta-World envs)
-
-        env = gym.make(
-            "Meta-World/MT1",
-            env_name="sweep-into-v3",
-            seed=seed,
-            render_mode="rgb_array",
-            camera_name="corner",
-            width=size,
-            height=size,
-        )
-        _fast_render(env.unwrapped.model)
-        env.reset(seed=seed)
-        for _ in range(steps):
-            frames.append(env.render()[::-1, ::-1].copy())  # Meta-World renders upside down
-            env.step(rng.uniform(-1, 1, size=env.action_space.shape).astype(np.float32))
-        env.close()
-    else:
-        raise ValueError(f"Unknown domain {domain!r}; expected one of {DOMAINS}.")
-    return np.stack(frames)
-
-
-def _render_worker(args) -> np.ndarray:
-    return render_segment(*args)
+    rollout = env.rollout(steps, policy=policy)
+    env.close()
+    return rollout["pixels"].permute(0, 2, 3, 1).numpy()
 
 
 def render_all(domains, steps: int, size: int, seed: int) -> dict[str, np.ndarray]:
-    # One process per domain: dm_control's and Meta-World's EGL contexts clash in one process.
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(min(len(domains), 2)) as pool:
-        segments = pool.map(_render_worker, [(d, steps, size, seed) for d in domains])
-    return dict(zip(domains, segments, strict=True))
+    return {domain: render_segment(domain, steps, size, seed) for domain in domains}
 
 
 def label(tile: np.ndarray, text: str) -> np.ndarray:
@@ -116,7 +72,7 @@ def draw_grid(segments: dict[str, np.ndarray], sigmas, scale: int) -> np.ndarray
         motion = moving["mask"][0, :, 0].flatten(1).float().mean(1)
         t = int(motion.argmax())  # the step with the most motion
         tiles = [
-            (frames[t - 1], f"{domain} t-1"),
+            (frames[t - 1], f"{TITLES[domain]} t-1"),
             (frames[t], "t"),
             (np.repeat(moving["mask"][0, t, 0].numpy()[..., None] * 255, 3, -1), "mask M"),
         ]

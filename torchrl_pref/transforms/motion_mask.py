@@ -218,18 +218,26 @@ class MotionMaskAugment(Transform):
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
-            current = self._get_frames(next_tensordict, in_key, next_tensordict.batch_dims)
-            if current is None:
-                continue
-            previous = self._get_frames(tensordict, in_key, tensordict.batch_dims)
-            if previous is None:
-                raise KeyError(
-                    f"{type(self).__name__}: '{in_key}' is in the step output but not in the "
-                    "tensordict of the previous step; cannot compute the motion mask."
-                )
-            out, mask = self._augment_pair(in_key, current, previous)
-            self._write(next_tensordict, out_key, mask, out)
+            self._augment_transition(
+                next_tensordict, in_key, tensordict, in_key, next_tensordict, out_key
+            )
         return next_tensordict
+
+    def _augment_transition(
+        self, current_td, current_key, previous_td, previous_key, out_td, out_key
+    ) -> None:
+        """Diffs ``current_td[current_key]`` with ``previous_td[previous_key]`` into ``out_td``."""
+        current = self._get_frames(current_td, current_key, current_td.batch_dims)
+        if current is None:
+            return
+        previous = self._get_frames(previous_td, previous_key, previous_td.batch_dims)
+        if previous is None:
+            raise KeyError(
+                f"{type(self).__name__}: '{current_key}' needs its previous frame "
+                f"'{previous_key}' to compute the motion mask; it is missing."
+            )
+        out, mask = self._augment_pair(current_key, current, previous)
+        self._write(out_td, out_key, mask, out)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         # Only _step has the previous frame; a bare _call cannot compute a mask.
@@ -246,18 +254,14 @@ class MotionMaskAugment(Transform):
 
     def _forward_transitions(self, tensordict: TensorDictBase) -> TensorDictBase:
         for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
-            next_key = unravel_key(("next", in_key))
-            current = self._get_frames(tensordict, next_key, tensordict.batch_dims)
-            if current is None:
-                continue
-            previous = self._get_frames(tensordict, in_key, tensordict.batch_dims)
-            if previous is None:
-                raise KeyError(
-                    f"{type(self).__name__}: transition layout needs '{in_key}' beside "
-                    f"'{next_key}'; it is missing from {tensordict}."
-                )
-            out, mask = self._augment_pair(in_key, current, previous)
-            self._write(tensordict, unravel_key(("next", out_key)), mask, out)
+            self._augment_transition(
+                tensordict,
+                unravel_key(("next", in_key)),
+                tensordict,
+                in_key,
+                tensordict,
+                unravel_key(("next", out_key)),
+            )
         return tensordict
 
     def _forward_segments(self, tensordict: TensorDictBase) -> TensorDictBase:
