@@ -49,9 +49,13 @@ EPISODE_LENGTHS = {"mountaincar": 999, "quadruped_walk": 1000, "sweep_into": 500
 
 
 def _headless() -> None:
+    # MuJoCo picks its GL backend when first imported: set it before that happens.
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+
+_headless()
 
 
 def _fast_render(model) -> None:
@@ -217,7 +221,6 @@ def make_env(
         raise ValueError(f"Unknown domain {domain!r}; expected one of {DOMAINS}.")
     if frame_stack < 1:
         raise ValueError(f"frame_stack must be >= 1, got {frame_stack}.")
-    _headless()
     seed_everything(seed)
     transforms = []
     if domain == "mountaincar":

@@ -1,0 +1,259 @@
+"""PEBBLE with the motion-mask state augmentation, on TorchRL (collector, SACLoss, replay buffer).
+
+Phases, as in PEBBLE (Lee et al., 2021):
+
+1. seed steps with random actions;
+2. unsupervised pre-training on the kNN state-entropy intrinsic reward;
+3. then, every ``pebble.num_interact`` frames while the feedback budget lasts: select
+   queries (the first round uniformly), ask the teacher, train the reward ensemble
+   (``PreferenceLoss``; with ``reward.augment=true`` the paper's augmented pairs and
+   invariance loss) and relabel the SAC buffer with the learned reward.
+
+The critic is reset after pre-training (``optim.critic_reset``). The policy sees the
+state; the reward model always sees pixels. Run::
+
+    python recipes/pebble_aug.py collector.total_frames=20000 reward.augment=false
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+# Headless rendering, chosen before MuJoCo or pygame is imported; never wait on wandb's network.
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("WANDB_MODE", "offline" if not os.environ.get("WANDB_API_KEY") else "online")
+
+import hydra
+import torch
+import tqdm
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from utils import (
+    episode_length,
+    evaluate,
+    log_metrics,
+    make_collector,
+    make_environment,
+    make_logger,
+    make_loss_module,
+    make_preference_buffer,
+    make_preference_loss,
+    make_replay_buffer,
+    make_reward_model,
+    make_sac_agent,
+    make_sac_optimizers,
+    make_selectors,
+    make_teacher,
+    make_trajectory_store,
+    reset_critic,
+    segment_steps,
+    transitions,
+)
+
+from torchrl_pref import member_preference_probs, pair_features
+from torchrl_pref.envs import seed_everything
+from torchrl_pref.exploration import StateEntropyReward
+
+
+@torch.no_grad()
+def learned_reward(ensemble, pixels: torch.Tensor, action: torch.Tensor, chunk: int = 512):
+    """Ensemble-mean learned reward ``[N, 1]`` of frames ``[N, C, H, W]``."""
+    out = []
+    for start in range(0, pixels.shape[0], chunk):
+        a = action[start : start + chunk] if ensemble.action_dim else None
+        out.append(ensemble(pixels[start : start + chunk], a).mean(-1))
+    return torch.cat(out).unsqueeze(-1)
+
+
+def relabel(rb, ensemble) -> float:
+    """Rewrite every stored transition's reward; correct once the circular buffer wrapped."""
+    start = time.perf_counter()
+    # Storage slots [0, len) are exactly the live transitions, wrapped or not. Only the
+    # reward column is written: Storage.set of a whole sampled chunk corrupted other
+    # entries (observations turned NaN) in torchrl 0.15.
+    stored = rb.storage._storage
+    size = len(rb)
+    for first in range(0, size, 4096):
+        index = torch.arange(first, min(first + 4096, size))
+        stored["reward"][index] = learned_reward(
+            ensemble, stored["pixels"][index], stored["action"][index]
+        )
+    return time.perf_counter() - start
+
+
+def feedback_round(cfg, store, ensemble, selector, teacher, buffer, mean_return) -> dict:
+    """Select queries, ask the teacher, and commit the answered pairs to the buffer."""
+    length = cfg.pebble.segment
+    asked_so_far = teacher.counts.asked
+    k = min(cfg.pebble.feedback_per_round, cfg.pebble.max_feedback - asked_so_far)
+    n_candidates = selector.num_candidates(k)
+    segments = store.sample_segments(2 * n_candidates, length)
+    candidates = TensorDict(
+        segments=segments.reshape(n_candidates, 2, length), batch_size=[n_candidates]
+    )
+    if selector.informed:
+        candidates["member_probs"] = member_preference_probs(ensemble, candidates)
+        candidates["features"] = pair_features(candidates, ("segments", "observation"))
+    queries = candidates[selector.select(candidates, k)]
+    teacher.update_thresholds(mean_return, length, episode_length(cfg))
+    labels, answered = teacher.label(queries)
+    queries["label"] = labels
+    buffer.extend(queries[answered].exclude("member_probs", "features"))
+    return {f"feedback/{name}": value for name, value in teacher.counts.as_dict().items()}
+
+
+def train_reward(cfg, buffer, pref_loss, optimizer) -> dict:
+    """``reward.epochs`` passes over the preference buffer (batches drawn with replacement)."""
+    steps = cfg.reward.epochs * math.ceil(len(buffer) / cfg.reward.batch_pairs)
+    metrics = {}
+    for _ in range(steps):
+        out = pref_loss(buffer.sample(cfg.reward.batch_pairs))
+        optimizer.zero_grad()
+        (out["loss_ce"] + out["loss_inv"]).backward()
+        optimizer.step()
+        metrics = out
+    result = {
+        "reward/loss_ce": metrics["loss_ce"].item(),
+        "reward/loss_inv": metrics["loss_inv"].item(),
+        "reward/accuracy": metrics["accuracy"].item(),
+    }
+    if "accuracy_aug" in metrics:
+        result["reward/accuracy_aug"] = metrics["accuracy_aug"].item()
+    return result
+
+
+def sac_update(loss, optimizers, target_updater, batch) -> dict:
+    out = loss(batch)
+    total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+    for optimizer in optimizers.values():
+        optimizer.zero_grad()
+    total.backward()
+    for optimizer in optimizers.values():
+        optimizer.step()
+    target_updater.step()
+    return {"train/loss_qvalue": out["loss_qvalue"].item(), "train/alpha": out["alpha"].item()}
+
+
+@hydra.main(config_path="config", config_name="pebble_aug", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    seed_everything(cfg.seed)
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    train_env, eval_env = make_environment(cfg), make_environment(cfg, seed_offset=1000)
+    actor, qvalue = make_sac_agent(cfg, train_env)
+    loss, target_updater = make_loss_module(cfg, actor, qvalue)
+    optimizers = make_sac_optimizers(cfg, loss)
+    collector = make_collector(cfg, train_env, actor)
+    rb, store = make_replay_buffer(cfg), make_trajectory_store(cfg)
+    ensemble = make_reward_model(cfg, train_env)
+    pref_loss = make_preference_loss(cfg, ensemble)
+    reward_optim = torch.optim.Adam(ensemble.parameters(), lr=cfg.reward.lr)
+    buffer, teacher = make_preference_buffer(cfg), make_teacher(cfg)
+    first_selector, selector = make_selectors(cfg)
+    entropy = StateEntropyReward(k=cfg.pebble.knn_k)
+    logger = make_logger(cfg)
+
+    seed_end = cfg.collector.init_random_frames
+    pretrain_end = seed_end + cfg.pebble.unsupervised_frames
+    frames, rounds, last_round, next_eval = 0, 0, 0, cfg.eval.interval
+    episode_returns, running, best_eval = [], None, None
+    start = time.perf_counter()
+    bar = tqdm.tqdm(total=cfg.collector.total_frames, desc="pebble_aug")
+    for data in collector:
+        data = data.reshape(-1)
+        frames += data.numel()
+        bar.update(data.numel())
+        metrics = {}
+        store.extend(segment_steps(data))
+        steps = transitions(data)
+        steps["reward"] = (
+            learned_reward(ensemble, steps["pixels"], steps["action"])
+            if rounds
+            else torch.zeros_like(steps["true_reward"])
+        )
+        rb.extend(steps)
+
+        # true and learned returns of the episodes that ended in this batch
+        rewards, done = data["next", "reward"].squeeze(-1), data["next", "done"].squeeze(-1)
+        learned = steps["reward"].squeeze(-1)
+        for r, lr, d in zip(rewards.tolist(), learned.tolist(), done.tolist(), strict=True):
+            running = (r, lr) if running is None else (running[0] + r, running[1] + lr)
+            if d:
+                episode_returns.append(running[0])
+                metrics["train/true_return"], metrics["train/learned_return"] = running
+                running = None
+
+        if frames >= pretrain_end and rounds == 0 and frames - data.numel() < pretrain_end:
+            metrics.update(
+                {
+                    f"{k}_after_pretraining": v
+                    for k, v in evaluate(eval_env, actor, cfg.eval.episodes).items()
+                }
+            )
+            if cfg.optim.critic_reset:
+                reset_critic(loss)
+
+        budget_left = teacher.counts.asked < cfg.pebble.max_feedback
+        due = rounds == 0 or frames - last_round >= cfg.pebble.num_interact
+        if frames >= pretrain_end and budget_left and due:
+            recent = episode_returns[-10:] or [0.0]
+            metrics.update(
+                feedback_round(
+                    cfg,
+                    store,
+                    ensemble,
+                    first_selector if rounds == 0 else selector,
+                    teacher,
+                    buffer,
+                    sum(recent) / len(recent),
+                )
+            )
+            if len(buffer):
+                metrics.update(train_reward(cfg, buffer, pref_loss, reward_optim))
+                metrics["time/relabel"] = relabel(rb, ensemble)
+            rounds, last_round = rounds + 1, frames
+
+        if frames >= seed_end:
+            for _ in range(max(1, int(data.numel() * cfg.optim.utd_ratio))):
+                batch = rb.sample()
+                if frames < pretrain_end:
+                    reference = rb.storage.get(torch.arange(len(rb)))["next", "observation"]
+                    reward = entropy(batch["next", "observation"], reference).unsqueeze(-1)
+                else:
+                    reward = batch["reward"]
+                batch.set(("next", "reward"), reward)
+                metrics.update(sac_update(loss, optimizers, target_updater, batch))
+
+        if frames >= next_eval:
+            evaluation = evaluate(eval_env, actor, cfg.eval.episodes)
+            best_eval = max(best_eval or -math.inf, evaluation["eval/return"])
+            metrics.update(evaluation)
+            next_eval += cfg.eval.interval
+        metrics["time/steps_per_s"] = frames / (time.perf_counter() - start)
+        log_metrics(logger, metrics, frames)
+        bar.set_postfix(labels=teacher.counts.labelled, rounds=rounds)
+    bar.close()
+    collector.shutdown()
+    summary = {
+        "frames": frames,
+        "best_eval_return": best_eval,
+        "labels": teacher.counts.labelled,
+        "asked": teacher.counts.asked,
+        "wall_s": round(time.perf_counter() - start, 1),
+        "run_dir": str(run_dir.resolve()),
+    }
+    (run_dir / "summary.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(summary)))
+    print("summary:", summary)
+
+
+if __name__ == "__main__":
+    main()

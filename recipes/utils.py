@@ -1,0 +1,245 @@
+"""Factories of the PEBBLE + augmentation recipe, laid out like TorchRL's sota SAC recipe."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDictBase
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import ExplorationType, set_exploration_type
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import SACLoss, SoftUpdate
+from torchrl.record.loggers import get_logger
+
+from torchrl_pref import (
+    MotionMaskAugment,
+    PreferenceBuffer,
+    PreferenceLoss,
+    RewardEnsemble,
+    SimulatedTeacher,
+    TrajectoryStore,
+    make_selector,
+)
+from torchrl_pref.envs import EPISODE_LENGTHS, make_env
+
+# ----------------------------------------------------------------------------- envs
+
+
+def make_environment(cfg: DictConfig, seed_offset: int = 0):
+    """A training (or, with another seed offset, evaluation) env of the configured domain."""
+    return make_env(
+        cfg.env.domain,
+        seed=cfg.seed + seed_offset,
+        size=cfg.env.size,
+        grayscale=cfg.env.grayscale,
+        frame_stack=cfg.env.frame_stack,
+        fast_render=cfg.env.fast_render,
+    )
+
+
+def episode_length(cfg: DictConfig) -> int:
+    return EPISODE_LENGTHS[cfg.env.domain]
+
+
+# ---------------------------------------------------------------------------- agent
+
+
+def make_sac_agent(cfg: DictConfig, env) -> tuple[ProbabilisticActor, ValueOperator]:
+    """Tanh-Gaussian actor and Q-network on the low-dimensional state."""
+    if cfg.policy.obs != "state":
+        raise NotImplementedError(
+            "policy.obs=pixels (a DrQ encoder outside SACLoss) is not built yet; "
+            "use policy.obs=state."
+        )
+    action_spec = env.action_spec_unbatched
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    act_dim = action_spec.shape[-1]
+    hidden = list(cfg.policy.hidden)
+    actor_net = nn.Sequential(
+        MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=hidden),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
+    )
+    actor = ProbabilisticActor(
+        TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        default_interaction_type=ExplorationType.RANDOM,
+        return_log_prob=False,
+    )
+    qvalue = ValueOperator(
+        MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=hidden),
+        in_keys=["observation", "action"],
+    )
+    with torch.no_grad():  # materialise shapes once
+        td = env.fake_tensordict()
+        actor(td)
+        qvalue(td)
+    return actor, qvalue
+
+
+def make_loss_module(cfg: DictConfig, actor, qvalue) -> tuple[SACLoss, SoftUpdate]:
+    loss = SACLoss(
+        actor_network=actor,
+        qvalue_network=qvalue,
+        num_qvalue_nets=2,
+        loss_function="l2",
+        alpha_init=cfg.optim.alpha_init,
+        min_alpha=cfg.optim.min_alpha,
+        delay_qvalue=True,
+    )
+    loss.make_value_estimator(gamma=cfg.optim.gamma)
+    return loss, SoftUpdate(loss, tau=cfg.optim.tau)
+
+
+def make_sac_optimizers(cfg: DictConfig, loss: SACLoss) -> dict[str, torch.optim.Optimizer]:
+    return {
+        "actor": torch.optim.Adam(
+            loss.actor_network_params.flatten_keys().values(), lr=cfg.optim.lr
+        ),
+        "critic": torch.optim.Adam(
+            loss.qvalue_network_params.flatten_keys().values(), lr=cfg.optim.lr
+        ),
+        "alpha": torch.optim.Adam([loss.log_alpha], lr=cfg.optim.lr),
+    }
+
+
+def reset_critic(loss: SACLoss) -> None:
+    """Fresh Q-networks (and targets), as PEBBLE does after unsupervised pre-training."""
+    for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
+        for key, value in params.flatten_keys().items():
+            with torch.no_grad():
+                if key.endswith("weight"):
+                    for net in range(value.shape[0]):
+                        nn.init.kaiming_uniform_(value[net], a=5**0.5)
+                else:
+                    value.zero_()
+    with torch.no_grad():
+        loss.target_qvalue_network_params.update_(loss.qvalue_network_params)
+
+
+# ------------------------------------------------------------------------ collection
+
+
+def make_collector(cfg: DictConfig, env, actor) -> Collector:
+    return Collector(
+        env,
+        actor,
+        frames_per_batch=cfg.collector.frames_per_batch,
+        total_frames=cfg.collector.total_frames,
+        init_random_frames=cfg.collector.init_random_frames,
+    )
+
+
+def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
+    """Transitions with one uint8 frame each (the frame the action led to), for relabelling."""
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(cfg.replay_buffer.size),
+        batch_size=cfg.replay_buffer.batch_size,
+    )
+
+
+def transitions(data: TensorDictBase) -> TensorDictBase:
+    """What the SAC buffer keeps of collected steps: state, action, flags, true reward, frame."""
+    out = data.select(
+        "observation",
+        "action",
+        ("next", "observation"),
+        ("next", "done"),
+        ("next", "terminated"),
+        ("next", "truncated"),
+    )
+    out["pixels"] = data["next", "pixels"]
+    out["true_reward"] = data["next", "reward"]
+    return out
+
+
+def segment_steps(data: TensorDictBase) -> TensorDictBase:
+    """What the trajectory store keeps for queries: frame after the action, action, true reward."""
+    out = data.select("action", "is_init", ("next", "done"))
+    out["pixels"] = data["next", "pixels"]
+    out["observation"] = data["next", "observation"]
+    out["true_reward"] = data["next", "reward"].squeeze(-1)
+    return out
+
+
+# ---------------------------------------------------------------------- reward learning
+
+
+def make_reward_model(cfg: DictConfig, env) -> RewardEnsemble:
+    frame_shape = tuple(env.observation_spec["pixels"].shape[-3:])
+    action_dim = env.action_spec_unbatched.shape[-1] if cfg.reward.use_action else 0
+    return RewardEnsemble(frame_shape, action_dim=action_dim, num_members=cfg.reward.members)
+
+
+def make_preference_loss(cfg: DictConfig, ensemble: RewardEnsemble) -> PreferenceLoss:
+    augment = None
+    if cfg.reward.augment:
+        augment = MotionMaskAugment(sigmas=tuple(cfg.reward.sigmas), region=cfg.reward.region)
+    return PreferenceLoss(ensemble, augment=augment, lambda_inv=cfg.reward.lambda_inv)
+
+
+def make_trajectory_store(cfg: DictConfig) -> TrajectoryStore:
+    return TrajectoryStore(capacity=cfg.replay_buffer.size)
+
+
+def make_preference_buffer(cfg: DictConfig) -> PreferenceBuffer:
+    path = Path(cfg.run_dir) / "preferences"
+    return PreferenceBuffer(path, capacity=max(cfg.pebble.max_feedback, 1))
+
+
+def make_teacher(cfg: DictConfig) -> SimulatedTeacher:
+    return SimulatedTeacher.from_preset(cfg.teacher.preset, seed=cfg.seed)
+
+
+def make_selectors(cfg: DictConfig):
+    """The first round's (uniform) and the later rounds' selectors."""
+    first = make_selector("uniform", seed=cfg.seed)
+    later = make_selector(cfg.pebble.selector, large_batch=cfg.pebble.large_batch)
+    return first, later
+
+
+# -------------------------------------------------------------------------- logging
+
+
+def make_logger(cfg: DictConfig):
+    """TorchRL logger; wandb runs offline unless the user's environment configures it."""
+    backend = cfg.logger.backend
+    if backend in ("none", "", None):
+        return None
+    log_dir = str(Path(cfg.run_dir) / "logs")
+    kwargs = {}
+    if backend == "wandb":
+        online = bool(os.environ.get("WANDB_API_KEY")) and os.environ.get("WANDB_MODE") != "offline"
+        kwargs = {"offline": not online, "project": cfg.logger.project}
+    return get_logger(backend, logger_name=log_dir, experiment_name=cfg.logger.exp_name, **kwargs)
+
+
+def log_metrics(logger, metrics: dict[str, float], step: int) -> None:
+    if logger is None:
+        return
+    for name, value in metrics.items():
+        logger.log_scalar(name, float(value), step=step)
+
+
+@torch.no_grad()
+def evaluate(env, actor, episodes: int) -> dict[str, float]:
+    """Mean true return (and success rate) of the deterministic policy."""
+    returns, successes = [], []
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(episodes):
+            rollout = env.rollout(10_000, actor, break_when_any_done=True)
+            returns.append(rollout["next", "reward"].sum().item())
+            if ("next", "success") in rollout.keys(True):
+                successes.append(float(rollout["next", "success"].max() > 0))
+    out = {"eval/return": sum(returns) / len(returns)}
+    if successes:
+        out["eval/success"] = sum(successes) / len(successes)
+    return out

@@ -1,0 +1,108 @@
+"""Smoke tests of recipes/pebble_aug.py: every domain, tiny settings, as a user runs it."""
+
+from __future__ import annotations
+
+import csv
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from torchrl_pref import PreferenceBuffer
+from torchrl_pref.envs import DOMAINS
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = [
+    "collector.total_frames=400",
+    "collector.frames_per_batch=100",
+    "collector.init_random_frames=100",
+    "pebble.unsupervised_frames=100",
+    "pebble.segment=10",
+    "pebble.feedback_per_round=8",
+    "pebble.max_feedback=16",
+    "pebble.num_interact=100",
+    "pebble.large_batch=2",
+    "reward.epochs=1",
+    "reward.batch_pairs=8",
+    "eval.interval=100000",
+    "eval.episodes=1",
+    "replay_buffer.batch_size=64",
+    "optim.utd_ratio=0.1",
+]
+
+
+def run_recipe(tmp_path: Path, *overrides: str) -> Path:
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, str(REPO / "recipes" / "pebble_aug.py"), *TINY, *overrides]
+    cmd += [f"run_dir={run_dir}", f"hydra.run.dir={tmp_path / 'hydra'}"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return run_dir
+
+
+def read_scalar(run_dir: Path, name: str) -> list[float]:
+    path = run_dir / "logs" / "pebble_aug" / "scalars" / f"{name}.csv"
+    with open(path) as f:
+        return [float(row[1]) for row in csv.reader(f)]
+
+
+@pytest.mark.parametrize("domain", DOMAINS)
+def test_recipe_runs_each_domain(tmp_path, domain):
+    run_dir = run_recipe(tmp_path, f"env.domain={domain}")
+    summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
+    assert summary["frames"] == 400
+    assert summary["asked"] == 16 and summary["labels"] == 16  # two rounds of 8 (oracle)
+    assert len(PreferenceBuffer(run_dir / "preferences")) == 16  # labels persisted
+    for name in (
+        "eval/return_after_pretraining",
+        "reward/loss_ce",
+        "reward/loss_inv",
+        "reward/accuracy",
+        "feedback/asked",
+        "train/loss_qvalue",
+        "time/relabel",
+    ):
+        values = read_scalar(run_dir, name)
+        assert values and all(math.isfinite(v) for v in values), name
+    if domain == "sweep_into":
+        assert read_scalar(run_dir, "eval/success_after_pretraining")
+
+
+def test_baseline_through_the_same_path(tmp_path):
+    run_dir = run_recipe(tmp_path, "reward.augment=false")
+    assert read_scalar(run_dir, "reward/loss_inv") == [0.0, 0.0]
+    assert not (
+        run_dir / "logs" / "pebble_aug" / "scalars" / "reward" / "accuracy_aug.csv"
+    ).exists()
+
+
+def test_relabel_is_correct_after_the_buffer_wraps():
+    sys.path.insert(0, str(REPO / "recipes"))
+    import torch
+    from omegaconf import OmegaConf
+    from pebble_aug import learned_reward, relabel
+    from utils import make_environment, make_replay_buffer, make_reward_model, transitions
+
+    cfg = OmegaConf.load(REPO / "recipes" / "config" / "pebble_aug.yaml")
+    cfg.replay_buffer.size = 100
+    env = make_environment(cfg)
+    steps = transitions(env.rollout(150, break_when_any_done=False))
+    steps["reward"] = torch.zeros_like(steps["true_reward"])
+    rb = make_replay_buffer(cfg)
+    rb.extend(steps[:80])
+    rb.extend(steps[80:])  # 150 transitions in 100 slots: the first 50 are overwritten
+    ensemble = make_reward_model(cfg, env)
+    before = rb.storage.get(torch.arange(100)).clone()
+    relabel(rb, ensemble)
+    after = rb.storage.get(torch.arange(100))
+    assert torch.equal(before["observation"], after["observation"])  # only rewards change
+    assert torch.allclose(
+        after["reward"], learned_reward(ensemble, after["pixels"], after["action"])
+    )
+    # every live slot holds one of the last 100 transitions, each with its own reward
+    kept = set(after["observation"][:, 0].tolist())
+    assert kept == set(steps["observation"][50:, 0].tolist())
+    env.close()

@@ -1,0 +1,60 @@
+"""State-entropy intrinsic reward for PEBBLE's unsupervised pre-training."""
+
+from __future__ import annotations
+
+import torch
+
+
+class StateEntropyReward:
+    """Particle-based state entropy: the distance to the k-th nearest stored state.
+
+    PEBBLE pre-trains the policy on ``r_int(s) = ||s - s^{(k)}||``, with ``s^{(k)}``
+    the k-th nearest neighbour of ``s`` among the states in the replay buffer,
+    normalised by a running estimate of its standard deviation.
+
+    Args:
+        k: which neighbour (PEBBLE: 5).
+        chunk: reference states compared per step (bounds the memory of the
+            distance matrix).
+        momentum: of the running std estimate.
+
+    Examples:
+        >>> import torch
+        >>> reward = StateEntropyReward(k=1)
+        >>> states = torch.tensor([[0.0], [1.0], [10.0]])
+        >>> reward(states, states, normalise=False)  # nearest other state
+        tensor([1., 1., 9.])
+    """
+
+    def __init__(self, k: int = 5, chunk: int = 8192, momentum: float = 0.01) -> None:
+        if k < 1:
+            raise ValueError(f"k must be >= 1, got {k}.")
+        self.k, self.chunk, self.momentum = k, chunk, momentum
+        self.std = None
+
+    @torch.no_grad()
+    def distances(self, states: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+        """k-th nearest-neighbour distance of each of ``states [B, D]`` in ``reference [N, D]``.
+
+        A state that is also in ``reference`` is its own nearest neighbour at
+        distance 0, so the (k + 1)-th smallest distance is taken, as PEBBLE does.
+        """
+        states, reference = states.flatten(1).float(), reference.flatten(1).float()
+        kth = min(self.k + 1, reference.shape[0])
+        best = None
+        for start in range(0, reference.shape[0], self.chunk):
+            dist = torch.cdist(states, reference[start : start + self.chunk])
+            best = dist if best is None else torch.cat([best, dist], dim=1)
+            best = best.topk(min(kth, best.shape[1]), dim=1, largest=False).values
+        return best[:, -1]
+
+    def __call__(
+        self, states: torch.Tensor, reference: torch.Tensor, normalise: bool = True
+    ) -> torch.Tensor:
+        """Intrinsic rewards ``[B]``, divided by the running std when ``normalise``."""
+        reward = self.distances(states, reference)
+        if not normalise:
+            return reward
+        batch_std = reward.std().clamp_min(1e-8)
+        self.std = batch_std if self.std is None else self.std.lerp(batch_std, self.momentum)
+        return reward / self.std
