@@ -10,7 +10,8 @@ class StateEntropyReward:
 
     PEBBLE pre-trains the policy on ``r_int(s) = ||s - s^{(k)}||``, with ``s^{(k)}``
     the k-th nearest neighbour of ``s`` among the states in the replay buffer,
-    normalised by a running estimate of its standard deviation.
+    normalised by a running estimate of its standard deviation (floored at 1% of its
+    running mean, so equal distances do not blow up).
 
     Args:
         k: which neighbour (PEBBLE: 5).
@@ -30,7 +31,7 @@ class StateEntropyReward:
         if k < 1:
             raise ValueError(f"k must be >= 1, got {k}.")
         self.k, self.chunk, self.momentum = k, chunk, momentum
-        self.std = None
+        self.mean = self.std = None
 
     @torch.no_grad()
     def distances(self, states: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
@@ -55,6 +56,12 @@ class StateEntropyReward:
         reward = self.distances(states, reference)
         if not normalise:
             return reward
-        batch_std = reward.std().clamp_min(1e-8)
-        self.std = batch_std if self.std is None else self.std.lerp(batch_std, self.momentum)
-        return reward / self.std
+        batch_mean, batch_std = reward.mean(), reward.std(unbiased=False)
+        if self.std is None:
+            self.mean, self.std = batch_mean, batch_std
+        else:
+            self.mean = self.mean.lerp(batch_mean, self.momentum)
+            self.std = self.std.lerp(batch_std, self.momentum)
+        # Equal distances (a grid, a stuck agent) have std 0: floor it by the mean's scale.
+        scale = torch.maximum(self.std, 1e-2 * self.mean).clamp_min(1e-8)
+        return reward / scale

@@ -1,0 +1,53 @@
+"""Tests of torchrl_pref.exploration (state-entropy intrinsic reward)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchrl_pref.exploration import StateEntropyReward
+
+
+def brute_force_kth(states, reference, k):
+    dist = torch.cdist(states, reference)
+    return dist.sort(dim=1).values[:, k]  # index 0 is the state itself (distance 0)
+
+
+@pytest.mark.parametrize("chunk", [7, 10_000])
+def test_matches_brute_force_across_chunks(chunk):
+    gen = torch.Generator().manual_seed(0)
+    reference = torch.randn(300, 4, generator=gen)
+    states = reference[:50]
+    reward = StateEntropyReward(k=5, chunk=chunk)
+    assert torch.allclose(
+        reward.distances(states, reference), brute_force_kth(states, reference, 5)
+    )
+
+
+def test_isolated_states_earn_more():
+    cluster = torch.randn(100, 2) * 0.01
+    outlier = torch.tensor([[5.0, 5.0]])
+    reference = torch.cat([cluster, outlier])
+    r = StateEntropyReward(k=3)(reference, reference, normalise=False)
+    assert r[-1] > 10 * r[:-1].max()
+
+
+def test_normalisation_by_running_std():
+    gen = torch.Generator().manual_seed(0)
+    reference = torch.randn(200, 3, generator=gen)
+    reward = StateEntropyReward(k=5, momentum=1.0)
+    raw = reward.distances(reference, reference)
+    out = reward(reference, reference)
+    assert torch.allclose(out, raw / raw.std(unbiased=False))
+    assert abs(out.std(unbiased=False).item() - 1.0) < 1e-5
+
+
+def test_equal_distances_stay_finite():
+    reference = torch.arange(10.0).unsqueeze(-1) * 2  # nearest neighbour always 2 away
+    out = StateEntropyReward(k=1)(reference, reference)
+    assert torch.allclose(out, torch.full((10,), 100.0))  # 2 / (1% of the mean 2)
+
+
+def test_bad_k():
+    with pytest.raises(ValueError, match="k must be"):
+        StateEntropyReward(k=0)
