@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -39,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from utils import (
     episode_length,
     evaluate,
+    load_checkpoint,
     log_metrics,
     make_collector,
     make_environment,
@@ -54,7 +56,10 @@ from utils import (
     make_teacher,
     make_trajectory_store,
     reset_critic,
+    rng_state,
+    save_checkpoint,
     segment_steps,
+    set_rng_state,
     transitions,
 )
 
@@ -142,9 +147,23 @@ def sac_update(loss, optimizers, target_updater, batch) -> dict:
     return {"train/loss_qvalue": out["loss_qvalue"].item(), "train/alpha": out["alpha"].item()}
 
 
+class StopRequest:
+    """Turns SIGINT/SIGTERM into a request to checkpoint and stop after the current batch."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        self.requested = True
+
+
 @hydra.main(config_path="config", config_name="pebble_aug", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     seed_everything(cfg.seed)
+    if cfg.resume:
+        cfg.run_dir = str(cfg.resume)
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
@@ -152,7 +171,6 @@ def main(cfg: DictConfig) -> None:
     actor, qvalue = make_sac_agent(cfg, train_env)
     loss, target_updater = make_loss_module(cfg, actor, qvalue)
     optimizers = make_sac_optimizers(cfg, loss)
-    collector = make_collector(cfg, train_env, actor)
     rb, store = make_replay_buffer(cfg), make_trajectory_store(cfg)
     ensemble = make_reward_model(cfg, train_env)
     pref_loss = make_preference_loss(cfg, ensemble)
@@ -162,22 +180,72 @@ def main(cfg: DictConfig) -> None:
     entropy = StateEntropyReward(k=cfg.pebble.knn_k)
     logger = make_logger(cfg)
 
+    loop = {
+        "frames": 0,
+        "rounds": 0,
+        "last_round": 0,
+        "next_eval": cfg.eval.interval,
+        "next_checkpoint": cfg.checkpoint.interval,
+        "episode_returns": [],
+        "best_eval": None,
+    }
+    if cfg.resume:
+        saved = load_checkpoint(run_dir, rb, store)
+        loss.load_state_dict(saved["loss"])
+        for name, optimizer in optimizers.items():
+            optimizer.load_state_dict(saved["optimizers"][name])
+        ensemble.load_state_dict(saved["ensemble"])
+        reward_optim.load_state_dict(saved["reward_optim"])
+        teacher.load_state_dict(saved["teacher"])
+        first_selector.generator.set_state(saved["selector_generator"])
+        entropy.mean, entropy.std = saved["entropy"]
+        loop = saved["loop"]
+        set_rng_state(saved["rng"])
+        print(f"resumed {run_dir} at frame {loop['frames']} ({len(buffer)} labels on disk)")
+
+    def checkpoint() -> None:
+        state = {
+            "loss": loss.state_dict(),
+            "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
+            "ensemble": ensemble.state_dict(),
+            "reward_optim": reward_optim.state_dict(),
+            "teacher": teacher.state_dict(),
+            "selector_generator": first_selector.generator.get_state(),
+            "entropy": (entropy.mean, entropy.std),
+            "loop": loop,
+            "rng": rng_state(),
+        }
+        save_checkpoint(run_dir, state, rb, store)
+
     seed_end = cfg.collector.init_random_frames
     pretrain_end = seed_end + cfg.pebble.unsupervised_frames
-    frames, rounds, last_round, next_eval = 0, 0, 0, cfg.eval.interval
-    episode_returns, running, best_eval = [], None, None
+    remaining = cfg.collector.total_frames - loop["frames"]
+    if remaining <= 0:
+        print(f"nothing to do: {run_dir} already holds {loop['frames']} frames")
+        return
+    collector = make_collector(
+        cfg,
+        train_env,
+        actor,
+        total_frames=remaining,
+        random_frames=max(0, seed_end - loop["frames"]),
+    )
+    stop = StopRequest()
+    running = None  # an episode in progress is not carried over a resume
     start = time.perf_counter()
-    bar = tqdm.tqdm(total=cfg.collector.total_frames, desc="pebble_aug")
+    start_frames = loop["frames"]
+    bar = tqdm.tqdm(total=cfg.collector.total_frames, initial=loop["frames"], desc="pebble_aug")
     for data in collector:
         data = data.reshape(-1)
-        frames += data.numel()
+        loop["frames"] += data.numel()
+        frames = loop["frames"]
         bar.update(data.numel())
         metrics = {}
         store.extend(segment_steps(data))
         steps = transitions(data)
         steps["reward"] = (
             learned_reward(ensemble, steps["pixels"], steps["action"])
-            if rounds
+            if loop["rounds"]
             else torch.zeros_like(steps["true_reward"])
         )
         rb.extend(steps)
@@ -188,11 +256,11 @@ def main(cfg: DictConfig) -> None:
         for r, lr, d in zip(rewards.tolist(), learned.tolist(), done.tolist(), strict=True):
             running = (r, lr) if running is None else (running[0] + r, running[1] + lr)
             if d:
-                episode_returns.append(running[0])
+                loop["episode_returns"].append(running[0])
                 metrics["train/true_return"], metrics["train/learned_return"] = running
                 running = None
 
-        if frames >= pretrain_end and rounds == 0 and frames - data.numel() < pretrain_end:
+        if frames >= pretrain_end and frames - data.numel() < pretrain_end:
             metrics.update(
                 {
                     f"{k}_after_pretraining": v
@@ -203,9 +271,10 @@ def main(cfg: DictConfig) -> None:
                 reset_critic(loss)
 
         budget_left = teacher.counts.asked < cfg.pebble.max_feedback
-        due = rounds == 0 or frames - last_round >= cfg.pebble.num_interact
+        rounds = loop["rounds"]
+        due = rounds == 0 or frames - loop["last_round"] >= cfg.pebble.num_interact
         if frames >= pretrain_end and budget_left and due:
-            recent = episode_returns[-10:] or [0.0]
+            recent = loop["episode_returns"][-10:] or [0.0]
             metrics.update(
                 feedback_round(
                     cfg,
@@ -220,32 +289,41 @@ def main(cfg: DictConfig) -> None:
             if len(buffer):
                 metrics.update(train_reward(cfg, buffer, pref_loss, reward_optim))
                 metrics["time/relabel"] = relabel(rb, ensemble)
-            rounds, last_round = rounds + 1, frames
+            loop["rounds"], loop["last_round"] = rounds + 1, frames
 
         if frames >= seed_end:
             for _ in range(max(1, int(data.numel() * cfg.optim.utd_ratio))):
                 batch = rb.sample()
                 if frames < pretrain_end:
-                    reference = rb.storage.get(torch.arange(len(rb)))["next", "observation"]
+                    # a view of the stored states only (not a copy of every frame)
+                    reference = rb.storage._storage["next", "observation"][: len(rb)]
                     reward = entropy(batch["next", "observation"], reference).unsqueeze(-1)
                 else:
                     reward = batch["reward"]
                 batch.set(("next", "reward"), reward)
                 metrics.update(sac_update(loss, optimizers, target_updater, batch))
 
-        if frames >= next_eval:
+        if frames >= loop["next_eval"]:
             evaluation = evaluate(eval_env, actor, cfg.eval.episodes)
-            best_eval = max(best_eval or -math.inf, evaluation["eval/return"])
+            loop["best_eval"] = max(loop["best_eval"] or -math.inf, evaluation["eval/return"])
             metrics.update(evaluation)
-            next_eval += cfg.eval.interval
-        metrics["time/steps_per_s"] = frames / (time.perf_counter() - start)
+            loop["next_eval"] += cfg.eval.interval
+        metrics["time/steps_per_s"] = (frames - start_frames) / (time.perf_counter() - start)
         log_metrics(logger, metrics, frames)
-        bar.set_postfix(labels=teacher.counts.labelled, rounds=rounds)
+        bar.set_postfix(labels=teacher.counts.labelled, rounds=loop["rounds"])
+        if frames >= loop["next_checkpoint"] or stop.requested:
+            loop["next_checkpoint"] = frames + cfg.checkpoint.interval
+            checkpoint()
+        if stop.requested:
+            print(f"stopped at frame {frames}; resume with resume={run_dir}")
+            break
     bar.close()
     collector.shutdown()
+    if not stop.requested:
+        checkpoint()
     summary = {
-        "frames": frames,
-        "best_eval_return": best_eval,
+        "frames": loop["frames"],
+        "best_eval_return": loop["best_eval"],
         "labels": teacher.counts.labelled,
         "asked": teacher.counts.asked,
         "wall_s": round(time.perf_counter() - start, 1),

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import os
+import random
+import shutil
 from pathlib import Path
 
+import numpy as np
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
@@ -128,13 +131,18 @@ def reset_critic(loss: SACLoss) -> None:
 # ------------------------------------------------------------------------ collection
 
 
-def make_collector(cfg: DictConfig, env, actor) -> Collector:
+def make_collector(
+    cfg: DictConfig, env, actor, total_frames: int | None = None, random_frames: int | None = None
+) -> Collector:
+    """The collector; a resumed run passes the frames and random frames still to go."""
     return Collector(
         env,
         actor,
         frames_per_batch=cfg.collector.frames_per_batch,
-        total_frames=cfg.collector.total_frames,
-        init_random_frames=cfg.collector.init_random_frames,
+        total_frames=cfg.collector.total_frames if total_frames is None else total_frames,
+        init_random_frames=(
+            cfg.collector.init_random_frames if random_frames is None else random_frames
+        ),
     )
 
 
@@ -243,3 +251,51 @@ def evaluate(env, actor, episodes: int) -> dict[str, float]:
     if successes:
         out["eval/success"] = sum(successes) / len(successes)
     return out
+
+
+# ---------------------------------------------------------------------- checkpoints
+
+
+def rng_state() -> dict:
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(),  # noqa: NPY002  (the envs draw from it)
+        "python": random.getstate(),
+    }
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])  # noqa: NPY002
+    random.setstate(state["python"])
+
+
+def save_checkpoint(run_dir: Path, state: dict, rb, store) -> None:
+    """Write ``run_dir/checkpoint`` atomically: a crash leaves the previous one whole.
+
+    ``state`` holds the modules' and optimisers' state dicts, counters and RNG
+    states; the replay buffer and the trajectory store are dumped beside it. The
+    preference buffer is not copied: every label is committed to disk when asked.
+    """
+    tmp, final, old = run_dir / "checkpoint.tmp", run_dir / "checkpoint", run_dir / "checkpoint.old"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    torch.save(state, tmp / "state.pt")
+    rb.dumps(tmp / "replay_buffer")
+    store.dumps(tmp / "trajectories")
+    if final.exists():
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(final, old)
+    os.replace(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def load_checkpoint(run_dir: Path, rb, store) -> dict:
+    """The latest whole checkpoint of ``run_dir`` (falls back to the previous one)."""
+    for name in ("checkpoint", "checkpoint.old"):
+        path = run_dir / name
+        if (path / "state.pt").exists():
+            rb.loads(path / "replay_buffer")
+            store.loads(path / "trajectories")
+            return torch.load(path / "state.pt", weights_only=False)
+    raise FileNotFoundError(f"no checkpoint to resume from in {run_dir}.")

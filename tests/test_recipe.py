@@ -106,3 +106,44 @@ def test_relabel_is_correct_after_the_buffer_wraps():
     kept = set(after["observation"][:, 0].tolist())
     assert kept == set(steps["observation"][50:, 0].tolist())
     env.close()
+
+
+def test_checkpoint_and_resume_continue_counters(tmp_path):
+    budget = ["pebble.max_feedback=32", "checkpoint.interval=200"]
+    run_dir = run_recipe(tmp_path, *budget)
+    assert yaml.safe_load((run_dir / "summary.yaml").read_text())["labels"] == 24
+    resumed = tmp_path / "again"
+    resumed.mkdir()
+    cmd = [sys.executable, str(REPO / "recipes" / "pebble_aug.py"), *TINY, *budget]
+    cmd += ["collector.total_frames=600", f"resume={run_dir}", f"hydra.run.dir={resumed}"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=resumed)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "resumed" in done.stdout and "at frame 400" in done.stdout
+    summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
+    assert summary["frames"] == 600 and summary["asked"] == 32 and summary["labels"] == 32
+    assert len(PreferenceBuffer(run_dir / "preferences")) == 32
+    with open(run_dir / "logs/pebble_aug/scalars/feedback/asked.csv") as f:
+        steps = [row[0] for row in csv.reader(f)]
+    assert steps[-1] == "500"  # the fourth round, after the resume
+
+
+def test_sigterm_writes_a_checkpoint(tmp_path):
+    import signal
+    import time
+
+    import torch
+
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, str(REPO / "recipes" / "pebble_aug.py"), *TINY]
+    cmd += ["collector.total_frames=100000", "checkpoint.interval=100000", f"run_dir={run_dir}"]
+    cmd += [f"hydra.run.dir={tmp_path / 'hydra'}"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 300
+    while not (run_dir / "preferences" / "data").exists() and time.time() < deadline:
+        time.sleep(0.5)  # wait until the first labels are on disk
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err.decode()[-3000:]
+    state = torch.load(run_dir / "checkpoint" / "state.pt", weights_only=False)
+    assert 200 <= state["loop"]["frames"] < 100000
+    assert len(PreferenceBuffer(run_dir / "preferences")) == state["teacher"]["counts"]["labelled"]

@@ -110,3 +110,27 @@ def test_errors():
         store.sample_segments(2, length=10)
     with pytest.raises(ValueError, match=r"\[T\] or \[B, T\]"):
         store.extend(episodes([4]).expand(2, 2, 4))
+
+
+def test_dumps_loads_roundtrip(tmp_path):
+    store = TrajectoryStore(capacity=100)
+    store.extend(episodes([40, 40]))
+    store.extend(episodes([30, 40], first_id=2))
+    store.dumps(tmp_path / "store")
+    restored = TrajectoryStore(capacity=100)
+    restored.loads(tmp_path / "store")
+    assert len(restored) == 100 and restored.num_episodes == store.num_episodes
+    gen = torch.Generator().manual_seed(3)
+    a = store.sample_segments(50, length=15, generator=gen)
+    gen.manual_seed(3)
+    b = restored.sample_segments(50, length=15, generator=gen)
+    assert torch.equal(a["t"], b["t"]) and torch.equal(a["episode"], b["episode"])
+    restored.extend(episodes([20], first_id=4))  # keeps going where it stopped...
+    store.extend(episodes([20], first_id=4))
+    assert restored.num_episodes == store.num_episodes == 4  # ...exactly as the original
+    gen.manual_seed(4)
+    a = store.sample_segments(50, length=15, generator=gen)
+    gen.manual_seed(4)
+    assert torch.equal(restored.sample_segments(50, length=15, generator=gen)["t"], a["t"])
+    with pytest.raises(ValueError, match="capacity 100, not 50"):
+        TrajectoryStore(capacity=50).loads(tmp_path / "store")

@@ -123,3 +123,13 @@ def test_bad_input():
         SimulatedTeacher().label(TensorDict(batch_size=[2]))
     with pytest.raises(ValueError, match=r"\[B, 2, T\]"):
         SimulatedTeacher().label(pairs_from_rewards(torch.zeros(2, 3, 4)))
+
+
+def test_state_dict_roundtrip():
+    teacher = SimulatedTeacher(beta=1.0, eps_equal=0.1, seed=0)
+    teacher.update_thresholds(10.0, 5, 10)
+    teacher.label(random_pairs(50))
+    copy = SimulatedTeacher(beta=1.0, eps_equal=0.1)
+    copy.load_state_dict(teacher.state_dict())
+    assert copy.counts == teacher.counts and copy.thresholds == teacher.thresholds
+    assert torch.equal(copy.label(random_pairs(50))[0], teacher.label(random_pairs(50))[0])

@@ -3,6 +3,10 @@
 seed: 0
 device: cpu
 run_dir: runs/${logger.exp_name}/seed${seed}
+resume: null                 # a run directory to continue from its last checkpoint
+
+checkpoint:
+  interval: 5000             # frames; also written on SIGINT/SIGTERM and at the end
 
 env:
   domain: mountaincar        # mountaincar | quadruped_walk | sweep_into

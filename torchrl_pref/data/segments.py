@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
@@ -150,6 +151,38 @@ class TrajectoryStore:
             indices = self._episodes[episode].indices()
             if indices.numel() and indices[-1] < oldest and episode not in open_episodes:
                 del self._episodes[episode]
+
+    def dumps(self, path: str | Path) -> None:
+        """Write the stored steps and the episode bookkeeping under ``path``."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        if len(self):
+            self.storage.dumps(path / "storage")
+        meta = {
+            "capacity": self.capacity,
+            "written": self._written,
+            "episodes": {e: ep.indices() for e, ep in self._episodes.items()},
+            "stream_episode": self._stream_episode,
+            "stream_done": self._stream_done,
+            "next_episode": self._next_episode,
+        }
+        torch.save(meta, path / "meta.pt")
+
+    def loads(self, path: str | Path) -> None:
+        """Restore what :meth:`dumps` wrote (into a store of the same capacity)."""
+        path = Path(path)
+        meta = torch.load(path / "meta.pt")
+        if meta["capacity"] != self.capacity:
+            raise ValueError(
+                f"{path} holds a store of capacity {meta['capacity']}, not {self.capacity}."
+            )
+        if (path / "storage").exists():
+            self.storage.loads(path / "storage")
+        self._written = meta["written"]
+        self._episodes = {e: _Episode([idx]) for e, idx in meta["episodes"].items()}
+        self._stream_episode = meta["stream_episode"]
+        self._stream_done = meta["stream_done"]
+        self._next_episode = meta["next_episode"]
 
     def _valid_episodes(self, length: int) -> tuple[list[torch.Tensor], torch.Tensor]:
         oldest = self._oldest_valid()

@@ -118,6 +118,19 @@ class SimulatedTeacher(Teacher):
         margin = float(mean_episode_return) * segment_length / episode_length
         self.thresholds = _Thresholds(skip=margin * self.eps_skip, equal=margin * self.eps_equal)
 
+    def state_dict(self) -> dict:
+        """Counters, thresholds and RNG state, for checkpoints."""
+        return {
+            "counts": dict(vars(self.counts)),
+            "thresholds": dict(vars(self.thresholds)),
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.counts = FeedbackCounts(**state["counts"])
+        self.thresholds = _Thresholds(**state["thresholds"])
+        self.generator.set_state(state["generator"])
+
     def _rewards(self, pairs: TensorDictBase) -> torch.Tensor:
         rewards = pairs.get(self.reward_key, None)
         if rewards is None:
