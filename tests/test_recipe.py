@@ -147,3 +147,23 @@ def test_sigterm_writes_a_checkpoint(tmp_path):
     state = torch.load(run_dir / "checkpoint" / "state.pt", weights_only=False)
     assert 200 <= state["loop"]["frames"] < 100000
     assert len(PreferenceBuffer(run_dir / "preferences")) == state["teacher"]["counts"]["labelled"]
+
+
+@pytest.mark.parametrize(
+    "preset, expected",
+    [
+        ("quadruped_walk", {"pebble.num_interact": 30000, "optim.lr": 1e-4, "reward.epochs": 50}),
+        ("sweep_into", {"pebble.max_feedback": 10000, "pebble.feedback_per_round": 50}),
+        ("mountaincar", {"pebble.max_feedback": 1000, "pebble.unsupervised_frames": 9000}),
+    ],
+)
+def test_presets_compose(preset, expected):
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    with initialize_config_dir(str(REPO / "recipes" / "config"), version_base="1.3"):
+        cfg = compose(config_name=preset, overrides=["seed=3"])
+    assert cfg.env.domain == preset and cfg.seed == 3
+    assert cfg.reward.members == 3 and cfg.pebble.segment == 50  # shared PEBBLE settings
+    for key, value in expected.items():
+        assert OmegaConf.select(cfg, key) == value, key
