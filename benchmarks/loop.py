@@ -8,8 +8,8 @@ Rows, on the same env and settings (state policy, utd 1, batch 256):
 * ``collector``: TorchRL ``Collector`` with the (untrained) actor, no learning;
 * ``plain SAC``: collector + state-only replay buffer + one SAC update per frame;
 * ``PEBBLE step``: what the recipe does outside reward rounds: also the trajectory
-  store, one uint8 frame per stored transition and the learned reward of every
-  new transition.
+  store (which holds the frames; the SAC buffer keeps none) and the learned reward of
+  every new transition.
 
 Also: bytes per stored transition of the recipe's SAC buffer and trajectory store,
 against one uint8 frame.
@@ -93,9 +93,8 @@ def main() -> None:
             steps = transitions(data)
             if pebble:
                 store.extend(segment_steps(data))
-                steps["reward"] = learned_reward(ensemble, steps["pixels"], steps["action"])
+                steps["reward"] = learned_reward(ensemble, data["next", "pixels"], data["action"])
             else:
-                steps = steps.exclude("pixels")
                 steps["reward"] = steps["true_reward"]
             rb.extend(steps)
             for _ in range(data.numel()):

@@ -78,19 +78,27 @@ def learned_reward(ensemble, pixels: torch.Tensor, action: torch.Tensor, chunk: 
     return torch.cat(out).unsqueeze(-1)
 
 
-def relabel(rb, ensemble) -> float:
-    """Rewrite every stored transition's reward; correct once the circular buffer wrapped."""
+def relabel(rb, store, ensemble) -> float:
+    """Rewrite every stored transition's reward; correct once the circular buffers wrapped.
+
+    The SAC buffer keeps no frames: it and the trajectory store have the same capacity
+    and receive the same steps in the same order, so slot ``i`` of one is slot ``i`` of
+    the other, and the frames are read from the store (one uint8 frame per step in all).
+    """
+    if rb.write_count != store.num_written or len(rb) != len(store):
+        raise RuntimeError(
+            f"the SAC buffer ({rb.write_count} steps written) and the trajectory store "
+            f"({store.num_written}) are out of step; they must share capacity and receive "
+            "the same steps in the same order."
+        )
     start = time.perf_counter()
     # Storage slots [0, len) are exactly the live transitions, wrapped or not. Only the
     # reward column is written: Storage.set of a whole sampled chunk corrupted other
     # entries (observations turned NaN) in torchrl 0.15.
-    stored = rb.storage._storage
-    size = len(rb)
-    for first in range(0, size, 4096):
-        index = torch.arange(first, min(first + 4096, size))
-        stored["reward"][index] = learned_reward(
-            ensemble, stored["pixels"][index], stored["action"][index]
-        )
+    rewards, steps = rb.storage._storage["reward"], store.storage._storage
+    for first in range(0, len(rb), 4096):
+        index = torch.arange(first, min(first + 4096, len(rb)))
+        rewards[index] = learned_reward(ensemble, steps["pixels"][index], steps["action"][index])
     return time.perf_counter() - start
 
 
@@ -244,7 +252,7 @@ def main(cfg: DictConfig) -> None:
         store.extend(segment_steps(data))
         steps = transitions(data)
         steps["reward"] = (
-            learned_reward(ensemble, steps["pixels"], steps["action"])
+            learned_reward(ensemble, data["next", "pixels"], data["action"])
             if loop["rounds"]
             else torch.zeros_like(steps["true_reward"])
         )
@@ -288,7 +296,7 @@ def main(cfg: DictConfig) -> None:
             )
             if len(buffer):
                 metrics.update(train_reward(cfg, buffer, pref_loss, reward_optim))
-                metrics["time/relabel"] = relabel(rb, ensemble)
+                metrics["time/relabel"] = relabel(rb, store, ensemble)
             loop["rounds"], loop["last_round"] = rounds + 1, frames
 
         if frames >= seed_end:

@@ -147,7 +147,7 @@ def make_collector(
 
 
 def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
-    """Transitions with one uint8 frame each (the frame the action led to), for relabelling."""
+    """SAC transitions (state only); same capacity as the trajectory store, slot for slot."""
     return TensorDictReplayBuffer(
         storage=LazyTensorStorage(cfg.replay_buffer.size),
         batch_size=cfg.replay_buffer.batch_size,
@@ -155,7 +155,10 @@ def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
 
 
 def transitions(data: TensorDictBase) -> TensorDictBase:
-    """What the SAC buffer keeps of collected steps: state, action, flags, true reward, frame."""
+    """What the SAC buffer keeps of collected steps: state, action, flags, true reward.
+
+    No frame: the trajectory store holds it, slot for slot (see ``relabel``).
+    """
     out = data.select(
         "observation",
         "action",
@@ -164,7 +167,6 @@ def transitions(data: TensorDictBase) -> TensorDictBase:
         ("next", "terminated"),
         ("next", "truncated"),
     )
-    out["pixels"] = data["next", "pixels"]
     out["true_reward"] = data["next", "reward"]
     return out
 

@@ -84,27 +84,39 @@ def test_relabel_is_correct_after_the_buffer_wraps():
     import torch
     from omegaconf import OmegaConf
     from pebble_aug import learned_reward, relabel
-    from utils import make_environment, make_replay_buffer, make_reward_model, transitions
+    from utils import (
+        make_environment,
+        make_replay_buffer,
+        make_reward_model,
+        make_trajectory_store,
+        segment_steps,
+        transitions,
+    )
 
     cfg = OmegaConf.load(REPO / "recipes" / "config" / "pebble_aug.yaml")
     cfg.replay_buffer.size = 100
     env = make_environment(cfg)
-    steps = transitions(env.rollout(150, break_when_any_done=False))
+    data = env.rollout(150, break_when_any_done=False)
+    steps = transitions(data)
     steps["reward"] = torch.zeros_like(steps["true_reward"])
-    rb = make_replay_buffer(cfg)
-    rb.extend(steps[:80])
-    rb.extend(steps[80:])  # 150 transitions in 100 slots: the first 50 are overwritten
+    rb, store = make_replay_buffer(cfg), make_trajectory_store(cfg)
+    for part in (slice(0, 80), slice(80, 150)):  # 150 steps in 100 slots: 50 overwritten
+        rb.extend(steps[part])
+        store.extend(segment_steps(data[part]))
     ensemble = make_reward_model(cfg, env)
     before = rb.storage.get(torch.arange(100)).clone()
-    relabel(rb, ensemble)
+    relabel(rb, store, ensemble)
     after = rb.storage.get(torch.arange(100))
     assert torch.equal(before["observation"], after["observation"])  # only rewards change
-    assert torch.allclose(
-        after["reward"], learned_reward(ensemble, after["pixels"], after["action"])
-    )
-    # every live slot holds one of the last 100 transitions, each with its own reward
-    kept = set(after["observation"][:, 0].tolist())
-    assert kept == set(steps["observation"][50:, 0].tolist())
+    # slot i holds transition i of the last 100 (rolled by the wrap); its reward is the
+    # learned reward of that transition's own frame and action
+    order = torch.cat([torch.arange(100, 150), torch.arange(50, 100)])
+    assert torch.equal(after["observation"], steps["observation"][order])
+    expected = learned_reward(ensemble, data["next", "pixels"][order], data["action"][order])
+    assert torch.allclose(after["reward"], expected)
+    store.extend(segment_steps(data[:3]))  # the store runs ahead of the buffer: refused
+    with pytest.raises(RuntimeError, match="out of step"):
+        relabel(rb, store, ensemble)
     env.close()
 
 

@@ -93,6 +93,11 @@ class TrajectoryStore:
         return min(self._written, self.capacity)
 
     @property
+    def num_written(self) -> int:
+        """Steps written since the store was created (overwritten ones included)."""
+        return self._written
+
+    @property
     def num_episodes(self) -> int:
         return len(self._episodes)
 
