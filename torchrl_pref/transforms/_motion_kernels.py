@@ -47,27 +47,20 @@ def gaussian_kernel_1d(sigma: float, size: int) -> torch.Tensor:
 
 
 @lru_cache(maxsize=64)
-def _centred_kernels(
+def _kernel_table(
     sigmas: tuple[float, ...], sizes: tuple[int, ...]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Taps ``[K, 2 * rmax + 1]`` (each kernel left-aligned) and radii ``[K]``."""
+    """Centred taps ``[K, 2 * rmax + 1]`` (float32, zero beyond each radius) and radii ``[K]``.
+
+    One table serves both backends: the convolutions take it as it is, the Numba
+    kernel reads kernel ``k``'s taps from column ``rmax - radii[k]`` on.
+    """
     radii = np.array([s // 2 for s in sizes], dtype=np.int64)
-    weights = np.zeros((len(sigmas), 2 * int(radii.max()) + 1), dtype=np.float32)
+    rmax = int(radii.max())
+    weights = np.zeros((len(sigmas), 2 * rmax + 1), dtype=np.float32)
     for k, (sigma, size) in enumerate(zip(sigmas, sizes, strict=True)):
-        weights[k, :size] = gaussian_kernel_1d(sigma, size).numpy()
+        weights[k, rmax - radii[k] : rmax + radii[k] + 1] = gaussian_kernel_1d(sigma, size).numpy()
     return weights, radii
-
-
-def _full_kernels(
-    sigmas: Sequence[float], sizes: Sequence[int], device: torch.device
-) -> torch.Tensor:
-    """Centred taps ``[K, 2 * rmax + 1]`` (float32), zero beyond each radius."""
-    rmax = max(sizes) // 2
-    weights = torch.zeros(len(sigmas), 2 * rmax + 1, dtype=torch.float64)
-    for k, (sigma, size) in enumerate(zip(sigmas, sizes, strict=True)):
-        r = size // 2
-        weights[k, rmax - r : rmax + r + 1] = gaussian_kernel_1d(sigma, size)
-    return weights.to(device=device, dtype=torch.float32)
 
 
 @lru_cache(maxsize=1)
@@ -128,6 +121,7 @@ def _numba_kernel():
                         plane[h, w] = cur[n, c, h, w]
                 for k in range(n_sigmas):
                     r = radii[k]
+                    first = rmax - r  # kernel k's taps in the centred table
                     for h in range(height):
                         if not blur_row[h]:
                             for w in range(width):
@@ -138,7 +132,7 @@ def _numba_kernel():
                             acc[w] = 0.0
                         for i in range(2 * r + 1):
                             src = reflect101(h + i - r, height)
-                            wt = weights[k, i]
+                            wt = weights[k, first + i]
                             for w in range(width):
                                 acc[w] += wt * plane[src, w]
                         for w in range(width):
@@ -150,7 +144,7 @@ def _numba_kernel():
                         for w in range(width):
                             acc[w] = 0.0
                         for i in range(2 * r + 1):
-                            wt = weights[k, i]
+                            wt = weights[k, first + i]
                             for w in range(width):
                                 acc[w] += wt * padded[w + i]
                         for w in range(width):
@@ -195,7 +189,7 @@ def _augment_numba(cur, ref, ref_idx, sigmas, sizes, threshold, blur_moving, wan
     import numba
 
     n, c, h, w = cur.shape
-    weights, radii = _centred_kernels(tuple(sigmas), tuple(sizes))
+    weights, radii = _kernel_table(tuple(sigmas), tuple(sizes))
     out = empty_cpu((n, len(sigmas), c, h, w), cur.dtype)
     mask = torch.empty((n, h, w) if want_mask else (0, 0, 0), dtype=torch.bool)
     kernel = _numba_kernel()
@@ -220,7 +214,8 @@ def _augment_numba(cur, ref, ref_idx, sigmas, sizes, threshold, blur_moving, wan
 def _blur_torch(frames: torch.Tensor, sigmas, sizes) -> torch.Tensor:
     """Separable reflect-101 blur of float frames ``[N, C, H, W]`` -> ``[N, K, C, H, W]``."""
     n, c, h, w = frames.shape
-    taps = _full_kernels(sigmas, sizes, frames.device)
+    table, _ = _kernel_table(tuple(sigmas), tuple(sizes))
+    taps = torch.from_numpy(table).to(frames.device)
     k, size = taps.shape
     r = size // 2
     planes = frames.reshape(n * c, 1, h, w)

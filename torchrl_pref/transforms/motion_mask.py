@@ -284,11 +284,9 @@ class MotionMaskAugment(Transform):
             if frames is None:
                 continue
             frames = frames.movedim(time_dim, ndim - 1)
-            steps = frames.shape[ndim - 1]
             cur = frames.reshape(-1, *frames.shape[-3:])
             ref_idx = torch.arange(cur.shape[0], dtype=torch.int64) - 1
             ref_idx[starts.movedim(time_dim, ndim - 1).reshape(-1).cpu()] = -1
-            ref_idx[::steps] = -1
             out, mask = self._augment(in_key, cur, cur, ref_idx)
             batch = frames.shape[:ndim]
             out = out.view(*batch, *out.shape[1:]).movedim(ndim - 1, time_dim)
@@ -300,6 +298,7 @@ class MotionMaskAugment(Transform):
     def _episode_starts(self, tensordict: TensorDictBase, time_dim: int) -> torch.Tensor:
         """Boolean ``batch_size`` tensor: True where a frame has no predecessor."""
         starts = torch.zeros(tensordict.batch_size, dtype=torch.bool, device=tensordict.device)
+        starts.narrow(time_dim, 0, 1).fill_(True)  # a segment's first frame
         init = self._get_flag(tensordict, self.init_key)
         if init is not None:
             starts = starts | init
