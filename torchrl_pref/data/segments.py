@@ -16,7 +16,14 @@ class _Episode:
     writes: list[torch.Tensor] = field(default_factory=list)  # global write index per step
 
     def indices(self) -> torch.Tensor:
-        return torch.cat(self.writes) if self.writes else torch.empty(0, dtype=torch.long)
+        """All write indices, in order; the pieces are joined once, not on every call."""
+        if len(self.writes) > 1:
+            self.writes = [torch.cat(self.writes)]
+        return self.writes[0] if self.writes else torch.empty(0, dtype=torch.long)
+
+    def ended_before(self, write: int) -> bool:
+        """Whether every step of this (non-empty) episode was written before ``write``."""
+        return bool(self.writes) and int(self.writes[-1][-1]) < write
 
 
 class TrajectoryStore:
@@ -153,8 +160,7 @@ class TrajectoryStore:
         oldest = self._oldest_valid()
         open_episodes = set(self._stream_episode.values())
         for episode in list(self._episodes):
-            indices = self._episodes[episode].indices()
-            if indices.numel() and indices[-1] < oldest and episode not in open_episodes:
+            if self._episodes[episode].ended_before(oldest) and episode not in open_episodes:
                 del self._episodes[episode]
 
     def dumps(self, path: str | Path) -> None:
