@@ -112,8 +112,9 @@ def feedback_round(cfg, store, ensemble, selector, teacher, buffer, mean_return)
     candidates = TensorDict(
         segments=segments.reshape(n_candidates, 2, length), batch_size=[n_candidates]
     )
-    if selector.informed:
+    if selector.reads_probs:
         candidates["member_probs"] = member_preference_probs(ensemble, candidates)
+    if selector.reads_features:
         candidates["features"] = pair_features(candidates, ("segments", "observation"))
     queries = candidates[selector.select(candidates, k)]
     teacher.update_thresholds(mean_return, length, episode_length(cfg))

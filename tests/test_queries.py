@@ -18,7 +18,7 @@ from torchrl_pref import (
     member_preference_probs,
     pair_features,
 )
-from torchrl_pref.queries import k_center_greedy
+from torchrl_pref.queries import SELECTORS, k_center_greedy
 
 
 def clustered(n_per=10, centers=((0, 0), (10, 0), (0, 10), (10, 10)), seed=0):
@@ -109,3 +109,17 @@ def test_make_selector_and_errors():
         KCenterSelector().select(TensorDict(batch_size=[3]), 1)
     with pytest.raises(ValueError, match="large_batch"):
         EntropySelector(large_batch=0)
+
+
+@pytest.mark.parametrize("name", sorted(SELECTORS))
+def test_selectors_need_only_what_they_declare(name):
+    """Callers compute only the entries a selector declares it reads."""
+    selector = make_selector(name)
+    candidates = TensorDict(batch_size=[40])
+    if selector.reads_probs:
+        candidates["member_probs"] = torch.rand(40, 3)
+    if selector.reads_features:
+        candidates["features"] = clustered()
+    picks = selector.select(candidates, 4)
+    assert picks.unique().numel() == 4
+    assert selector.informed == (name != "uniform")

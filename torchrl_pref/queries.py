@@ -90,7 +90,10 @@ class QuerySelector(abc.ABC):
         features_key: candidates' k-center features ``[N, D]``.
     """
 
-    informed = True
+    #: Whether :meth:`select` reads ``probs_key`` / ``features_key``: callers compute
+    #: only what the selector reads (the probabilities cost a forward of every candidate).
+    reads_probs = False
+    reads_features = False
 
     def __init__(
         self,
@@ -103,6 +106,11 @@ class QuerySelector(abc.ABC):
         self.large_batch = large_batch
         self.probs_key = probs_key
         self.features_key = features_key
+
+    @property
+    def informed(self) -> bool:
+        """Whether the selector scores candidates (and so oversamples them)."""
+        return self.reads_probs or self.reads_features
 
     def num_candidates(self, k: int) -> int:
         return k * self.large_batch if self.informed else k
@@ -139,8 +147,6 @@ class UniformSelector(QuerySelector):
         torch.Size([3])
     """
 
-    informed = False
-
     def __init__(self, seed: int | None = None, **kwargs) -> None:
         super().__init__(**kwargs)
         self.generator = torch.Generator()
@@ -163,8 +169,15 @@ class DisagreementSelector(QuerySelector):
         tensor([1])
     """
 
+    reads_probs = True
+
     def select(self, candidates, k, labelled=None):
-        return _top_k(self._probs(candidates).std(-1, unbiased=False), k)
+        return _top_k(preference_disagreement(self._probs(candidates)), k)
+
+
+def preference_disagreement(probs: torch.Tensor) -> torch.Tensor:
+    """Std over members of ``P[1 > 0]``, ``[N]``."""
+    return probs.std(-1, unbiased=False)
 
 
 def preference_entropy(probs: torch.Tensor) -> torch.Tensor:
@@ -184,6 +197,8 @@ class EntropySelector(QuerySelector):
         tensor([1])
     """
 
+    reads_probs = True
+
     def select(self, candidates, k, labelled=None):
         return _top_k(preference_entropy(self._probs(candidates)), k)
 
@@ -200,6 +215,8 @@ class KCenterSelector(QuerySelector):
         [0, 1]
     """
 
+    reads_features = True
+
     def _centers(self, labelled):
         if labelled is None or labelled.batch_size[0] == 0:
             return None
@@ -212,6 +229,8 @@ class KCenterSelector(QuerySelector):
 
 class _KCenterAfterScore(KCenterSelector):
     """Keep the better-scored half of the candidates, then k-center among them (B-Pref)."""
+
+    reads_probs = True
 
     def _scores(self, candidates) -> torch.Tensor:
         raise NotImplementedError
@@ -228,7 +247,7 @@ class KCenterDisagreementSelector(_KCenterAfterScore):
     """k-center among the half of the candidates with the largest disagreement."""
 
     def _scores(self, candidates):
-        return self._probs(candidates).std(-1, unbiased=False)
+        return preference_disagreement(self._probs(candidates))
 
 
 class KCenterEntropySelector(_KCenterAfterScore):
