@@ -116,15 +116,13 @@ def make_sac_optimizers(cfg: DictConfig, loss: SACLoss) -> dict[str, torch.optim
 
 def reset_critic(loss: SACLoss) -> None:
     """Fresh Q-networks (and targets), as PEBBLE does after unsupervised pre-training."""
-    for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
-        for key, value in params.flatten_keys().items():
-            with torch.no_grad():
-                if key.endswith("weight"):
-                    for net in range(value.shape[0]):
-                        nn.init.kaiming_uniform_(value[net], a=5**0.5)
-                else:
-                    value.zero_()
     with torch.no_grad():
+        for key, value in loss.qvalue_network_params.flatten_keys().items():
+            if key.endswith("weight"):
+                for net in range(value.shape[0]):
+                    nn.init.kaiming_uniform_(value[net], a=5**0.5)
+            else:
+                value.zero_()
         loss.target_qvalue_network_params.update_(loss.qvalue_network_params)
 
 

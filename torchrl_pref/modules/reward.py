@@ -229,7 +229,7 @@ class RewardEnsemble(nn.Module):
     @staticmethod
     def std(rewards: torch.Tensor) -> torch.Tensor:
         """Disagreement between members, the std over the last (member) dim."""
-        return rewards.std(-1, unbiased=False) if rewards.shape[-1] > 1 else rewards[..., 0] * 0
+        return rewards.std(-1, unbiased=False)  # 0, not NaN, for a single member
 
 
 class RewardModel(TensorDictModuleBase):

@@ -181,8 +181,6 @@ class PreferenceLoss(LossModule):
 
     def _reduce(self, values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
         """Reduce per-pair, per-member values ``[..., E]`` (pairs first) with pair weights."""
-        if self.reduction == "none":
-            return values
         members = values.shape[-1]
         flat = values.reshape(-1, members)
         w = weights.reshape(-1, members)
