@@ -15,7 +15,8 @@ _META = "meta.json"
 _DATA = "data"
 
 
-def _fsync_dir(path: Path) -> None:
+def _fsync(path: Path) -> None:
+    """Flush a file's or a directory's entries to disk."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -110,7 +111,7 @@ class PreferenceBuffer:
                 os.fsync(f.fileno())
         os.replace(tmp, self.directory / _META)
         if self.sync:
-            _fsync_dir(self.directory)
+            _fsync(self.directory)
 
     def _allocate(self, pair: TensorDictBase) -> None:
         # Leftovers of a first append that crashed before its commit.
@@ -121,11 +122,7 @@ class PreferenceBuffer:
 
     def _sync_data(self) -> None:
         for path in (self.directory / _DATA).rglob("*.memmap"):
-            fd = os.open(path, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
+            _fsync(path)
 
     def extend(self, pairs: TensorDictBase) -> None:
         """Append labelled pairs ``[B]`` (``label`` in [0, 1]) in one atomic commit."""
