@@ -10,7 +10,8 @@ Phases, as in PEBBLE (Lee et al., 2021):
    invariance loss) and relabel the SAC buffer with the learned reward.
 
 The critic is reset after pre-training (``optim.critic_reset``). The policy sees the
-state; the reward model always sees pixels. Run::
+state (``policy.obs=state``, the CPU default) or the pixels (``policy.obs=pixels``: a
+DrQ encoder outside ``SACLoss``, random shifts); the reward model always sees pixels. Run::
 
     python recipes/pebble_aug.py collector.total_frames=20000 reward.augment=false
 """
@@ -43,6 +44,7 @@ from utils import (
     load_checkpoint,
     log_metrics,
     make_collector,
+    make_entropy_encoder,
     make_environment,
     make_logger,
     make_loss_module,
@@ -63,9 +65,16 @@ from utils import (
     transitions,
 )
 
-from torchrl_pref import member_preference_probs, pair_features
+from torchrl_pref import (
+    HumanTeacher,
+    SimulatedTeacher,
+    member_preference_probs,
+    pair_features,
+    random_shift,
+)
 from torchrl_pref.envs import seed_everything
 from torchrl_pref.exploration import StateEntropyReward
+from torchrl_pref.video import write_query_clip
 
 
 @torch.no_grad()
@@ -117,11 +126,41 @@ def feedback_round(cfg, store, ensemble, selector, teacher, buffer, mean_return)
     if selector.reads_features:
         candidates["features"] = pair_features(candidates, ("segments", "observation"))
     queries = candidates[selector.select(candidates, k)]
-    teacher.update_thresholds(mean_return, length, episode_length(cfg))
+    if isinstance(teacher, SimulatedTeacher):
+        teacher.update_thresholds(mean_return, length, episode_length(cfg))
     labels, answered = teacher.label(queries)
     queries["label"] = labels
-    buffer.extend(queries[answered].exclude("member_probs", "features"))
-    return {f"feedback/{name}": value for name, value in teacher.counts.as_dict().items()}
+    teacher.committed(buffer.extend(queries[answered].exclude("member_probs", "features")))
+    return queries, {f"feedback/{name}": v for name, v in teacher.counts.as_dict().items()}
+
+
+def recover_labels(teacher, buffer) -> int:
+    """Move answers the teacher holds but the buffer lacks (a killed run, offline labelling)."""
+    moved = 0
+    while (pairs := teacher.recover()) is not None:
+        teacher.committed(buffer.extend(pairs))
+        moved += pairs.batch_size[0]
+    return moved
+
+
+def save_query_clips(cfg, queries, round_index: int, logger) -> list[Path]:
+    """The round's first ``logger.query_videos`` queries as side-by-side mp4 clips.
+
+    Written under ``run_dir/queries``; a wandb logger also gets them as videos.
+    """
+    paths = []
+    for i in range(min(cfg.logger.query_videos, queries.shape[0])):
+        label = queries["label"][i].item()
+        name = f"round{round_index:03d}_pair{i}_label{label:g}.mp4"
+        pixels = queries["segments", "pixels"][i]
+        paths.append(write_query_clip(pixels, Path(cfg.run_dir) / "queries" / name))
+    if paths and cfg.logger.backend == "wandb":
+        import wandb
+
+        logger.experiment.log(
+            {f"queries/pair{i}": wandb.Video(str(p), format="mp4") for i, p in enumerate(paths)}
+        )
+    return paths
 
 
 def train_reward(cfg, buffer, pref_loss, optimizer) -> dict:
@@ -144,16 +183,66 @@ def train_reward(cfg, buffer, pref_loss, optimizer) -> dict:
     return result
 
 
-def sac_update(loss, optimizers, target_updater, batch) -> dict:
-    out = loss(batch)
-    total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+@torch.no_grad()
+def evaluate_reward(cfg, store, ensemble, num_pairs: int) -> dict:
+    """Preference accuracy of the learned reward on fresh pairs, against the true reward.
+
+    ``reward/heldout_accuracy``: pairs whose true returns differ by more than 1% of
+    their spread; ``reward/heldout_goal_accuracy``: pairs where exactly one segment
+    reaches the goal (the flag; sweep-into's success), which should rank first.
+    """
+    length = cfg.pebble.segment
+    segments = store.sample_segments(2 * num_pairs, length).reshape(num_pairs, 2, length)
+    true = segments["true_reward"].sum(-1)
+    flat = segments.reshape(-1)
+    action = flat["action"] if ensemble.action_dim else None
+    learned = ensemble(flat["pixels"], action).mean(-1).reshape(num_pairs, 2, length).sum(-1)
+    gap = true[:, 1] - true[:, 0]
+    agree = (learned[:, 1] - learned[:, 0]).sign() == gap.sign()
+    decided = gap.abs() > 0.01 * (true.max() - true.min()).clamp_min(1e-8)
+    out = {}
+    if decided.any():
+        out["reward/heldout_accuracy"] = agree[decided].float().mean().item()
+    goal = segments["goal"].any(-1)
+    one_goal = goal[:, 0] != goal[:, 1]
+    if one_goal.any():
+        ranks_goal_first = (learned[:, 1] > learned[:, 0]) == goal[:, 1]
+        out["reward/heldout_goal_accuracy"] = ranks_goal_first[one_goal].float().mean().item()
+        out["reward/heldout_goal_pairs"] = int(one_goal.sum())
+    return out
+
+
+def pixel_sac_losses(loss, encoder, batch) -> tuple[torch.Tensor, ...]:
+    """SAC's losses for a pixel policy, with the encoder outside ``SACLoss`` (DrQ-v2 style).
+
+    Both frames are randomly shifted; the critic's loss trains the encoder, the actor
+    reads detached features, and the target reads the encoder's features without
+    gradient.
+    """
+    net = encoder.module
+    batch["embedding"] = net(random_shift(batch["pixels"]))
+    with torch.no_grad():
+        batch["next", "embedding"] = net(random_shift(batch["next", "pixels"]))
+    loss_qvalue, _ = loss.qvalue_v2_loss(batch)
+    detached = TensorDict(embedding=batch["embedding"].detach(), batch_size=batch.batch_size)
+    loss_actor, metadata = loss.actor_loss(detached)
+    loss_alpha = loss.alpha_loss(metadata["log_prob"]).mean()
+    return loss_actor, loss_qvalue, loss_alpha
+
+
+def sac_update(loss, optimizers, target_updater, batch, encoder=None) -> dict:
+    if encoder is None:
+        out = loss(batch)
+        losses = out["loss_actor"], out["loss_qvalue"], out["loss_alpha"]
+    else:
+        losses = pixel_sac_losses(loss, encoder, batch)
     for optimizer in optimizers.values():
         optimizer.zero_grad()
-    total.backward()
+    sum(losses).backward()
     for optimizer in optimizers.values():
         optimizer.step()
     target_updater.step()
-    return {"train/loss_qvalue": out["loss_qvalue"].item(), "train/alpha": out["alpha"].item()}
+    return {"train/loss_qvalue": losses[1].item(), "train/alpha": loss.log_alpha.exp().item()}
 
 
 class StopRequest:
@@ -177,16 +266,18 @@ def main(cfg: DictConfig) -> None:
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
     train_env, eval_env = make_environment(cfg), make_environment(cfg, seed_offset=1000)
-    actor, qvalue = make_sac_agent(cfg, train_env)
+    policy, actor, qvalue, encoder = make_sac_agent(cfg, train_env)
+    entropy_encoder = make_entropy_encoder(cfg, train_env)
+    entropy_key = ("next", "observation") if encoder is None else ("next", "entropy_features")
     loss, target_updater = make_loss_module(cfg, actor, qvalue)
-    optimizers = make_sac_optimizers(cfg, loss)
+    optimizers = make_sac_optimizers(cfg, loss, encoder)
     rb, store = make_replay_buffer(cfg), make_trajectory_store(cfg)
     ensemble = make_reward_model(cfg, train_env)
     pref_loss = make_preference_loss(cfg, ensemble)
     reward_optim = torch.optim.Adam(ensemble.parameters(), lr=cfg.reward.lr)
     buffer, teacher = make_preference_buffer(cfg), make_teacher(cfg)
     first_selector, selector = make_selectors(cfg)
-    entropy = StateEntropyReward(k=cfg.pebble.knn_k)
+    entropy = StateEntropyReward(k=cfg.pebble.knn_k, standardise=cfg.pebble.entropy_standardise)
     logger = make_logger(cfg)
 
     loop = {
@@ -201,6 +292,8 @@ def main(cfg: DictConfig) -> None:
     if cfg.resume:
         saved = load_checkpoint(run_dir, rb, store)
         loss.load_state_dict(saved["loss"])
+        if encoder is not None:
+            encoder.load_state_dict(saved["encoder"])
         for name, optimizer in optimizers.items():
             optimizer.load_state_dict(saved["optimizers"][name])
         ensemble.load_state_dict(saved["ensemble"])
@@ -215,6 +308,7 @@ def main(cfg: DictConfig) -> None:
     def checkpoint() -> None:
         state = {
             "loss": loss.state_dict(),
+            "encoder": None if encoder is None else encoder.state_dict(),
             "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
             "ensemble": ensemble.state_dict(),
             "reward_optim": reward_optim.state_dict(),
@@ -235,10 +329,14 @@ def main(cfg: DictConfig) -> None:
     collector = make_collector(
         cfg,
         train_env,
-        actor,
+        policy,
         total_frames=remaining,
         random_frames=max(0, seed_end - loop["frames"]),
     )
+    if isinstance(teacher, HumanTeacher):
+        teacher.set_status(f"pre-training; the first queries come at frame {pretrain_end}")
+        teacher.set_budget(teacher.counts.asked, cfg.pebble.max_feedback)
+        print(f"labelling page: {teacher.url or 'served apart (teacher.serve=false)'}")
     stop = StopRequest()
     running = None  # an episode in progress is not carried over a resume
     start = time.perf_counter()
@@ -250,8 +348,8 @@ def main(cfg: DictConfig) -> None:
         frames = loop["frames"]
         bar.update(data.numel())
         metrics = {}
-        store.extend(segment_steps(data))
-        steps = transitions(data)
+        store.extend(segment_steps(data, first_step=frames - data.numel()))
+        steps = transitions(data, pixels=encoder is not None, entropy_encoder=entropy_encoder)
         steps["reward"] = (
             learned_reward(ensemble, data["next", "pixels"], data["action"])
             if loop["rounds"]
@@ -273,7 +371,7 @@ def main(cfg: DictConfig) -> None:
             metrics.update(
                 {
                     f"{k}_after_pretraining": v
-                    for k, v in evaluate(eval_env, actor, cfg.eval.episodes).items()
+                    for k, v in evaluate(eval_env, policy, cfg.eval.episodes).items()
                 }
             )
             if cfg.optim.critic_reset:
@@ -283,37 +381,49 @@ def main(cfg: DictConfig) -> None:
         rounds = loop["rounds"]
         due = rounds == 0 or frames - loop["last_round"] >= cfg.pebble.num_interact
         if frames >= pretrain_end and budget_left and due:
+            recovered = recover_labels(teacher, buffer)
+            if recovered:
+                print(f"{recovered} answers given while the run was away added to the buffer")
             recent = loop["episode_returns"][-10:] or [0.0]
-            metrics.update(
-                feedback_round(
-                    cfg,
-                    store,
-                    ensemble,
-                    first_selector if rounds == 0 else selector,
-                    teacher,
-                    buffer,
-                    sum(recent) / len(recent),
-                )
+            queries, counts = feedback_round(
+                cfg,
+                store,
+                ensemble,
+                first_selector if rounds == 0 else selector,
+                teacher,
+                buffer,
+                sum(recent) / len(recent),
             )
+            metrics.update(counts)
+            save_query_clips(cfg, queries, rounds, logger)
             if len(buffer):
                 metrics.update(train_reward(cfg, buffer, pref_loss, reward_optim))
+                metrics.update(evaluate_reward(cfg, store, ensemble, cfg.reward.heldout_pairs))
                 metrics["time/relabel"] = relabel(rb, store, ensemble)
             loop["rounds"], loop["last_round"] = rounds + 1, frames
+            if isinstance(teacher, HumanTeacher):
+                teacher.set_budget(teacher.counts.asked, cfg.pebble.max_feedback)
+                teacher.set_status(
+                    f"collecting experience; the next queries come near frame "
+                    f"{frames + cfg.pebble.num_interact} of {cfg.collector.total_frames}"
+                )
 
         if frames >= seed_end:
             for _ in range(max(1, int(data.numel() * cfg.optim.utd_ratio))):
                 batch = rb.sample()
                 if frames < pretrain_end:
                     # a view of the stored states only (not a copy of every frame)
-                    reference = rb.storage._storage["next", "observation"][: len(rb)]
-                    reward = entropy(batch["next", "observation"], reference).unsqueeze(-1)
+                    reference = rb.storage._storage[entropy_key][: len(rb)]
+                    reward = entropy(batch[entropy_key], reference).unsqueeze(-1)
                 else:
                     reward = batch["reward"]
                 batch.set(("next", "reward"), reward)
-                metrics.update(sac_update(loss, optimizers, target_updater, batch))
+                if encoder is not None:  # the frame after the action lives in the store
+                    batch["next", "pixels"] = store.storage._storage["pixels"][batch["index"]]
+                metrics.update(sac_update(loss, optimizers, target_updater, batch, encoder))
 
         if frames >= loop["next_eval"]:
-            evaluation = evaluate(eval_env, actor, cfg.eval.episodes)
+            evaluation = evaluate(eval_env, policy, cfg.eval.episodes)
             loop["best_eval"] = max(loop["best_eval"] or -math.inf, evaluation["eval/return"])
             metrics.update(evaluation)
             loop["next_eval"] += cfg.eval.interval
@@ -328,6 +438,9 @@ def main(cfg: DictConfig) -> None:
             break
     bar.close()
     collector.shutdown()
+    if isinstance(teacher, HumanTeacher):
+        teacher.set_status("the run has finished")
+        teacher.close()
     if not stop.requested:
         checkpoint()
     summary = {

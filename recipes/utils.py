@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -21,15 +21,19 @@ from torchrl.objectives import SACLoss, SoftUpdate
 from torchrl.record.loggers import get_logger
 
 from torchrl_pref import (
+    HumanTeacher,
     MotionMaskAugment,
+    PixelEncoder,
     PreferenceBuffer,
     PreferenceLoss,
     RewardEnsemble,
     SimulatedTeacher,
+    Teacher,
     TrajectoryStore,
     make_selector,
 )
 from torchrl_pref.envs import EPISODE_LENGTHS, make_env
+from torchrl_pref.exploration import HeldRandomPolicy
 
 # ----------------------------------------------------------------------------- envs
 
@@ -53,23 +57,34 @@ def episode_length(cfg: DictConfig) -> int:
 # ---------------------------------------------------------------------------- agent
 
 
-def make_sac_agent(cfg: DictConfig, env) -> tuple[ProbabilisticActor, ValueOperator]:
-    """Tanh-Gaussian actor and Q-network on the low-dimensional state."""
-    if cfg.policy.obs != "state":
-        raise NotImplementedError(
-            "policy.obs=pixels (a DrQ encoder outside SACLoss) is not built yet; "
-            "use policy.obs=state."
-        )
+def make_sac_agent(cfg: DictConfig, env):
+    """The SAC networks: ``(policy, actor, qvalue, encoder)``.
+
+    ``policy.obs=state``: actor and Q-network read ``observation``; ``encoder`` is None
+    and ``policy`` is the actor. ``policy.obs=pixels``: a DrQ encoder maps ``pixels``
+    to ``embedding``, which actor and Q-network read; it stays outside ``SACLoss``
+    (inside, it would be copied into every Q-network and the target) and
+    ``policy`` chains it before the actor, for the collector and the evaluation.
+    """
+    if cfg.policy.obs not in ("state", "pixels"):
+        raise ValueError(f"policy.obs must be 'state' or 'pixels', got {cfg.policy.obs!r}.")
     action_spec = env.action_spec_unbatched
-    obs_dim = env.observation_spec["observation"].shape[-1]
     act_dim = action_spec.shape[-1]
+    encoder = None
+    if cfg.policy.obs == "pixels":
+        frame_shape = tuple(env.observation_spec["pixels"].shape[-3:])
+        net = PixelEncoder(frame_shape, feature_dim=cfg.policy.feature_dim)
+        encoder = TensorDictModule(net, in_keys=["pixels"], out_keys=["embedding"])
+        obs_key, obs_dim = "embedding", cfg.policy.feature_dim
+    else:
+        obs_key, obs_dim = "observation", env.observation_spec["observation"].shape[-1]
     hidden = list(cfg.policy.hidden)
     actor_net = nn.Sequential(
         MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=hidden),
         NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
     )
     actor = ProbabilisticActor(
-        TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        TensorDictModule(actor_net, in_keys=[obs_key], out_keys=["loc", "scale"]),
         in_keys=["loc", "scale"],
         spec=action_spec,
         distribution_class=TanhNormal,
@@ -79,13 +94,25 @@ def make_sac_agent(cfg: DictConfig, env) -> tuple[ProbabilisticActor, ValueOpera
     )
     qvalue = ValueOperator(
         MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=hidden),
-        in_keys=["observation", "action"],
+        in_keys=[obs_key, "action"],
     )
+    policy = actor if encoder is None else TensorDictSequential(encoder, actor)
     with torch.no_grad():  # materialise shapes once
         td = env.fake_tensordict()
-        actor(td)
+        policy(td)
         qvalue(td)
-    return actor, qvalue
+    return policy, actor, qvalue, encoder
+
+
+def make_entropy_encoder(cfg: DictConfig, env) -> PixelEncoder | None:
+    """The fixed random encoder whose features the state entropy reads (pixel policy)."""
+    if cfg.policy.obs != "pixels":
+        return None
+    generator_state = torch.get_rng_state()
+    torch.manual_seed(cfg.seed + 12345)
+    encoder = PixelEncoder(tuple(env.observation_spec["pixels"].shape[-3:]))
+    torch.set_rng_state(generator_state)
+    return encoder.requires_grad_(False).eval()
 
 
 def make_loss_module(cfg: DictConfig, actor, qvalue) -> tuple[SACLoss, SoftUpdate]:
@@ -102,8 +129,11 @@ def make_loss_module(cfg: DictConfig, actor, qvalue) -> tuple[SACLoss, SoftUpdat
     return loss, SoftUpdate(loss, tau=cfg.optim.tau)
 
 
-def make_sac_optimizers(cfg: DictConfig, loss: SACLoss) -> dict[str, torch.optim.Optimizer]:
-    return {
+def make_sac_optimizers(
+    cfg: DictConfig, loss: SACLoss, encoder: TensorDictModule | None = None
+) -> dict[str, torch.optim.Optimizer]:
+    """Adam for actor, critic and temperature; the pixel encoder learns with the critic."""
+    optimizers = {
         "actor": torch.optim.Adam(
             loss.actor_network_params.flatten_keys().values(), lr=cfg.optim.lr
         ),
@@ -112,6 +142,9 @@ def make_sac_optimizers(cfg: DictConfig, loss: SACLoss) -> dict[str, torch.optim
         ),
         "alpha": torch.optim.Adam([loss.log_alpha], lr=cfg.optim.lr),
     }
+    if encoder is not None:
+        optimizers["encoder"] = torch.optim.Adam(encoder.parameters(), lr=cfg.optim.lr)
+    return optimizers
 
 
 def reset_critic(loss: SACLoss) -> None:
@@ -129,16 +162,53 @@ def reset_critic(loss: SACLoss) -> None:
 # ------------------------------------------------------------------------ collection
 
 
+class SeededCollector:
+    """Seed steps with held random actions, then the policy: two TorchRL collectors in turn.
+
+    TorchRL's ``init_random_frames`` draws independent uniform actions; PEBBLE's seed
+    steps are those with ``collector.random_action_repeat=1``. Held actions
+    (``HeldRandomPolicy``) explore far more in MountainCar.
+    """
+
+    def __init__(self, cfg: DictConfig, env, policy, total_frames: int, random_frames: int):
+        repeat = cfg.collector.random_action_repeat
+        random_frames = min(random_frames, total_frames)
+        self._phases = [
+            (HeldRandomPolicy(env.action_spec_unbatched, repeat=repeat), random_frames),
+            (policy, total_frames - random_frames),
+        ]
+        self._cfg, self._env = cfg, env
+        self._current: Collector | None = None
+
+    def __iter__(self):
+        for policy, frames in self._phases:
+            if frames <= 0:
+                continue
+            self._current = Collector(
+                self._env,
+                policy,
+                frames_per_batch=self._cfg.collector.frames_per_batch,
+                total_frames=frames,
+            )
+            yield from self._current
+            self._current.shutdown()
+            self._current = None
+
+    def shutdown(self) -> None:
+        if self._current is not None:
+            self._current.shutdown()
+
+
 def make_collector(
-    cfg: DictConfig, env, actor, total_frames: int | None = None, random_frames: int | None = None
-) -> Collector:
+    cfg: DictConfig, env, policy, total_frames: int | None = None, random_frames: int | None = None
+) -> SeededCollector:
     """The collector; a resumed run passes the frames and random frames still to go."""
-    return Collector(
+    return SeededCollector(
+        cfg,
         env,
-        actor,
-        frames_per_batch=cfg.collector.frames_per_batch,
+        policy,
         total_frames=cfg.collector.total_frames if total_frames is None else total_frames,
-        init_random_frames=(
+        random_frames=(
             cfg.collector.init_random_frames if random_frames is None else random_frames
         ),
     )
@@ -152,10 +222,14 @@ def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     )
 
 
-def transitions(data: TensorDictBase) -> TensorDictBase:
+def transitions(
+    data: TensorDictBase, pixels: bool = False, entropy_encoder: PixelEncoder | None = None
+) -> TensorDictBase:
     """What the SAC buffer keeps of collected steps: state, action, flags, true reward.
 
-    No frame: the trajectory store holds it, slot for slot (see ``relabel``).
+    The frame after the action stays in the trajectory store, slot for slot (see
+    ``relabel``); a pixel policy also keeps the frame before it (``pixels``) and, for
+    the state entropy, the random encoder's features of the frame after it.
     """
     out = data.select(
         "observation",
@@ -166,16 +240,34 @@ def transitions(data: TensorDictBase) -> TensorDictBase:
         ("next", "truncated"),
     )
     out["true_reward"] = data["next", "reward"]
+    if pixels:
+        out["pixels"] = data["pixels"]
+    if entropy_encoder is not None:
+        with torch.no_grad():
+            out["next", "entropy_features"] = entropy_encoder(data["next", "pixels"])
     return out
 
 
-def segment_steps(data: TensorDictBase) -> TensorDictBase:
-    """What the trajectory store keeps for queries: frame after the action, action, true reward."""
+def segment_steps(data: TensorDictBase, first_step: int) -> TensorDictBase:
+    """What the trajectory store keeps for queries: frame after the action, action, true reward.
+
+    ``step_id`` numbers the run's steps from ``first_step`` (names segments in exports).
+    """
     out = data.select("action", "is_init", ("next", "done"))
+    out["step_id"] = torch.arange(first_step, first_step + data.numel()).reshape(data.shape)
     out["pixels"] = data["next", "pixels"]
     out["observation"] = data["next", "observation"]
     out["true_reward"] = data["next", "reward"].squeeze(-1)
+    out["goal"] = reached_goal(data)
     return out
+
+
+def reached_goal(data: TensorDictBase) -> torch.Tensor:
+    """Per step: the task was achieved (Meta-World's ``success``; else termination, which
+    in MountainCar means the flag). All False for tasks without a goal (quadruped-walk)."""
+    if ("next", "success") in data.keys(True):
+        return data["next", "success"].reshape(data.shape).bool()
+    return data["next", "terminated"].reshape(data.shape).bool()
 
 
 # ---------------------------------------------------------------------- reward learning
@@ -203,8 +295,22 @@ def make_preference_buffer(cfg: DictConfig) -> PreferenceBuffer:
     return PreferenceBuffer(path, capacity=max(cfg.pebble.max_feedback, 1))
 
 
-def make_teacher(cfg: DictConfig) -> SimulatedTeacher:
-    return SimulatedTeacher.from_preset(cfg.teacher.preset, seed=cfg.seed)
+def make_teacher(cfg: DictConfig) -> Teacher:
+    """``teacher=simulated`` (B-Pref presets, the default) or ``teacher=human`` (browser)."""
+    t = cfg.teacher
+    if t.kind == "human":
+        return HumanTeacher(
+            Path(cfg.run_dir) / "human",
+            timeout_s=t.timeout_s,
+            answers_per_query=t.answers_per_query,
+            host=t.host,
+            port=t.port,
+            token=t.token,
+            serve=t.serve,
+        )
+    if t.kind != "simulated":
+        raise ValueError(f"teacher.kind must be 'simulated' or 'human', got {t.kind!r}.")
+    return SimulatedTeacher.from_preset(t.preset, seed=cfg.seed, equal_threshold=t.equal_threshold)
 
 
 def make_selectors(cfg: DictConfig):

@@ -51,3 +51,17 @@ def test_equal_distances_stay_finite():
 def test_bad_k():
     with pytest.raises(ValueError, match="k must be"):
         StateEntropyReward(k=0)
+
+
+def test_standardise_gives_each_dimension_equal_weight():
+    # dimension 1 is 100x smaller: raw distances ignore it, standardised ones do not
+    reference = torch.stack([torch.linspace(0, 1, 11), torch.linspace(0, 0.01, 11)], -1)
+    far_in_small_dim = torch.tensor([[0.5, 0.01], [0.5, 0.005]])
+    raw = StateEntropyReward(k=1).distances(far_in_small_dim, reference)
+    scaled = StateEntropyReward(k=1, standardise=True).distances(far_in_small_dim, reference)
+    assert raw[0] < raw[1] * 1.01  # raw: the small dimension barely moves the distance
+    assert scaled[0] > scaled[1] * 1.5  # standardised, the off-diagonal point is more novel
+    expected = StateEntropyReward(k=1).distances(
+        far_in_small_dim / reference.std(0), reference / reference.std(0)
+    )
+    torch.testing.assert_close(scaled, expected)

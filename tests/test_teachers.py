@@ -89,6 +89,30 @@ def test_equal_label_and_thresholds_do_not_compound():
     assert teacher.counts.equal == 1
 
 
+def test_equal_threshold_is_a_magnitude_for_negative_returns():
+    teacher = SimulatedTeacher.from_preset("equal")
+    teacher.update_thresholds(mean_episode_return=-50.0, segment_length=10, episode_length=50)
+    assert teacher.thresholds.equal == pytest.approx(1.0)
+    rewards = torch.full((2, 2, 10), -0.1)
+    rewards[0, 1] = -0.15  # gap 0.5 < 1: equal
+    rewards[1, 1, -1] = 100.0  # the flag: decided
+    labels, mask = teacher.label(pairs_from_rewards(rewards))
+    assert labels.tolist() == [0.5, 1.0] and mask.all()
+
+
+def test_fixed_equal_threshold_ignores_the_return_scale():
+    teacher = SimulatedTeacher(equal_threshold=2.0)
+    teacher.update_thresholds(mean_episode_return=1000.0, segment_length=10, episode_length=50)
+    assert teacher.thresholds.equal == 2.0
+    rewards = torch.zeros(2, 2, 10)
+    rewards[0, 1] = 0.15  # gap 1.5 < 2: equal
+    rewards[1, 1] = 0.25  # gap 2.5: decided
+    labels, _ = teacher.label(pairs_from_rewards(rewards))
+    assert labels.tolist() == [0.5, 1.0]
+    with pytest.raises(ValueError, match="equal_threshold"):
+        SimulatedTeacher(equal_threshold=-1.0)
+
+
 def test_seeded_teachers_are_reproducible():
     a = SimulatedTeacher(beta=1.0, eps_mistake=0.2, seed=3).label(random_pairs(1000))[0]
     b = SimulatedTeacher(beta=1.0, eps_mistake=0.2, seed=3).label(random_pairs(1000))[0]

@@ -1,7 +1,13 @@
 """torchrl_pref: TorchRL components for preference-based RL from pixels."""
 
 from torchrl_pref.data import PreferenceBuffer, TrajectoryStore
-from torchrl_pref.modules import PixelRewardNet, RewardEnsemble, RewardModel
+from torchrl_pref.modules import (
+    PixelEncoder,
+    PixelRewardNet,
+    RewardEnsemble,
+    RewardModel,
+    random_shift,
+)
 from torchrl_pref.objectives import PreferenceLoss
 from torchrl_pref.queries import (
     DisagreementSelector,
@@ -15,7 +21,7 @@ from torchrl_pref.queries import (
     member_preference_probs,
     pair_features,
 )
-from torchrl_pref.teachers import FeedbackCounts, SimulatedTeacher, Teacher
+from torchrl_pref.teachers import FeedbackCounts, HumanTeacher, SimulatedTeacher, Teacher
 from torchrl_pref.transforms import MotionMaskAugment
 
 __version__ = "0.1.0"
@@ -24,10 +30,12 @@ __all__ = [
     "DisagreementSelector",
     "EntropySelector",
     "FeedbackCounts",
+    "HumanTeacher",
     "KCenterDisagreementSelector",
     "KCenterEntropySelector",
     "KCenterSelector",
     "MotionMaskAugment",
+    "PixelEncoder",
     "PixelRewardNet",
     "PreferenceBuffer",
     "PreferenceLoss",
@@ -42,4 +50,5 @@ __all__ = [
     "make_selector",
     "member_preference_probs",
     "pair_features",
+    "random_shift",
 ]

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 
 
 class StateEntropyReward:
@@ -18,6 +20,9 @@ class StateEntropyReward:
         chunk: reference states compared per step (bounds the memory of the
             distance matrix).
         momentum: of the running std estimate.
+        standardise: divide each state dimension by its std over the reference
+            first, so a dimension on a small scale (MountainCar's velocity, 20x
+            smaller than its position) counts as much as the others.
 
     Examples:
         >>> import torch
@@ -27,10 +32,13 @@ class StateEntropyReward:
         tensor([1., 1., 9.])
     """
 
-    def __init__(self, k: int = 5, chunk: int = 8192, momentum: float = 0.01) -> None:
+    def __init__(
+        self, k: int = 5, chunk: int = 8192, momentum: float = 0.01, standardise: bool = False
+    ) -> None:
         if k < 1:
             raise ValueError(f"k must be >= 1, got {k}.")
         self.k, self.chunk, self.momentum = k, chunk, momentum
+        self.standardise = standardise
         self.mean = self.std = None
 
     @torch.no_grad()
@@ -41,6 +49,9 @@ class StateEntropyReward:
         distance 0, so the (k + 1)-th smallest distance is taken, as PEBBLE does.
         """
         states, reference = states.flatten(1).float(), reference.flatten(1).float()
+        if self.standardise and reference.shape[0] > 1:
+            scale = reference.std(0).clamp_min(1e-8)
+            states, reference = states / scale, reference / scale
         kth = min(self.k + 1, reference.shape[0])
         best = None
         for start in range(0, reference.shape[0], self.chunk):
@@ -65,3 +76,58 @@ class StateEntropyReward:
         # Equal distances (a grid, a stuck agent) have std 0: floor it by the mean's scale.
         scale = torch.maximum(self.std, 1e-2 * self.mean).clamp_min(1e-8)
         return reward / scale
+
+
+class HeldRandomPolicy(TensorDictModuleBase):
+    """Uniform random actions, each held for ``repeat`` steps: temporally extended noise.
+
+    Independent uniform actions average out: in MountainCarContinuous they never
+    reached the flag in 20 episodes here, while actions held for 20 steps reached it
+    in 18 of 20 (``python`` check in docs/recipe.md). A new action is drawn every
+    ``repeat`` steps and at every episode start (``is_init``), per env of a batch.
+
+    Args:
+        action_spec: a bounded TorchRL action spec (one env's, unbatched).
+        repeat: steps each action is held; 1 is the usual uniform random policy.
+        generator: the draws' random generator (torch's global one if None).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> policy = HeldRandomPolicy(Bounded(-1.0, 1.0, (1,)), repeat=3)
+        >>> td = TensorDict(is_init=torch.tensor([True]))
+        >>> first = policy(td)["action"].clone()
+        >>> td["is_init"] = torch.tensor([False])
+        >>> [policy(td)["action"].equal(first) for _ in range(3)]  # held for 3 steps in all
+        [True, True, False]
+    """
+
+    def __init__(self, action_spec, repeat: int = 1, generator: torch.Generator | None = None):
+        super().__init__()
+        if repeat < 1:
+            raise ValueError(f"repeat must be >= 1, got {repeat}.")
+        self.action_spec, self.repeat, self.generator = action_spec, repeat, generator
+        self.in_keys, self.out_keys = ["is_init"], ["action"]
+        self._action: torch.Tensor | None = None
+        self._age: torch.Tensor | None = None
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        low = self.action_spec.space.low.to(tensordict.device)
+        high = self.action_spec.space.high.to(tensordict.device)
+        fresh = low + (high - low) * torch.rand(
+            (*batch, *low.shape),
+            generator=self.generator,
+            device=self.generator.device if self.generator is not None else None,
+        ).to(low.device)
+        if self._action is None or self._action.shape != fresh.shape:
+            self._action, self._age = fresh, torch.zeros(batch, dtype=torch.long)
+        start = tensordict.get("is_init", None)
+        redraw = self._age >= self.repeat
+        if start is not None:
+            redraw = redraw | start.reshape(batch).cpu()
+        mask = redraw.reshape(*batch, *([1] * low.ndim)).to(fresh.device)
+        self._action = torch.where(mask, fresh, self._action)
+        self._age = torch.where(redraw, 0, self._age) + 1
+        return tensordict.set("action", self._action.clone())

@@ -1,5 +1,9 @@
 # PEBBLE + motion-mask augmentation. Override anything from the command line, e.g.
 #   python recipes/pebble_aug.py reward.augment=false collector.total_frames=20000
+defaults:
+  - teacher: simulated       # teacher=human: label in the browser
+  - _self_
+
 seed: 0
 device: cpu
 run_dir: runs/${logger.exp_name}/seed${seed}
@@ -19,14 +23,16 @@ collector:
   total_frames: 30000
   frames_per_batch: 250
   init_random_frames: 1000   # seed steps with random actions
+  random_action_repeat: 1    # steps each seed action is held (1: PEBBLE's uniform actions)
 
 replay_buffer:
   size: 100000
   batch_size: 256
 
 policy:
-  obs: state                 # state (CPU default) | pixels
+  obs: state                 # state (CPU default) | pixels (DrQ encoder, random shifts)
   hidden: [256, 256]
+  feature_dim: 50            # pixel encoder's output (policy.obs=pixels)
 
 optim:
   lr: 3.0e-4
@@ -40,6 +46,7 @@ optim:
 pebble:
   unsupervised_frames: 9000  # state-entropy pre-training, after the seed steps
   knn_k: 5
+  entropy_standardise: false  # kNN on per-dimension standardised states (PEBBLE: raw)
   num_interact: 5000         # frames between feedback rounds
   max_feedback: 1000
   feedback_per_round: 100
@@ -57,9 +64,8 @@ reward:
   lr: 3.0e-4
   epochs: 50
   batch_pairs: 128
+  heldout_pairs: 256         # fresh pairs scored against the true reward after each round
 
-teacher:
-  preset: oracle             # oracle | mistake | noisy | skip | myopic | equal
 
 eval:
   interval: 5000
@@ -69,3 +75,4 @@ logger:
   backend: csv               # csv | wandb | tensorboard | none
   project: torchrl_pref
   exp_name: pebble_aug
+  query_videos: 2            # clips of each round's first queries, under run_dir/queries

@@ -124,13 +124,18 @@ class PreferenceBuffer:
         for path in (self.directory / _DATA).rglob("*.memmap"):
             _fsync(path)
 
-    def extend(self, pairs: TensorDictBase) -> None:
-        """Append labelled pairs ``[B]`` (``label`` in [0, 1]) in one atomic commit."""
+    def extend(self, pairs: TensorDictBase) -> torch.Tensor:
+        """Append labelled pairs ``[B]`` (``label`` in [0, 1]) in one atomic commit.
+
+        Returns:
+            The pairs' append numbers (0 for the first pair ever appended), which
+            a human teacher records to link its answers to the buffer.
+        """
         if pairs.batch_dims != 1:
             raise ValueError(f"pairs must have batch [B], got {tuple(pairs.batch_size)}.")
         n = pairs.batch_size[0]
         if n == 0:
-            return
+            return torch.empty(0, dtype=torch.long)
         if n > self.capacity:
             raise ValueError(f"cannot append {n} pairs to a buffer of capacity {self.capacity}.")
         label = pairs.get("label", None)
@@ -158,6 +163,7 @@ class PreferenceBuffer:
             self._sync_data()
         self._end += n
         self._commit()
+        return torch.arange(self._end - n, self._end)
 
     def _slots(self, positions: torch.Tensor) -> torch.Tensor:
         return (self._start + positions) % self.num_slots

@@ -1,5 +1,6 @@
 """Neural network modules of torchrl_pref."""
 
+from torchrl_pref.modules.encoder import PixelEncoder, random_shift
 from torchrl_pref.modules.reward import PixelRewardNet, RewardEnsemble, RewardModel
 
-__all__ = ["PixelRewardNet", "RewardEnsemble", "RewardModel"]
+__all__ = ["PixelEncoder", "PixelRewardNet", "RewardEnsemble", "RewardModel", "random_shift"]

@@ -49,3 +49,13 @@ class Teacher(abc.ABC):
     @abc.abstractmethod
     def label(self, pairs: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """Labels ``[B]`` and the answered mask ``[B]`` for ``pairs``."""
+
+    def committed(self, slots: torch.Tensor) -> None:  # noqa: B027  (optional hook)
+        """The answered pairs of the last ``label`` (or ``recover``) call, in order, went to
+        these preference-buffer append numbers. A teacher that keeps its own records
+        (a human teacher's database) links them; others need not."""
+
+    def recover(self) -> TensorDictBase | None:
+        """Answered pairs that never reached the preference buffer (a run killed while a
+        round was open, or labels given offline), with their ``label``; None if none."""
+        return None

@@ -55,6 +55,8 @@ class SimulatedTeacher(Teacher):
         eps_mistake: probability of flipping a decided label.
         eps_skip: skip threshold as a fraction of the margin.
         eps_equal: equal threshold as a fraction of the margin.
+        equal_threshold: a fixed equal threshold on ``|R0 - R1|`` instead of the scaled
+            one (a teacher who cannot tell returns apart by less than this).
         reward_key: true per-step rewards ``[B, 2, T]`` or ``[B, 2, T, 1]``.
         seed: seed of the teacher's own random generator.
 
@@ -76,6 +78,7 @@ class SimulatedTeacher(Teacher):
         eps_mistake: float = 0.0,
         eps_skip: float = 0.0,
         eps_equal: float = 0.0,
+        equal_threshold: float | None = None,
         reward_key: NestedKey = ("segments", "true_reward"),
         seed: int | None = None,
     ) -> None:
@@ -88,13 +91,16 @@ class SimulatedTeacher(Teacher):
         ):
             if not 0 <= value <= 1:
                 raise ValueError(f"{name} must lie in [0, 1], got {value}.")
+        if equal_threshold is not None and equal_threshold < 0:
+            raise ValueError(f"equal_threshold must be >= 0, got {equal_threshold}.")
         self.beta = float(beta)
         self.gamma = float(gamma)
         self.eps_mistake = float(eps_mistake)
         self.eps_skip = float(eps_skip)
         self.eps_equal = float(eps_equal)
         self.reward_key = reward_key
-        self.thresholds = _Thresholds()
+        self.equal_threshold = equal_threshold
+        self.thresholds = _Thresholds(equal=equal_threshold or 0.0)
         self.counts = FeedbackCounts()
         self.generator = torch.Generator()
         if seed is not None:
@@ -116,7 +122,10 @@ class SimulatedTeacher(Teacher):
     ) -> None:
         """Rescale the skip / equal thresholds to the recent mean true episode return."""
         margin = float(mean_episode_return) * segment_length / episode_length
-        self.thresholds = _Thresholds(skip=margin * self.eps_skip, equal=margin * self.eps_equal)
+        equal = abs(margin) * self.eps_equal
+        if self.equal_threshold is not None:
+            equal = self.equal_threshold
+        self.thresholds = _Thresholds(skip=margin * self.eps_skip, equal=equal)
 
     def state_dict(self) -> dict:
         """Counters, thresholds and RNG state, for checkpoints."""

@@ -1,0 +1,60 @@
+import numpy as np
+import pytest
+import torch
+
+from torchrl_pref.video import pair_frames, write_mp4, write_query_clip
+
+
+def test_pair_frames_scales_by_repetition_and_places_the_segments_side_by_side():
+    pixels = torch.zeros(2, 3, 1, 5, 5, dtype=torch.uint8)
+    pixels[0, :, 0, 2, 3] = 200  # one bright pixel in the left segment
+    pixels[1, 1, 0, 0, 0] = 90  # one in the right segment, at step 1
+    clip = pair_frames(pixels, scale=3, gap=2)
+    assert clip.shape == (3, 16, 32, 3)  # 15 + 1 row of padding; 15 + 2 + 15 = 32 columns
+    assert (clip[:, 6:9, 9:12] == 200).all()  # the pixel became a sharp 3x3 block
+    assert clip[:, 6:9, 9:12].sum() == clip[:, :15, :15].sum()  # and nothing else is bright
+    assert (clip[:, :15, 15:17] == 255).all() and (clip[:, 15] == 255).all()
+    assert (clip[1, 0:3, 17:20] == 90).all() and (clip[0, 0:3, 17:20] == 0).all()
+
+
+def test_pair_frames_keeps_rgb_channels():
+    pixels = torch.zeros(2, 1, 3, 4, 4, dtype=torch.uint8)
+    pixels[:, :, 0] = 255  # red
+    clip = pair_frames(pixels, scale=1, gap=0)
+    assert (clip[..., 0] == 255).all() and (clip[..., 1:] == 0).all()
+
+
+@pytest.mark.parametrize(
+    "pixels, match",
+    [
+        (torch.zeros(3, 2, 1, 4, 4, dtype=torch.uint8), r"\[2, T, C, H, W\]"),
+        (torch.zeros(2, 2, 2, 4, 4, dtype=torch.uint8), "C = 1 or 3"),
+        (torch.zeros(2, 2, 1, 4, 4), "uint8"),
+    ],
+)
+def test_pair_frames_rejects_bad_input(pixels, match):
+    with pytest.raises(ValueError, match=match):
+        pair_frames(pixels)
+
+
+def test_clip_is_h264_and_decodes_to_the_frames_written(tmp_path):
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
+    pixels = torch.zeros(2, 12, 1, 16, 16, dtype=torch.uint8)
+    for t in range(12):  # a bright bar moving right in the left clip
+        pixels[0, t, 0, :, t] = 255
+    path = write_query_clip(pixels, tmp_path / "q.mp4", fps=10, scale=2)
+    reader = imageio_ffmpeg.read_frames(str(path))
+    meta = next(reader)
+    frames = [
+        np.frombuffer(f, np.uint8).reshape(meta["size"][1], meta["size"][0], 3) for f in reader
+    ]
+    assert meta["codec"] == "h264" and meta["fps"] == 10 and len(frames) == 12
+    expected = pair_frames(pixels, scale=2)
+    for got, want in zip(frames, expected, strict=True):
+        assert np.abs(got.astype(int) - want.astype(int)).mean() < 8  # lossy, but the same picture
+    assert not list(tmp_path.glob(".*tmp*"))  # written beside and moved into place
+
+
+def test_write_mp4_rejects_odd_sizes(tmp_path):
+    with pytest.raises(ValueError, match="even"):
+        write_mp4(np.zeros((2, 5, 6, 3), np.uint8), tmp_path / "x.mp4")

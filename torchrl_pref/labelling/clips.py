@@ -1,0 +1,72 @@
+"""The frames of published queries on disk, and their clips rendered once, on demand."""
+
+from __future__ import annotations
+
+import os
+import threading
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_pref.video import write_query_clip
+
+
+class QueryArchive:
+    """Each round's query pairs saved whole, and an mp4 clip per query made when first asked.
+
+    Paths come from the integer round and query ids only, never from request text.
+
+    Args:
+        root: directory holding ``round_XXXXX.pt`` and ``clips/``.
+        fps: clip frame rate.
+        scale: how many screen pixels per frame pixel (no interpolation).
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> archive = QueryArchive(tempfile.mkdtemp())
+        >>> pixels = torch.zeros(3, 2, 4, 1, 16, 16, dtype=torch.uint8)
+        >>> archive.save_round(0, TensorDict({("segments", "pixels"): pixels}, [3]))
+        >>> archive.clip(query_id=7, round_index=0, position=2).name
+        '7.mp4'
+    """
+
+    def __init__(self, root: str | Path, fps: int = 15, scale: int = 4) -> None:
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        (self.root / "clips").mkdir(exist_ok=True)
+        self.fps, self.scale = fps, scale
+        self._lock = threading.Lock()
+        self._cache: dict[int, TensorDictBase] = {}
+
+    def _round_path(self, round_index: int) -> Path:
+        return self.root / f"round_{int(round_index):05d}.pt"
+
+    def save_round(self, round_index: int, pairs: TensorDictBase) -> None:
+        """Write a round's pairs (fsynced, then moved into place) before they are published."""
+        path = self._round_path(round_index)
+        tmp = path.with_suffix(".tmp")
+        with open(tmp, "wb") as f:
+            torch.save(pairs.cpu().to_dict(), f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+
+    def load_round(self, round_index: int) -> TensorDictBase:
+        from tensordict import TensorDict
+
+        if round_index not in self._cache:
+            state = torch.load(self._round_path(round_index), weights_only=True)
+            first = next(iter(state["segments"].values()))
+            self._cache = {round_index: TensorDict(state, batch_size=first.shape[:1])}
+        return self._cache[round_index]
+
+    def clip(self, query_id: int, round_index: int, position: int) -> Path:
+        """The query's side-by-side clip, rendered the first time it is asked for."""
+        path = self.root / "clips" / f"{int(query_id)}.mp4"
+        with self._lock:
+            if not path.exists():
+                pixels = self.load_round(round_index)["segments", "pixels"][int(position)]
+                write_query_clip(pixels, path, fps=self.fps, scale=self.scale)
+        return path

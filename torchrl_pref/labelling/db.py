@@ -1,0 +1,373 @@
+"""SQLite store of published queries and people's answers (WAL mode, one commit per answer)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import sqlite3
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+#: The answers a labeller can give and the label each one means (P[segment 1 preferred]).
+CHOICES: dict[str, float | None] = {"left": 0.0, "right": 1.0, "equal": 0.5, "skip": None}
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS queries (
+    id INTEGER PRIMARY KEY,
+    round INTEGER NOT NULL,
+    position INTEGER NOT NULL,
+    segment0 INTEGER,
+    segment1 INTEGER,
+    length INTEGER NOT NULL,
+    answers_needed INTEGER NOT NULL,
+    created_at REAL NOT NULL,
+    closed INTEGER NOT NULL DEFAULT 0,
+    buffer_slot INTEGER,
+    UNIQUE (round, position)
+);
+CREATE TABLE IF NOT EXISTS answers (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    query_id INTEGER NOT NULL REFERENCES queries (id),
+    annotator TEXT NOT NULL,
+    choice TEXT NOT NULL CHECK (choice IN ('left', 'right', 'equal', 'skip')),
+    shown_at REAL,
+    answered_at REAL NOT NULL,
+    undone_at REAL
+);
+CREATE INDEX IF NOT EXISTS answers_by_query ON answers (query_id);
+CREATE TABLE IF NOT EXISTS leases (
+    query_id INTEGER NOT NULL REFERENCES queries (id),
+    annotator TEXT NOT NULL,
+    expires REAL NOT NULL,
+    PRIMARY KEY (query_id, annotator)
+);
+CREATE TABLE IF NOT EXISTS info (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+"""
+
+
+class AnswerError(ValueError):
+    """An answer the store refuses; ``status`` is the HTTP status that fits it."""
+
+    def __init__(self, message: str, status: int = 409) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+@dataclass(frozen=True)
+class Query:
+    """A published query, as the labelling page sees it."""
+
+    id: int
+    round: int
+    position: int
+    length: int
+
+
+class LabelDB:
+    """Queries shown to people and their answers, in one SQLite file.
+
+    Every write is its own transaction in WAL mode with ``synchronous=FULL``: when
+    :meth:`answer` returns, the answer is on disk, and a process killed at any moment
+    leaves every returned answer in place. Answers are never deleted: an undo marks
+    one ``undone_at``.
+
+    A query is offered to one labeller at a time (a lease of ``lease_s`` seconds)
+    until it holds ``answers_needed`` answers from different labellers.
+
+    Args:
+        path: the SQLite file (created with its tables if missing).
+        lease_s: how long a shown query is kept for the labeller it was shown to.
+
+    Examples:
+        >>> import tempfile
+        >>> db = LabelDB(tempfile.mkdtemp() + "/labels.sqlite")
+        >>> [q.id for q in db.publish(round_index=0, segment_ids=[(0, 50), (10, 60)], length=5)]
+        [0, 1]
+        >>> db.next_query("ada").id
+        0
+        >>> db.answer(0, "ada", "right")
+        1
+        >>> db.round_labels(0)
+        {0: [1.0], 1: []}
+    """
+
+    def __init__(self, path: str | Path, lease_s: float = 300.0) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.lease_s = lease_s
+        self._lock = threading.Lock()
+        self._conn = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        self._conn.execute("PRAGMA journal_mode=WAL")
+        self._conn.execute("PRAGMA synchronous=FULL")
+        self._conn.execute("PRAGMA busy_timeout=10000")
+        self._conn.execute("PRAGMA foreign_keys=ON")
+        self._conn.executescript(_SCHEMA)
+
+    def close(self) -> None:
+        self._conn.close()
+
+    def _write(self, sql: str, params: Sequence = ()) -> sqlite3.Cursor:
+        with self._lock:
+            return self._conn.execute(sql, params)
+
+    def _read(self, sql: str, params: Sequence = ()) -> list[tuple]:
+        with self._lock:
+            return self._conn.execute(sql, params).fetchall()
+
+    # ------------------------------------------------------------------ publishing
+
+    def next_round(self) -> int:
+        (last,) = self._read("SELECT MAX(round) FROM queries")[0]
+        return 0 if last is None else last + 1
+
+    def publish(
+        self,
+        round_index: int,
+        segment_ids: Sequence[tuple[int, int]],
+        length: int,
+        answers_needed: int = 1,
+    ) -> list[Query]:
+        """Publish a round of queries (one transaction); returns them with their ids."""
+        if answers_needed < 1:
+            raise ValueError(f"answers_needed must be >= 1, got {answers_needed}.")
+        now = time.time()
+        with self._lock:
+            (first,) = self._conn.execute("SELECT COALESCE(MAX(id) + 1, 0) FROM queries").fetchone()
+            rows = [
+                (first + i, round_index, i, int(a), int(b), length, answers_needed, now)
+                for i, (a, b) in enumerate(segment_ids)
+            ]
+            self._conn.execute("BEGIN IMMEDIATE")
+            try:
+                self._conn.executemany(
+                    "INSERT INTO queries (id, round, position, segment0, segment1, length, "
+                    "answers_needed, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                    rows,
+                )
+                self._conn.execute("COMMIT")
+            except BaseException:
+                self._conn.execute("ROLLBACK")
+                raise
+        return [Query(r[0], r[1], r[2], r[5]) for r in rows]
+
+    def close_round(self, round_index: int) -> None:
+        """No more answers for this round (it was answered, or its time ran out)."""
+        self._write("UPDATE queries SET closed = 1 WHERE round = ?", (round_index,))
+
+    def query(self, query_id: int) -> Query | None:
+        rows = self._read(
+            "SELECT id, round, position, length FROM queries WHERE id = ?", (query_id,)
+        )
+        return Query(*rows[0]) if rows else None
+
+    # ------------------------------------------------------------------- answering
+
+    _OPEN_FOR = """
+        SELECT q.id, q.round, q.position, q.length FROM queries q
+        WHERE q.closed = 0
+          AND NOT EXISTS (SELECT 1 FROM answers a WHERE a.query_id = q.id
+                          AND a.annotator = :who AND a.undone_at IS NULL)
+          AND (SELECT COUNT(*) FROM answers a WHERE a.query_id = q.id AND a.undone_at IS NULL)
+            + (SELECT COUNT(*) FROM leases l WHERE l.query_id = q.id
+               AND l.annotator != :who AND l.expires > :now)
+            < q.answers_needed
+    """
+
+    def next_query(self, annotator: str) -> Query | None:
+        """The query to show ``annotator`` next (leased to them), or None."""
+        now = time.time()
+        with self._lock:
+            row = self._conn.execute(
+                # one already leased to this labeller first (a reload shows the same query)
+                self._OPEN_FOR + " ORDER BY (SELECT COUNT(*) FROM leases l WHERE l.query_id = q.id"
+                " AND l.annotator = :who AND l.expires > :now) DESC, q.id LIMIT 1",
+                {"who": annotator, "now": now},
+            ).fetchone()
+            if row is None:
+                return None
+            self._conn.execute(
+                "INSERT OR REPLACE INTO leases (query_id, annotator, expires) VALUES (?, ?, ?)",
+                (row[0], annotator, now + self.lease_s),
+            )
+        return Query(*row)
+
+    def answer(
+        self, query_id: int, annotator: str, choice: str, shown_at: float | None = None
+    ) -> int:
+        """Commit an answer; returns its id once it is on disk.
+
+        Raises:
+            AnswerError: unknown query (404), invalid choice (400), a closed or
+                already fully answered query, or a second answer by the same
+                labeller (409).
+        """
+        if choice not in CHOICES:
+            raise AnswerError(f"choice must be one of {sorted(CHOICES)}, got {choice!r}.", 400)
+        if not annotator or len(annotator) > 64:
+            raise AnswerError("annotator must be a name of 1 to 64 characters.", 400)
+        now = time.time()
+        with self._lock:
+            self._conn.execute("BEGIN IMMEDIATE")
+            try:
+                row = self._conn.execute(
+                    "SELECT closed, answers_needed FROM queries WHERE id = ?", (query_id,)
+                ).fetchone()
+                if row is None:
+                    raise AnswerError(f"unknown query {query_id}.", 404)
+                if row[0]:
+                    raise AnswerError(f"query {query_id} is closed: its round has ended.")
+                mine, active = self._conn.execute(
+                    "SELECT SUM(annotator = ?), COUNT(*) FROM answers "
+                    "WHERE query_id = ? AND undone_at IS NULL",
+                    (annotator, query_id),
+                ).fetchone()
+                if mine:
+                    raise AnswerError(f"{annotator!r} already answered query {query_id}.")
+                if active >= row[1]:
+                    raise AnswerError(f"query {query_id} already has all its answers.")
+                cursor = self._conn.execute(
+                    "INSERT INTO answers (query_id, annotator, choice, shown_at, answered_at) "
+                    "VALUES (?, ?, ?, ?, ?)",
+                    (query_id, annotator, choice, shown_at, now),
+                )
+                self._conn.execute(
+                    "DELETE FROM leases WHERE query_id = ? AND annotator = ?", (query_id, annotator)
+                )
+                self._conn.execute("COMMIT")
+            except BaseException:
+                self._conn.execute("ROLLBACK")
+                raise
+        return cursor.lastrowid
+
+    def undo(self, annotator: str) -> int:
+        """Take back ``annotator``'s last answer to a query still open; returns the query id."""
+        now = time.time()
+        with self._lock:
+            self._conn.execute("BEGIN IMMEDIATE")
+            try:
+                row = self._conn.execute(
+                    "SELECT a.id, a.query_id FROM answers a JOIN queries q ON q.id = a.query_id "
+                    "WHERE a.annotator = ? AND a.undone_at IS NULL AND q.closed = 0 "
+                    "ORDER BY a.id DESC LIMIT 1",
+                    (annotator,),
+                ).fetchone()
+                if row is None:
+                    raise AnswerError(f"{annotator!r} has no answer to an open query to undo.")
+                self._conn.execute("UPDATE answers SET undone_at = ? WHERE id = ?", (now, row[0]))
+                self._conn.execute(
+                    "INSERT OR REPLACE INTO leases (query_id, annotator, expires) VALUES (?, ?, ?)",
+                    (row[1], annotator, now + self.lease_s),
+                )
+                self._conn.execute("COMMIT")
+            except BaseException:
+                self._conn.execute("ROLLBACK")
+                raise
+        return row[1]
+
+    # --------------------------------------------------------------------- reading
+
+    def round_labels(self, round_index: int) -> dict[int, list[float]]:
+        """Position -> the labels given (skips left out) for every query of a round."""
+        rows = self._read(
+            "SELECT q.position, a.choice FROM queries q LEFT JOIN answers a "
+            "ON a.query_id = q.id AND a.undone_at IS NULL WHERE q.round = ? ORDER BY q.position",
+            (round_index,),
+        )
+        out: dict[int, list[float]] = {}
+        for position, choice in rows:
+            labels = out.setdefault(position, [])
+            if choice is not None and CHOICES[choice] is not None:
+                labels.append(CHOICES[choice])
+        return out
+
+    def round_done(self, round_index: int) -> bool:
+        """Every query of the round holds all the answers it needs."""
+        (waiting,) = self._read(
+            "SELECT COUNT(*) FROM queries q WHERE q.round = ? AND q.answers_needed > "
+            "(SELECT COUNT(*) FROM answers a WHERE a.query_id = q.id AND a.undone_at IS NULL)",
+            (round_index,),
+        )[0]
+        return waiting == 0
+
+    def uncommitted_rounds(self) -> list[int]:
+        """Rounds holding answered queries whose labels are not in the preference buffer."""
+        rows = self._read(
+            "SELECT DISTINCT q.round FROM queries q JOIN answers a ON a.query_id = q.id "
+            "WHERE a.undone_at IS NULL AND a.choice != 'skip' AND q.buffer_slot IS NULL "
+            "ORDER BY q.round"
+        )
+        return [r[0] for r in rows]
+
+    def mark_committed(self, round_index: int, positions: Sequence[int], slots: Sequence[int]):
+        """Link queries to the preference-buffer slots their labels went to."""
+        with self._lock:
+            self._conn.execute("BEGIN IMMEDIATE")
+            self._conn.executemany(
+                "UPDATE queries SET buffer_slot = ? WHERE round = ? AND position = ?",
+                [(int(s), round_index, int(p)) for p, s in zip(positions, slots, strict=True)],
+            )
+            self._conn.execute("COMMIT")
+
+    def committed_positions(self, round_index: int) -> set[int]:
+        rows = self._read(
+            "SELECT position FROM queries WHERE round = ? AND buffer_slot IS NOT NULL",
+            (round_index,),
+        )
+        return {r[0] for r in rows}
+
+    def progress(self) -> dict[str, int]:
+        """Counts for the page: open queries, answers in the open rounds, all answers."""
+        (open_queries,) = self._read("SELECT COUNT(*) FROM queries WHERE closed = 0")[0]
+        (answered_open,) = self._read(
+            "SELECT COUNT(DISTINCT a.query_id) FROM answers a JOIN queries q "
+            "ON q.id = a.query_id WHERE q.closed = 0 AND a.undone_at IS NULL"
+        )[0]
+        (answers,) = self._read("SELECT COUNT(*) FROM answers WHERE undone_at IS NULL")[0]
+        return {"asked_open": open_queries, "answered_open": answered_open, "answers": answers}
+
+    def set_info(self, key: str, value: str) -> None:
+        self._write("INSERT OR REPLACE INTO info (key, value) VALUES (?, ?)", (key, value))
+
+    def info(self, key: str, default: str = "") -> str:
+        rows = self._read("SELECT value FROM info WHERE key = ?", (key,))
+        return rows[0][0] if rows else default
+
+    # ---------------------------------------------------------------------- export
+
+    _EXPORT = (
+        "SELECT a.id, a.query_id, q.round, q.position, q.segment0, q.segment1, q.length, "
+        "a.annotator, a.choice, a.shown_at, a.answered_at, a.undone_at, q.buffer_slot "
+        "FROM answers a JOIN queries q ON q.id = a.query_id ORDER BY a.id"
+    )
+    EXPORT_FIELDS = (
+        "answer_id",
+        "query_id",
+        "round",
+        "position",
+        "segment0_first_step",
+        "segment1_first_step",
+        "length",
+        "annotator",
+        "choice",
+        "shown_at",
+        "answered_at",
+        "undone_at",
+        "buffer_slot",
+    )
+
+    def export(self, fmt: str = "csv") -> str:
+        """Every answer (undone ones included, marked) as CSV or JSON lines."""
+        rows = [dict(zip(self.EXPORT_FIELDS, r, strict=True)) for r in self._read(self._EXPORT)]
+        if fmt == "jsonl":
+            return "".join(json.dumps(r) + "\n" for r in rows)
+        if fmt != "csv":
+            raise ValueError(f"format must be 'csv' or 'jsonl', got {fmt!r}.")
+        out = io.StringIO()
+        writer = csv.DictWriter(out, fieldnames=self.EXPORT_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+        return out.getvalue()

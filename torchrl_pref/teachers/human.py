@@ -1,0 +1,190 @@
+"""A teacher who is a person: queries published to a browser page, answers read from SQLite."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_pref.labelling.clips import QueryArchive
+from torchrl_pref.labelling.db import LabelDB
+from torchrl_pref.labelling.server import LabelServer
+from torchrl_pref.teachers.base import FeedbackCounts, Teacher
+
+
+class HumanTeacher(Teacher):
+    """Shows each round of queries on a local web page and waits for people's answers.
+
+    ``label(pairs)`` saves the pairs (frames included) under ``root/queries``,
+    publishes them in ``root/labels.sqlite``, prints the page's URL and waits until
+    every query holds ``answers_per_query`` answers or ``timeout_s`` passes; then
+    the round is closed and the answers it got are returned (left = 0, right = 1,
+    equal = 0.5, the mean when several people answered; unanswered and skipped
+    queries are masked out). Answers live in SQLite from the moment the page says
+    "saved"; ``recover()`` hands back those that never reached the preference buffer.
+
+    Args:
+        root: directory of the database, the saved queries and their clips.
+        timeout_s: longest wait for a round's answers.
+        answers_per_query: people who answer each query.
+        host, port, token: where the page is served (see ``LabelServer``); ``serve=False``
+            serves nothing (answers come from a page served by another process,
+            ``python -m torchrl_pref.labelling serve``).
+        poll_s: how often the database is read while waiting.
+        segment_id_key: per-step ids under ``segments`` whose first entry names a
+            segment in the exported answers.
+
+    Examples:
+        >>> import tempfile, threading, torch
+        >>> from tensordict import TensorDict
+        >>> teacher = HumanTeacher(tempfile.mkdtemp(), timeout_s=5, serve=False)
+        >>> pairs = TensorDict(
+        ...     {("segments", "pixels"): torch.zeros(2, 2, 3, 1, 16, 16, dtype=torch.uint8)}, [2]
+        ... )
+        >>> def person():  # answers through the database, as the page does
+        ...     while (q := teacher.db.next_query("ada")) is None:
+        ...         time.sleep(0.01)
+        ...     teacher.db.answer(q.id, "ada", "right")
+        ...     teacher.db.answer(teacher.db.next_query("ada").id, "ada", "skip")
+        >>> threading.Thread(target=person).start()
+        >>> labels, mask = teacher.label(pairs)  # doctest: +ELLIPSIS
+        [HumanTeacher] round 0: 2 queries ...
+        >>> labels.tolist(), mask.tolist()
+        ([1.0, 0.0], [True, False])
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        timeout_s: float = 600.0,
+        answers_per_query: int = 1,
+        host: str = "127.0.0.1",
+        port: int = 8765,
+        token: str | None = None,
+        serve: bool = True,
+        poll_s: float = 0.25,
+        segment_id_key: str = "step_id",
+    ) -> None:
+        if timeout_s <= 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}.")
+        if answers_per_query < 1:
+            raise ValueError(f"answers_per_query must be >= 1, got {answers_per_query}.")
+        self.root = Path(root)
+        self.db = LabelDB(self.root / "labels.sqlite")
+        self.archive = QueryArchive(self.root / "queries")
+        self.timeout_s, self.answers_per_query, self.poll_s = timeout_s, answers_per_query, poll_s
+        self.segment_id_key = segment_id_key
+        self.counts = FeedbackCounts()
+        self.server = (
+            LabelServer(self.db, self.archive, host, port, token).start() if serve else None
+        )
+        self._last: tuple[int, list[int]] | None = None
+
+    @property
+    def url(self) -> str | None:
+        return self.server.url if self.server is not None else None
+
+    def set_status(self, message: str) -> None:
+        """What the page shows while no query is waiting."""
+        self.db.set_info("status", message)
+
+    def set_budget(self, used: int, total: int) -> None:
+        self.db.set_info("budget", f"{used} / {total}")
+
+    def _segment_ids(self, pairs: TensorDictBase) -> list[tuple[int, int]]:
+        ids = pairs.get(("segments", self.segment_id_key), None)
+        if ids is None:
+            return [(-1, -1)] * pairs.batch_size[0]
+        first = ids.reshape(*ids.shape[:3])[:, :, 0]
+        return [tuple(pair) for pair in first.tolist()]
+
+    def _labels(self, round_index: int, positions: list[int]):
+        answers = self.db.round_labels(round_index)
+        labels = torch.zeros(len(positions))
+        mask = torch.zeros(len(positions), dtype=torch.bool)
+        for i, position in enumerate(positions):
+            given = answers.get(position, [])
+            if given:
+                labels[i], mask[i] = sum(given) / len(given), True
+        return labels, mask
+
+    def publish(self, pairs: TensorDictBase) -> int:
+        """Save and publish a round of queries without waiting; returns the round's index."""
+        segments = pairs.get("segments", None)
+        if segments is None or "pixels" not in segments.keys():  # noqa: SIM118 (TensorDict)
+            raise KeyError("pairs need ('segments', 'pixels') [B, 2, T, C, H, W] to be shown.")
+        n, length = pairs.batch_size[0], segments.batch_size[-1]
+        round_index = self.db.next_round()
+        # the frames are on disk before any labeller can be shown the query
+        self.archive.save_round(round_index, pairs.select("segments"))
+        self.db.publish(round_index, self._segment_ids(pairs), length, self.answers_per_query)
+        self.set_status(f"round {round_index}: {n} queries are waiting for your answers")
+        return round_index
+
+    def label(self, pairs: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        round_index = self.publish(pairs)
+        n = pairs.batch_size[0]
+        where = self.url or f"the page serving {self.root}"
+        print(
+            f"[HumanTeacher] round {round_index}: {n} queries waiting at {where} "
+            f"(the run waits up to {self.timeout_s:g} s)",
+            flush=True,
+        )
+        deadline = time.monotonic() + self.timeout_s
+        while not self.db.round_done(round_index) and time.monotonic() < deadline:
+            time.sleep(self.poll_s)
+        self.db.close_round(round_index)
+        positions = list(range(n))
+        labels, mask = self._labels(round_index, positions)
+        if not self.db.round_done(round_index):
+            print(
+                f"[HumanTeacher] round {round_index} timed out after {self.timeout_s:g} s: "
+                f"going on with the {int(mask.sum())} of {n} queries answered",
+                flush=True,
+            )
+        self.counts.add(
+            asked=n, labelled=int(mask.sum()), equal=int(((labels == 0.5) & mask).sum())
+        )
+        self.set_status("the run is training on your answers; new queries will appear here")
+        self._last = (round_index, [p for p in positions if mask[p]])
+        return labels, mask
+
+    def committed(self, slots: torch.Tensor) -> None:
+        if self._last is None:
+            return
+        round_index, positions = self._last
+        if len(positions) != len(slots):
+            raise ValueError(
+                f"{len(slots)} buffer slots for the {len(positions)} answered queries of "
+                f"round {round_index}."
+            )
+        self.db.mark_committed(round_index, positions, slots.tolist())
+        self._last = None
+
+    def recover(self) -> TensorDictBase | None:
+        """The first round holding answered queries not in the buffer, with labels."""
+        for round_index in self.db.uncommitted_rounds():
+            done = self.db.committed_positions(round_index)
+            answers = self.db.round_labels(round_index)
+            positions = sorted(p for p, given in answers.items() if given and p not in done)
+            if not positions:
+                continue
+            pairs = self.archive.load_round(round_index)[torch.tensor(positions)]
+            pairs["label"], _ = self._labels(round_index, positions)
+            self._last = (round_index, positions)
+            return pairs
+        return None
+
+    def state_dict(self) -> dict:
+        """Counters, for checkpoints (the answers themselves live in the database)."""
+        return {"counts": dict(vars(self.counts))}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.counts = FeedbackCounts(**state["counts"])
+
+    def close(self) -> None:
+        if self.server is not None:
+            self.server.stop()
+        self.db.close()
