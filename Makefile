@@ -11,7 +11,7 @@ export PYOPENGL_PLATFORM ?= egl
 export SDL_VIDEODRIVER ?= dummy
 export WANDB_MODE ?= offline
 
-.PHONY: install demo test lint format bench bench-reward clean
+.PHONY: install demo picture test docs study curves lint format bench bench-reward clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,12 +23,25 @@ $(BIN)/.installed: pyproject.toml
 install: $(BIN)/.installed
 
 demo: install
+	$(BIN)/python recipes/pebble_aug.py --config-name demo
+
+picture: install
 	$(BIN)/python scripts/augmentation_picture.py --out docs/img/augmentation.png
 
 test: install
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet --site-dir site
 	$(BIN)/python -m pytest
+
+docs: install
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
+
+study: install
+	$(BIN)/python recipes/reward_recovery.py
+
+curves: install
+	$(BIN)/python recipes/learning_curves.py --config-name demo --seeds 3
 
 lint: install
 	$(BIN)/ruff check .
@@ -45,4 +58,4 @@ bench-reward: install
 	$(BIN)/python benchmarks/reward.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .ruff_cache site

@@ -66,7 +66,7 @@ def main() -> None:
     cfg.collector.init_random_frames = 0
     cfg.replay_buffer.size = args.frames
     env = make_environment(cfg)
-    actor, qvalue = make_sac_agent(cfg, env)
+    actor, _, qvalue, _ = make_sac_agent(cfg, env)
     ensemble = make_reward_model(cfg, env)
 
     def bare():
@@ -88,15 +88,17 @@ def main() -> None:
             )
         )
         store = make_trajectory_store(cfg)
+        written = 0
         for data in make_collector(cfg, env, actor):
             data = data.reshape(-1)
             steps = transitions(data)
             if pebble:
-                store.extend(segment_steps(data))
+                store.extend(segment_steps(data, first_step=written))
                 steps["reward"] = learned_reward(ensemble, data["next", "pixels"], data["action"])
             else:
                 steps["reward"] = steps["true_reward"]
             rb.extend(steps)
+            written += data.numel()
             for _ in range(data.numel()):
                 batch = rb.sample()
                 batch.set(("next", "reward"), batch["reward"])

@@ -78,21 +78,39 @@ from torchrl_pref.video import write_query_clip
 
 
 @torch.no_grad()
-def learned_reward(ensemble, pixels: torch.Tensor, action: torch.Tensor, chunk: int = 512):
-    """Ensemble-mean learned reward ``[N, 1]`` of frames ``[N, C, H, W]``."""
+def learned_reward(
+    ensemble,
+    pixels: torch.Tensor,
+    action: torch.Tensor,
+    stats: tuple[float, float] | None = None,
+    chunk: int = 512,
+):
+    """Ensemble-mean learned reward ``[N, 1]`` of frames ``[N, C, H, W]``.
+
+    With ``stats = (mean, std)`` it is standardised (``reward.normalise``).
+    """
     out = []
     for start in range(0, pixels.shape[0], chunk):
         a = action[start : start + chunk] if ensemble.action_dim else None
         out.append(ensemble(pixels[start : start + chunk], a).mean(-1))
-    return torch.cat(out).unsqueeze(-1)
+    reward = torch.cat(out).unsqueeze(-1)
+    if stats is not None:
+        reward = (reward - stats[0]) / stats[1]
+    return reward
 
 
-def relabel(rb, store, ensemble) -> float:
+def relabel(rb, store, ensemble, normalise: bool = False):
     """Rewrite every stored transition's reward; correct once the circular buffers wrapped.
 
     The SAC buffer keeps no frames: it and the trajectory store have the same capacity
     and receive the same steps in the same order, so slot ``i`` of one is slot ``i`` of
     the other, and the frames are read from the store (one uint8 frame per step in all).
+
+    With ``normalise`` the rewards are standardised over the buffer: a tanh-bounded
+    model trained on segment sums can rank segments right with per-step differences
+    of a few hundredths, which SAC's entropy bonus drowns. Returns the seconds taken
+    and the ``(mean, std)`` used (None without ``normalise``), which new transitions
+    then share until the next round.
     """
     if rb.write_count != store.num_written or len(rb) != len(store):
         raise RuntimeError(
@@ -108,7 +126,12 @@ def relabel(rb, store, ensemble) -> float:
     for first in range(0, len(rb), 4096):
         index = torch.arange(first, min(first + 4096, len(rb)))
         rewards[index] = learned_reward(ensemble, steps["pixels"][index], steps["action"][index])
-    return time.perf_counter() - start
+    stats = None
+    if normalise:
+        live = rewards[: len(rb)]
+        stats = (live.mean().item(), live.std().clamp_min(1e-6).item())
+        live.sub_(stats[0]).div_(stats[1])
+    return time.perf_counter() - start, stats
 
 
 def feedback_round(cfg, store, ensemble, selector, teacher, buffer, mean_return) -> dict:
@@ -245,6 +268,20 @@ def sac_update(loss, optimizers, target_updater, batch, encoder=None) -> dict:
     return {"train/loss_qvalue": losses[1].item(), "train/alpha": loss.log_alpha.exp().item()}
 
 
+def record_evaluation(run_dir: Path, frames: int, kind: str, evaluation: dict) -> None:
+    """Append an evaluation to ``run_dir/evaluations.csv``, whatever the logger backend.
+
+    The learning-curve plots read this file (``recipes/plot_curves.py``).
+    """
+    path = run_dir / "evaluations.csv"
+    new = not path.exists()
+    with open(path, "a") as f:
+        if new:
+            f.write("frames,kind,return,success\n")
+        success = evaluation.get("eval/success", "")
+        f.write(f"{frames},{kind},{evaluation['eval/return']},{success}\n")
+
+
 class StopRequest:
     """Turns SIGINT/SIGTERM into a request to checkpoint and stop after the current batch."""
 
@@ -288,6 +325,9 @@ def main(cfg: DictConfig) -> None:
         "next_checkpoint": cfg.checkpoint.interval,
         "episode_returns": [],
         "best_eval": None,
+        "eval_after_pretraining": None,
+        "reward_heldout": {},
+        "reward_stats": None,
     }
     if cfg.resume:
         saved = load_checkpoint(run_dir, rb, store)
@@ -350,11 +390,14 @@ def main(cfg: DictConfig) -> None:
         metrics = {}
         store.extend(segment_steps(data, first_step=frames - data.numel()))
         steps = transitions(data, pixels=encoder is not None, entropy_encoder=entropy_encoder)
-        steps["reward"] = (
-            learned_reward(ensemble, data["next", "pixels"], data["action"])
-            if loop["rounds"]
-            else torch.zeros_like(steps["true_reward"])
-        )
+        if not cfg.reward.learned:  # the ceiling: SAC on the true reward
+            steps["reward"] = steps["true_reward"]
+        elif loop["rounds"]:
+            steps["reward"] = learned_reward(
+                ensemble, data["next", "pixels"], data["action"], loop["reward_stats"]
+            )
+        else:
+            steps["reward"] = torch.zeros_like(steps["true_reward"])
         rb.extend(steps)
 
         # true and learned returns of the episodes that ended in this batch
@@ -368,16 +411,14 @@ def main(cfg: DictConfig) -> None:
                 running = None
 
         if frames >= pretrain_end and frames - data.numel() < pretrain_end:
-            metrics.update(
-                {
-                    f"{k}_after_pretraining": v
-                    for k, v in evaluate(eval_env, policy, cfg.eval.episodes).items()
-                }
-            )
+            evaluation = evaluate(eval_env, policy, cfg.eval.episodes)
+            loop["eval_after_pretraining"] = evaluation["eval/return"]
+            record_evaluation(run_dir, frames, "after_pretraining", evaluation)
+            metrics.update({f"{k}_after_pretraining": v for k, v in evaluation.items()})
             if cfg.optim.critic_reset:
                 reset_critic(loss)
 
-        budget_left = teacher.counts.asked < cfg.pebble.max_feedback
+        budget_left = cfg.reward.learned and teacher.counts.asked < cfg.pebble.max_feedback
         rounds = loop["rounds"]
         due = rounds == 0 or frames - loop["last_round"] >= cfg.pebble.num_interact
         if frames >= pretrain_end and budget_left and due:
@@ -398,8 +439,11 @@ def main(cfg: DictConfig) -> None:
             save_query_clips(cfg, queries, rounds, logger)
             if len(buffer):
                 metrics.update(train_reward(cfg, buffer, pref_loss, reward_optim))
-                metrics.update(evaluate_reward(cfg, store, ensemble, cfg.reward.heldout_pairs))
-                metrics["time/relabel"] = relabel(rb, store, ensemble)
+                heldout = evaluate_reward(cfg, store, ensemble, cfg.reward.heldout_pairs)
+                loop["reward_heldout"] = heldout
+                metrics.update(heldout)
+                seconds, loop["reward_stats"] = relabel(rb, store, ensemble, cfg.reward.normalise)
+                metrics["time/relabel"] = seconds
             loop["rounds"], loop["last_round"] = rounds + 1, frames
             if isinstance(teacher, HumanTeacher):
                 teacher.set_budget(teacher.counts.asked, cfg.pebble.max_feedback)
@@ -424,7 +468,9 @@ def main(cfg: DictConfig) -> None:
 
         if frames >= loop["next_eval"]:
             evaluation = evaluate(eval_env, policy, cfg.eval.episodes)
+            record_evaluation(run_dir, frames, "periodic", evaluation)
             loop["best_eval"] = max(loop["best_eval"] or -math.inf, evaluation["eval/return"])
+            loop["last_eval"] = evaluation["eval/return"]
             metrics.update(evaluation)
             loop["next_eval"] += cfg.eval.interval
         metrics["time/steps_per_s"] = (frames - start_frames) / (time.perf_counter() - start)
@@ -441,11 +487,18 @@ def main(cfg: DictConfig) -> None:
     if isinstance(teacher, HumanTeacher):
         teacher.set_status("the run has finished")
         teacher.close()
+    final = None
     if not stop.requested:
+        final = evaluate(eval_env, policy, cfg.eval.episodes)
+        record_evaluation(run_dir, loop["frames"], "final", final)
+        log_metrics(logger, {f"{k}_final": v for k, v in final.items()}, loop["frames"])
         checkpoint()
     summary = {
         "frames": loop["frames"],
+        "final_eval_return": None if final is None else final["eval/return"],
+        "eval_return_after_pretraining": loop["eval_after_pretraining"],
         "best_eval_return": loop["best_eval"],
+        **{k.replace("reward/", "reward_"): v for k, v in loop["reward_heldout"].items()},
         "labels": teacher.counts.labelled,
         "asked": teacher.counts.asked,
         "wall_s": round(time.perf_counter() - start, 1),

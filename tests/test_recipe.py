@@ -102,7 +102,7 @@ def test_relabel_is_correct_after_the_buffer_wraps():
     rb, store = make_replay_buffer(cfg), make_trajectory_store(cfg)
     for part in (slice(0, 80), slice(80, 150)):  # 150 steps in 100 slots: 50 overwritten
         rb.extend(steps[part])
-        store.extend(segment_steps(data[part]))
+        store.extend(segment_steps(data[part], first_step=part.start))
     ensemble = make_reward_model(cfg, env)
     before = rb.storage.get(torch.arange(100)).clone()
     relabel(rb, store, ensemble)
@@ -114,7 +114,16 @@ def test_relabel_is_correct_after_the_buffer_wraps():
     assert torch.equal(after["observation"], steps["observation"][order])
     expected = learned_reward(ensemble, data["next", "pixels"][order], data["action"][order])
     assert torch.allclose(after["reward"], expected)
-    store.extend(segment_steps(data[:3]))  # the store runs ahead of the buffer: refused
+    _, stats = relabel(rb, store, ensemble, normalise=True)
+    standardised = rb.storage.get(torch.arange(100))["reward"]
+    assert stats == pytest.approx((expected.mean().item(), expected.std().item()), rel=1e-4)
+    assert torch.allclose(standardised, (expected - stats[0]) / stats[1], atol=1e-5)
+    fresh = learned_reward(ensemble, data["next", "pixels"][:5], data["action"][:5], stats)
+    raw = learned_reward(ensemble, data["next", "pixels"][:5], data["action"][:5])
+    assert torch.allclose(fresh, (raw - stats[0]) / stats[1])  # new steps share the stats
+    store.extend(
+        segment_steps(data[:3], first_step=150)
+    )  # the store runs ahead of the buffer: refused
     with pytest.raises(RuntimeError, match="out of step"):
         relabel(rb, store, ensemble)
     env.close()
@@ -179,3 +188,103 @@ def test_presets_compose(preset, expected):
     assert cfg.reward.members == 3 and cfg.pebble.segment == 50  # shared PEBBLE settings
     for key, value in expected.items():
         assert OmegaConf.select(cfg, key) == value, key
+
+
+def test_demo_preset_composes_with_either_teacher():
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(str(REPO / "recipes" / "config"), version_base="1.3"):
+        demo = compose(config_name="demo")
+        human = compose(config_name="demo", overrides=["teacher=human"])
+    assert demo.env.domain == "mountaincar" and demo.policy.obs == "state"
+    assert demo.teacher.kind == "simulated" and demo.pebble.max_feedback <= 300
+    assert human.teacher.kind == "human" and human.teacher.host == "127.0.0.1"
+
+
+def recipe_module(name):
+    sys.path.insert(0, str(REPO / "recipes"))
+    import importlib
+
+    return importlib.import_module(name)
+
+
+def pixel_cfg():
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(REPO / "recipes" / "config" / "pebble_aug.yaml")
+    cfg.policy.obs, cfg.env.size, cfg.env.grayscale = "pixels", 48, True
+    return cfg
+
+
+def test_pixel_policy_trains_its_encoder_through_the_critic_only():
+    import torch
+
+    utils, recipe = recipe_module("utils"), recipe_module("pebble_aug")
+    cfg = pixel_cfg()
+    env = utils.make_environment(cfg)
+    policy, actor, qvalue, encoder = utils.make_sac_agent(cfg, env)
+    loss, _ = utils.make_loss_module(cfg, actor, qvalue)
+    data = env.rollout(20, policy, break_when_any_done=False)
+    assert data["embedding"].shape == (20, cfg.policy.feature_dim)  # the collector's policy
+    batch = data.select("pixels", "action", ("next", "pixels"), ("next", "done"))
+    batch["next", "terminated"] = data["next", "terminated"]
+    batch["next", "reward"] = torch.randn(20, 1)
+    loss_actor, loss_qvalue, loss_alpha = recipe.pixel_sac_losses(loss, encoder, batch.clone())
+    params = list(encoder.parameters())
+    actor_grads = torch.autograd.grad(loss_actor, params, allow_unused=True)
+    assert all(g is None for g in actor_grads)  # DrQ: the actor reads detached features
+    critic_grads = torch.autograd.grad(loss_qvalue, params, allow_unused=True)
+    assert all(g is not None and g.abs().sum() > 0 for g in critic_grads)
+    assert loss_alpha.requires_grad and loss_alpha.ndim == 0
+    env.close()
+
+
+def test_pixel_policy_runs_and_checkpoints_its_encoder(tmp_path):
+    import torch
+
+    run_dir = run_recipe(tmp_path, "policy.obs=pixels", "env.size=48", "env.grayscale=true")
+    summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
+    assert summary["frames"] == 400 and summary["labels"] == 16
+    assert all(math.isfinite(v) for v in read_scalar(run_dir, "train/loss_qvalue"))
+    state = torch.load(run_dir / "checkpoint" / "state.pt", weights_only=False)
+    assert any(k.startswith("module.convs") for k in state["encoder"])
+
+
+def test_seed_steps_hold_their_random_actions():
+    import torch
+    from omegaconf import OmegaConf
+
+    utils = recipe_module("utils")
+    cfg = OmegaConf.load(REPO / "recipes" / "config" / "pebble_aug.yaml")
+    cfg.collector.frames_per_batch, cfg.collector.random_action_repeat = 100, 10
+    env = utils.make_environment(cfg)
+    policy, *_ = utils.make_sac_agent(cfg, env)
+    collector = utils.make_collector(cfg, env, policy, total_frames=300, random_frames=200)
+    batches = [data.reshape(-1) for data in collector]
+    collector.shutdown()
+    assert [b.numel() for b in batches] == [100, 100, 100]
+    seed = torch.cat([b["action"] for b in batches[:2]]).squeeze(-1)
+    changes = (seed[1:] != seed[:-1]).sum().item()
+    assert 15 <= changes <= 22  # one new action per 10 steps (and at episode starts)
+    policy_actions = batches[2]["action"].squeeze(-1)
+    assert (policy_actions[1:] != policy_actions[:-1]).float().mean() > 0.9  # the policy's own
+    env.close()
+
+
+def test_labels_given_while_the_run_was_away_join_the_buffer(tmp_path):
+    """A round's answers that never reached the buffer are moved in at the next round."""
+    import torch
+    from tensordict import TensorDict
+
+    from torchrl_pref import HumanTeacher
+
+    recipe = recipe_module("pebble_aug")
+    teacher = HumanTeacher(tmp_path / "human", serve=False)
+    pixels = torch.randint(0, 255, (2, 2, 5, 1, 16, 16), dtype=torch.uint8)
+    teacher.publish(TensorDict({("segments", "pixels"): pixels}, [2]))
+    teacher.db.answer(0, "ada", "left")  # offline, after the run stopped
+    buffer = PreferenceBuffer(tmp_path / "prefs", capacity=8)
+    assert recipe.recover_labels(teacher, buffer) == 1
+    assert buffer[:]["label"].tolist() == [0.0]
+    assert recipe.recover_labels(teacher, buffer) == 0  # moved once
+    teacher.close()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Bounded
 
 
 class StateEntropyReward:
@@ -103,7 +104,9 @@ class HeldRandomPolicy(TensorDictModuleBase):
         [True, True, False]
     """
 
-    def __init__(self, action_spec, repeat: int = 1, generator: torch.Generator | None = None):
+    def __init__(
+        self, action_spec: Bounded, repeat: int = 1, generator: torch.Generator | None = None
+    ) -> None:
         super().__init__()
         if repeat < 1:
             raise ValueError(f"repeat must be >= 1, got {repeat}.")

@@ -1,40 +1,42 @@
-# The CPU demo: MountainCar, state policy, pixel reward model, 200 labels, <= 10 min on 2 cores.
-# python recipes/pebble_aug.py --config-name demo
+# The CPU demo: PEBBLE + augmentation on MountainCar from a pixel reward model, a state
+# policy, 200 simulated labels; about 8-9 minutes on 2 CPU cores.
+#   python recipes/pebble_aug.py --config-name demo [teacher=human] [reward.augment=false]
 defaults:
   - pebble_aug
   - _self_
 
 env:
   domain: mountaincar
-  size: 48
+  size: 48                   # the car is still a few pixels wide; 3x cheaper than 84
   grayscale: true
 collector:
-  total_frames: 12000
+  total_frames: 20000
   frames_per_batch: 250
-  init_random_frames: 2000
+  init_random_frames: 4000   # held random actions reach the flag in most episodes
   random_action_repeat: 20
 replay_buffer:
-  size: 12000
+  size: 20000
   batch_size: 128
 policy:
   hidden: [128, 128]
 optim:
   utd_ratio: 0.5
-  critic_reset: false
+  critic_reset: false        # PEBBLE's reset wiped the swinging policy in a prototype here
 pebble:
-  unsupervised_frames: 3000
-  entropy_standardise: true
+  unsupervised_frames: 2000
+  entropy_standardise: true  # velocity is 20x smaller than position
   num_interact: 1500
   max_feedback: 200
   feedback_per_round: 50
-  segment: 25
+  segment: 50
 reward:
-  use_action: false
-  epochs: 10
+  use_action: false          # r(s): a person sees the car, not the fuel
+  normalise: true
+  epochs: 5
   batch_pairs: 32
 teacher:
   preset: oracle
-  equal_threshold: 1.0
+  equal_threshold: 5.0       # = 0.1 x segment: fuel use alone never decides a pair
 eval:
   interval: 2000
   episodes: 2

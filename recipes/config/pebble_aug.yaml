@@ -55,7 +55,9 @@ pebble:
   large_batch: 10
 
 reward:
+  learned: true              # false: SAC on the true reward (the ceiling; no feedback)
   augment: true              # false: the PEBBLE baseline through the same code path
+  normalise: false           # standardise the learned reward over the buffer at each relabel
   sigmas: [1.0, 2.0]
   region: moving
   lambda_inv: 0.6

@@ -158,9 +158,11 @@ class LabelServer:
     """The labelling app served by uvicorn in a background thread.
 
     Args:
-        db, archive, token: as for :func:`make_app`.
+        db: where queries and answers live.
+        archive: the queries' frames and clips.
         host: address to bind; anything but localhost requires a ``token``.
         port: port to bind; 0 picks a free one (see ``url``).
+        token: the token every request must carry (see :func:`make_app`).
 
     Examples:
         >>> import tempfile, urllib.request

@@ -29,9 +29,11 @@ class HumanTeacher(Teacher):
         root: directory of the database, the saved queries and their clips.
         timeout_s: longest wait for a round's answers.
         answers_per_query: people who answer each query.
-        host, port, token: where the page is served (see ``LabelServer``); ``serve=False``
-            serves nothing (answers come from a page served by another process,
-            ``python -m torchrl_pref.labelling serve``).
+        host: address the page is served on (see ``LabelServer``).
+        port: its port; 0 picks a free one (``url`` tells which).
+        token: required by every request when set (needed beyond localhost).
+        serve: False serves nothing: answers come from a page served by another
+            process (``python -m torchrl_pref.labelling serve``).
         poll_s: how often the database is read while waiting.
         segment_id_key: per-step ids under ``segments`` whose first entry names a
             segment in the exported answers.

@@ -1,0 +1,53 @@
+site_name: torchrl_pref
+site_description: TorchRL components for preference-based RL from pixels (PEBBLE + motion-mask augmentation)
+repo_url: https://github.com/torchrl-pref/torchrl_pref
+strict: true
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+nav:
+  - Home: index.md
+  - Getting started: getting_started.md
+  - User guide:
+      - MotionMaskAugment: augmentation.md
+      - Reward learning: reward_learning.md
+      - Environments: envs.md
+      - The PEBBLE recipe: recipe.md
+      - Labelling in the browser: human_labelling.md
+  - Results: results.md
+  - API reference:
+      - Transforms: api/transforms.md
+      - Modules: api/modules.md
+      - Objectives: api/objectives.md
+      - Data: api/data.md
+      - Teachers: api/teachers.md
+      - Query selection and exploration: api/queries.md
+      - Environments: api/envs.md
+      - Labelling: api/labelling.md
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            members_order: source
+            merge_init_into_class: true
+            show_if_no_docstring: false
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.highlight
+  - pymdownx.superfences
+validation:
+  links:
+    not_found: warn
+    anchors: warn
+    absolute_links: ignore
+    unrecognized_links: warn

@@ -1,0 +1,34 @@
+# The reward-recovery study: python recipes/reward_recovery.py [key=value ...]
+# CPU size (this file): MountainCar, 48x48 grey, 5 seeds, budgets 50 / 100 / 200.
+# Full size (GPU): domain=quadruped_walk size=84 grayscale=false budgets=[50,100,200,500,1000]
+#   segment=50 epochs=50 device=cuda   (and likewise domain=sweep_into)
+domain: mountaincar
+size: 48
+grayscale: true
+episodes: 24               # collected once (a mix of behaviours), cached under cache_dir
+max_steps: 999
+data_seed: 0
+cache_dir: runs/reward_recovery/cache
+heldout_fraction: 0.25     # of the episodes, never used for training queries
+heldout_pairs: 500
+out_dir: runs/reward_recovery/${domain}
+
+seeds: 5
+budgets: [50, 100, 200]
+variants: [none, moving, static]
+ablations: [moving_sigma3, moving_detached]   # at ablation_budget only
+ablation_budget: 100
+teacher: oracle
+segment: 25
+use_action: true           # r(s, a): MountainCar's true reward charges the action
+members: 3
+lr: 3.0e-4
+epochs: 6
+batch_pairs: 32
+sigmas: [1.0, 2.0]
+lambda_inv: 0.6
+device: cpu
+
+hydra:
+  run:
+    dir: ${out_dir}/hydra

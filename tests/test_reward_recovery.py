@@ -1,0 +1,75 @@
+"""recipes/reward_recovery.py at a tiny size: every run in the CSV, CIs, plots, cached data."""
+
+from __future__ import annotations
+
+import csv
+import math
+import subprocess
+import sys
+
+import torch
+
+from .test_recipe import REPO
+
+TINY = [
+    "episodes=6",
+    "max_steps=120",
+    "seeds=2",
+    "budgets=[12,24]",
+    "epochs=2",
+    "heldout_pairs=40",
+    "segment=8",
+    "batch_pairs=8",
+    "ablation_budget=12",
+]
+
+
+def run_study(tmp_path, *extra):
+    cmd = [sys.executable, str(REPO / "recipes" / "reward_recovery.py"), *TINY, *extra]
+    cmd += [f"cache_dir={tmp_path / 'cache'}", f"out_dir={tmp_path / 'out'}"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done.stdout
+
+
+def test_study_writes_every_run_and_the_summary(tmp_path):
+    first = run_study(tmp_path)
+    assert "collected" in first
+    with open(tmp_path / "out" / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 * (2 * 3 + 2)  # seeds x (budgets x variants + ablations)
+    main = {(v, b, s) for v in ("none", "moving", "static") for b in ("12", "24") for s in "01"}
+    ablations = {(v, "12", s) for v in ("moving_sigma3", "moving_detached") for s in "01"}
+    assert {(r["variant"], r["budget"], r["seed"]) for r in rows} == main | ablations
+    for row in rows:
+        assert 0 <= float(row["heldout_accuracy"]) <= 1
+        assert -1 <= float(row["spearman_step"]) <= 1
+        for kind in ("noise", "shift", "distractor"):
+            assert float(row[f"invariance_{kind}"]) >= 0
+    with open(tmp_path / "out" / "summary.csv") as f:
+        summary = list(csv.DictReader(f))
+    assert len(summary) == 8 and all(s["seeds"] == "2" for s in summary)
+    group = [
+        float(r["heldout_accuracy"]) for r in rows if (r["variant"], r["budget"]) == ("none", "12")
+    ]
+    entry = next(s for s in summary if (s["variant"], s["budget"]) == ("none", "12"))
+    assert math.isclose(float(entry["heldout_accuracy"]), sum(group) / 2, rel_tol=1e-9)
+    assert (tmp_path / "out" / "reward_recovery.png").stat().st_size > 10_000
+    again = run_study(tmp_path, "seeds=1", "variants=[none]", "ablations=[]")
+    assert "collected" not in again  # the dataset came from the cache
+
+
+def test_background_perturbations_touch_only_static_pixels():
+    sys.path.insert(0, str(REPO / "recipes"))
+    from reward_recovery import perturb, static_mask
+
+    pixels = torch.full((5, 1, 20, 20), 100, dtype=torch.uint8)
+    for t in range(5):
+        pixels[t, 0, 5:8, 2 + t : 5 + t] = 250  # a moving object
+    mask = static_mask(pixels)
+    assert not mask[5:8, 2:9].any() and mask[15:, :].all()
+    generator = torch.Generator().manual_seed(0)
+    for kind in ("noise", "shift", "distractor"):
+        out = perturb(pixels, mask, kind, generator)
+        assert torch.equal(out[..., ~mask], pixels[..., ~mask]), kind  # the object is untouched
+        assert not torch.equal(out, pixels), kind
