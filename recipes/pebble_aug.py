@@ -89,10 +89,11 @@ def learned_reward(
 
     With ``stats = (mean, std)`` it is standardised (``reward.normalise``).
     """
+    device = next(ensemble.parameters()).device
     out = []
     for start in range(0, pixels.shape[0], chunk):
-        a = action[start : start + chunk] if ensemble.action_dim else None
-        out.append(ensemble(pixels[start : start + chunk], a).mean(-1))
+        a = action[start : start + chunk].to(device) if ensemble.action_dim else None
+        out.append(ensemble(pixels[start : start + chunk].to(device), a).mean(-1))
     reward = torch.cat(out).unsqueeze(-1)
     if stats is not None:
         reward = (reward - stats[0]) / stats[1]
@@ -145,7 +146,8 @@ def feedback_round(cfg, store, ensemble, selector, teacher, buffer, mean_return)
         segments=segments.reshape(n_candidates, 2, length), batch_size=[n_candidates]
     )
     if selector.reads_probs:
-        candidates["member_probs"] = member_preference_probs(ensemble, candidates)
+        device = next(ensemble.parameters()).device
+        candidates["member_probs"] = member_preference_probs(ensemble, candidates.to(device)).cpu()
     if selector.reads_features:
         candidates["features"] = pair_features(candidates, ("segments", "observation"))
     queries = candidates[selector.select(candidates, k)]
@@ -191,7 +193,7 @@ def train_reward(cfg, buffer, pref_loss, optimizer) -> dict:
     steps = cfg.reward.epochs * math.ceil(len(buffer) / cfg.reward.batch_pairs)
     metrics = {}
     for _ in range(steps):
-        out = pref_loss(buffer.sample(cfg.reward.batch_pairs))
+        out = pref_loss(buffer.sample(cfg.reward.batch_pairs).to(cfg.device))
         optimizer.zero_grad()
         (out["loss_ce"] + out["loss_inv"]).backward()
         optimizer.step()
@@ -216,6 +218,7 @@ def evaluate_reward(cfg, store, ensemble, num_pairs: int) -> dict:
     """
     length = cfg.pebble.segment
     segments = store.sample_segments(2 * num_pairs, length).reshape(num_pairs, 2, length)
+    segments = segments.to(cfg.device)
     true = segments["true_reward"].sum(-1)
     flat = segments.reshape(-1)
     action = flat["action"] if ensemble.action_dim else None
@@ -395,7 +398,7 @@ def main(cfg: DictConfig) -> None:
         elif loop["rounds"]:
             steps["reward"] = learned_reward(
                 ensemble, data["next", "pixels"], data["action"], loop["reward_stats"]
-            )
+            ).to(steps.device)
         else:
             steps["reward"] = torch.zeros_like(steps["true_reward"])
         rb.extend(steps)
@@ -438,7 +441,9 @@ def main(cfg: DictConfig) -> None:
             metrics.update(counts)
             save_query_clips(cfg, queries, rounds, logger)
             if len(buffer):
+                tic = time.perf_counter()
                 metrics.update(train_reward(cfg, buffer, pref_loss, reward_optim))
+                metrics["time/reward_train"] = time.perf_counter() - tic
                 heldout = evaluate_reward(cfg, store, ensemble, cfg.reward.heldout_pairs)
                 loop["reward_heldout"] = heldout
                 metrics.update(heldout)
@@ -463,7 +468,8 @@ def main(cfg: DictConfig) -> None:
                     reward = batch["reward"]
                 batch.set(("next", "reward"), reward)
                 if encoder is not None:  # the frame after the action lives in the store
-                    batch["next", "pixels"] = store.storage._storage["pixels"][batch["index"]]
+                    index = batch["index"].cpu()
+                    batch["next", "pixels"] = store.storage._storage["pixels"][index].to(cfg.device)
                 metrics.update(sac_update(loss, optimizers, target_updater, batch, encoder))
 
         if frames >= loop["next_eval"]:

@@ -47,6 +47,7 @@ def make_environment(cfg: DictConfig, seed_offset: int = 0):
         grayscale=cfg.env.grayscale,
         frame_stack=cfg.env.frame_stack,
         fast_render=cfg.env.fast_render,
+        device=cfg.device,  # outputs on the learner's device; rendering stays on the CPU
     )
 
 
@@ -97,8 +98,10 @@ def make_sac_agent(cfg: DictConfig, env):
         in_keys=[obs_key, "action"],
     )
     policy = actor if encoder is None else TensorDictSequential(encoder, actor)
+    policy.to(cfg.device)
+    qvalue.to(cfg.device)
     with torch.no_grad():  # materialise shapes once
-        td = env.fake_tensordict()
+        td = env.fake_tensordict().to(cfg.device)
         policy(td)
         qvalue(td)
     return policy, actor, qvalue, encoder
@@ -112,7 +115,7 @@ def make_entropy_encoder(cfg: DictConfig, env) -> PixelEncoder | None:
     torch.manual_seed(cfg.seed + 12345)
     encoder = PixelEncoder(tuple(env.observation_spec["pixels"].shape[-3:]))
     torch.set_rng_state(generator_state)
-    return encoder.requires_grad_(False).eval()
+    return encoder.requires_grad_(False).eval().to(cfg.device)
 
 
 def make_loss_module(cfg: DictConfig, actor, qvalue) -> tuple[SACLoss, SoftUpdate]:
@@ -217,7 +220,7 @@ def make_collector(
 def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     """SAC transitions (state only); same capacity as the trajectory store, slot for slot."""
     return TensorDictReplayBuffer(
-        storage=LazyTensorStorage(cfg.replay_buffer.size),
+        storage=LazyTensorStorage(cfg.replay_buffer.size, device=cfg.device),
         batch_size=cfg.replay_buffer.batch_size,
     )
 
@@ -276,7 +279,8 @@ def reached_goal(data: TensorDictBase) -> torch.Tensor:
 def make_reward_model(cfg: DictConfig, env) -> RewardEnsemble:
     frame_shape = tuple(env.observation_spec["pixels"].shape[-3:])
     action_dim = env.action_spec_unbatched.shape[-1] if cfg.reward.use_action else 0
-    return RewardEnsemble(frame_shape, action_dim=action_dim, num_members=cfg.reward.members)
+    ensemble = RewardEnsemble(frame_shape, action_dim=action_dim, num_members=cfg.reward.members)
+    return ensemble.to(cfg.device)
 
 
 def make_preference_loss(cfg: DictConfig, ensemble: RewardEnsemble) -> PreferenceLoss:

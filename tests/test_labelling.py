@@ -184,3 +184,13 @@ def test_database_is_wal_and_answers_survive_a_new_connection(tmp_path):
     raw = sqlite3.connect(tmp_path / "l.sqlite")
     assert raw.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     assert raw.execute("SELECT choice FROM answers").fetchall() == [("right",)]
+
+
+def test_a_busy_port_is_named_in_the_error(tmp_path):
+    db, archive = LabelDB(tmp_path / "l.sqlite"), QueryArchive(tmp_path / "q")
+    first = LabelServer(db, archive, port=0).start()
+    try:
+        with pytest.raises(OSError, match=rf"127.0.0.1:{first.port}.*teacher.port"):
+            LabelServer(db, archive, port=first.port)
+    finally:
+        first.stop()

@@ -288,3 +288,19 @@ def test_labels_given_while_the_run_was_away_join_the_buffer(tmp_path):
     assert buffer[:]["label"].tolist() == [0.0]
     assert recipe.recover_labels(teacher, buffer) == 0  # moved once
     teacher.close()
+
+
+def _cuda_available() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not _cuda_available(), reason="no CUDA device")
+@pytest.mark.parametrize("obs", ["state", "pixels"])
+def test_recipe_runs_on_cuda(tmp_path, obs):
+    run_dir = run_recipe(tmp_path, "device=cuda", f"policy.obs={obs}", "reward.normalise=true")
+    summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
+    assert summary["frames"] == 400 and summary["labels"] == 16
+    assert all(math.isfinite(v) for v in read_scalar(run_dir, "reward/loss_ce"))

@@ -192,7 +192,14 @@ class LabelServer:
         self.host, self.token = host, token
         self._socket = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
         self._socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self._socket.bind((host, port))
+        try:
+            self._socket.bind((host, port))
+        except OSError as err:
+            self._socket.close()
+            raise OSError(
+                f"cannot serve the labelling page on {host}:{port} ({err.strerror}); choose "
+                "another port (teacher.port=..., or 0 for a free one)."
+            ) from err
         self.port = self._socket.getsockname()[1]
         config = uvicorn.Config(self.app, log_level="warning", lifespan="off")
         self._server = uvicorn.Server(config)
