@@ -16,7 +16,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import torch
 from tensordict import TensorDict
 
 from torchrl_pref import HumanTeacher
