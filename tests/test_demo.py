@@ -1,4 +1,9 @@
-"""The demo preset's bar (slow: three demo runs, ~25 min on 2 cores; `pytest -m slow`)."""
+"""The demo preset's bar (slow: three demo runs, ~22 min on 2 cores; `pytest -m slow`).
+
+The bar: each run within 10 minutes, its eval right after pre-training reported, the
+learned reward ranking flag-reaching segments first on held-out pairs, and the final
+policy reaching the flag (eval return >= 80) in at least 2 of 3 seeds.
+"""
 
 from __future__ import annotations
 
@@ -42,11 +47,6 @@ def test_demo_reward_ranks_flag_segments_first_on_held_out_pairs(demo_runs):
         assert summary["reward_heldout_goal_accuracy"] >= 0.8, summary
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="measured: on 2 CPU cores the demo's policy does not reach the flag within "
-    "10 minutes (final eval about -1 to -5 in every seed); see docs/recipe.md",
-)
 def test_demo_policy_reaches_the_flag_in_two_of_three_seeds(demo_runs):
     reached = [s["final_eval_return"] >= 80 for s in demo_runs]
     assert sum(reached) >= 2, [s["final_eval_return"] for s in demo_runs]

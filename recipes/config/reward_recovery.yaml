@@ -1,5 +1,5 @@
 # The reward-recovery study: python recipes/reward_recovery.py [key=value ...]
-# CPU size (this file): MountainCar, 48x48 grey, 5 seeds, budgets 50 / 100 / 200.
+# CPU size (this file): MountainCar, 48x48 grey, 5 seeds, budgets 50 and 200 (~20 min).
 # Full size (GPU): domain=quadruped_walk size=84 grayscale=false budgets=[50,100,200,500,1000]
 #   segment=50 epochs=50 device=cuda   (and likewise domain=sweep_into)
 domain: mountaincar
@@ -14,16 +14,16 @@ heldout_pairs: 500
 out_dir: runs/reward_recovery/${domain}
 
 seeds: 5
-budgets: [50, 100, 200]
+budgets: [50, 200]
 variants: [none, moving, static]
 ablations: [moving_sigma3, moving_detached]   # at ablation_budget only
-ablation_budget: 100
+ablation_budget: 200
 teacher: oracle
 segment: 25
 use_action: true           # r(s, a): MountainCar's true reward charges the action
 members: 3
 lr: 3.0e-4
-epochs: 6
+epochs: 4
 batch_pairs: 32
 sigmas: [1.0, 2.0]
 lambda_inv: 0.6

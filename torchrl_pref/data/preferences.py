@@ -58,7 +58,8 @@ class PreferenceBuffer:
         ...     segments=TensorDict(pixels=torch.zeros(4, 2, 5, 3, 8, 8, dtype=torch.uint8),
         ...                         batch_size=[4, 2, 5]),
         ...     label=torch.tensor([0.0, 1.0, 0.5, 1.0]), batch_size=[4])
-        >>> buffer.extend(pairs)
+        >>> buffer.extend(pairs)  # the pairs' append numbers
+        tensor([0, 1, 2, 3])
         >>> len(buffer), buffer.sample(3)["segments", "pixels"].shape
         (4, torch.Size([3, 2, 5, 3, 8, 8]))
         >>> len(PreferenceBuffer(buffer.directory))  # reopened from disk
