@@ -5,19 +5,19 @@
 domain: mountaincar
 size: 48
 grayscale: true
-episodes: 24               # collected once (a mix of behaviours), cached under cache_dir
+episodes: 16               # collected once (a mix of behaviours), cached under cache_dir
 max_steps: 999
 data_seed: 0
 cache_dir: runs/reward_recovery/cache
 heldout_fraction: 0.25     # of the episodes, never used for training queries
-heldout_pairs: 500
+heldout_pairs: 300
 out_dir: runs/reward_recovery/${domain}
 
 seeds: 5
 budgets: [50, 200]
 variants: [none, moving, static]
 ablations: [moving_sigma3, moving_detached]   # at ablation_budget only
-ablation_budget: 200
+ablation_budget: 50
 teacher: oracle
 segment: 25
 use_action: true           # r(s, a): MountainCar's true reward charges the action
