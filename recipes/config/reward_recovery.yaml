@@ -1,5 +1,5 @@
 # The reward-recovery study: python recipes/reward_recovery.py [key=value ...]
-# CPU size (this file): MountainCar, 48x48 grey, 5 seeds, budgets 50 and 200 (~20 min).
+# CPU size (this file): MountainCar, 48x48 grey, 5 seeds, budgets 50 and 200 (~8 min alone on 2 cores).
 # Full size (GPU): domain=quadruped_walk size=84 grayscale=false budgets=[50,100,200,500,1000]
 #   segment=50 epochs=50 device=cuda   (and likewise domain=sweep_into)
 domain: mountaincar
