@@ -1,5 +1,5 @@
 # The CPU demo: PEBBLE + augmentation on MountainCar from a pixel reward model, a state
-# policy, 200 simulated labels; about 8-9 minutes on 2 CPU cores.
+# policy, 200 simulated labels; 6-7.5 minutes on 2 CPU cores (3 seeds measured).
 #   python recipes/pebble_aug.py --config-name demo [teacher=human] [reward.augment=false]
 defaults:
   - pebble_aug
