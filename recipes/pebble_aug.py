@@ -146,8 +146,8 @@ def feedback_round(cfg, store, ensemble, selector, teacher, buffer, mean_return)
         segments=segments.reshape(n_candidates, 2, length), batch_size=[n_candidates]
     )
     if selector.reads_probs:
-        device = next(ensemble.parameters()).device
-        candidates["member_probs"] = member_preference_probs(ensemble, candidates.to(device)).cpu()
+        probs = member_preference_probs(ensemble, candidates.to(cfg.device))
+        candidates["member_probs"] = probs.cpu()
     if selector.reads_features:
         candidates["features"] = pair_features(candidates, ("segments", "observation"))
     queries = candidates[selector.select(candidates, k)]
@@ -218,11 +218,10 @@ def evaluate_reward(cfg, store, ensemble, num_pairs: int) -> dict:
     """
     length = cfg.pebble.segment
     segments = store.sample_segments(2 * num_pairs, length).reshape(num_pairs, 2, length)
-    segments = segments.to(cfg.device)
     true = segments["true_reward"].sum(-1)
     flat = segments.reshape(-1)
-    action = flat["action"] if ensemble.action_dim else None
-    learned = ensemble(flat["pixels"], action).mean(-1).reshape(num_pairs, 2, length).sum(-1)
+    learned = learned_reward(ensemble, flat["pixels"], flat["action"]).cpu()
+    learned = learned.reshape(num_pairs, 2, length).sum(-1)
     gap = true[:, 1] - true[:, 0]
     agree = (learned[:, 1] - learned[:, 0]).sign() == gap.sign()
     decided = gap.abs() > 0.01 * (true.max() - true.min()).clamp_min(1e-8)
@@ -274,7 +273,7 @@ def sac_update(loss, optimizers, target_updater, batch, encoder=None) -> dict:
 def record_evaluation(run_dir: Path, frames: int, kind: str, evaluation: dict) -> None:
     """Append an evaluation to ``run_dir/evaluations.csv``, whatever the logger backend.
 
-    The learning-curve plots read this file (``recipes/plot_curves.py``).
+    The learning-curve plots read this file (``recipes/learning_curves.py``).
     """
     path = run_dir / "evaluations.csv"
     new = not path.exists()
@@ -476,7 +475,6 @@ def main(cfg: DictConfig) -> None:
             evaluation = evaluate(eval_env, policy, cfg.eval.episodes)
             record_evaluation(run_dir, frames, "periodic", evaluation)
             loop["best_eval"] = max(loop["best_eval"] or -math.inf, evaluation["eval/return"])
-            loop["last_eval"] = evaluation["eval/return"]
             metrics.update(evaluation)
             loop["next_eval"] += cfg.eval.interval
         metrics["time/steps_per_s"] = (frames - start_frames) / (time.perf_counter() - start)

@@ -102,8 +102,8 @@ class HumanTeacher(Teacher):
         first = ids.reshape(*ids.shape[:3])[:, :, 0]
         return [tuple(pair) for pair in first.tolist()]
 
-    def _labels(self, round_index: int, positions: list[int]):
-        answers = self.db.round_labels(round_index)
+    def _labels(self, round_index: int, positions: list[int], answers=None):
+        answers = self.db.round_labels(round_index) if answers is None else answers
         labels = torch.zeros(len(positions))
         mask = torch.zeros(len(positions), dtype=torch.bool)
         for i, position in enumerate(positions):
@@ -174,7 +174,7 @@ class HumanTeacher(Teacher):
             if not positions:
                 continue
             pairs = self.archive.load_round(round_index)[torch.tensor(positions)]
-            pairs["label"], _ = self._labels(round_index, positions)
+            pairs["label"], _ = self._labels(round_index, positions, answers)
             self._last = (round_index, positions)
             return pairs
         return None
