@@ -4,12 +4,15 @@ Phases, as in PEBBLE (Lee et al., 2021):
 
 1. seed steps with random actions;
 2. unsupervised pre-training on the kNN state-entropy intrinsic reward;
-3. then, every ``pebble.num_interact`` frames while the feedback budget lasts: select
-   queries (the first round uniformly), ask the teacher, train the reward ensemble
-   (``PreferenceLoss``; with ``reward.augment=true`` the paper's augmented pairs and
-   invariance loss) and relabel the SAC buffer with the learned reward.
+3. feedback and SAC: every ``pebble.num_interact`` frames while the feedback budget
+   lasts, a ``torchrl_pref.PreferenceRound`` (select queries, the first round
+   uniformly; ask the teacher; commit the labels; train the reward ensemble as B-Pref
+   does, ``PreferenceLoss`` with ``reward.augment=true`` adding the paper's augmented
+   pairs and invariance loss), then ``torchrl_pref.relabel`` rewrites the SAC buffer's
+   ``("next", "reward")``; SAC trains on it between rounds.
 
-The critic is reset after pre-training (``optim.critic_reset``). The policy sees the
+After the first round the critic is reset and trained for ``optim.reset_updates``
+steps, as PEBBLE does (``optim.critic_reset``). The policy sees the
 state (``policy.obs=state``, the CPU default) or the pixels (``policy.obs=pixels``: a
 DrQ encoder outside ``SACLoss``, random shifts); the reward model always sees pixels. Run::
 
@@ -23,6 +26,7 @@ import os
 import signal
 import sys
 import time
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 # Headless rendering, chosen before MuJoCo or pygame is imported; never wait on wandb's network.
@@ -35,6 +39,7 @@ import torch
 import tqdm
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
+from torchrl._utils import timeit
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -49,15 +54,16 @@ from utils import (
     make_logger,
     make_loss_module,
     make_preference_buffer,
-    make_preference_loss,
+    make_preference_round,
     make_replay_buffer,
     make_reward_model,
+    make_reward_trainer,
     make_sac_agent,
-    make_sac_optimizers,
-    make_selectors,
+    make_sac_optimizer,
     make_teacher,
     make_trajectory_store,
     reset_critic,
+    reward_frame,
     rng_state,
     save_checkpoint,
     segment_steps,
@@ -65,107 +71,42 @@ from utils import (
     transitions,
 )
 
-from torchrl_pref import (
-    HumanTeacher,
-    SimulatedTeacher,
-    member_preference_probs,
-    pair_features,
-    random_shift,
-)
+from torchrl_pref import ensemble_rewards, random_shift, relabel, reward_scores
 from torchrl_pref.envs import seed_everything
 from torchrl_pref.exploration import StateEntropyReward
 from torchrl_pref.video import write_query_clip
 
 
-@torch.no_grad()
-def learned_reward(
-    ensemble,
-    pixels: torch.Tensor,
-    action: torch.Tensor,
-    stats: tuple[float, float] | None = None,
-    chunk: int = 512,
-):
-    """Ensemble-mean learned reward ``[N, 1]`` of frames ``[N, C, H, W]``.
+@dataclass
+class RunState:
+    """The loop's counters and what the summary reports; checkpointed with the rest."""
 
-    With ``stats = (mean, std)`` it is standardised (``reward.normalise``).
-    """
-    device = next(ensemble.parameters()).device
-    out = []
-    for start in range(0, pixels.shape[0], chunk):
-        a = action[start : start + chunk].to(device) if ensemble.action_dim else None
-        out.append(ensemble(pixels[start : start + chunk].to(device), a).mean(-1))
-    reward = torch.cat(out).unsqueeze(-1)
-    if stats is not None:
-        reward = (reward - stats[0]) / stats[1]
-    return reward
+    frames: int = 0
+    last_round: int = 0
+    next_eval: int = 0
+    next_checkpoint: int = 0
+    episode_returns: list[float] = field(default_factory=list)
+    best_eval: float | None = None
+    eval_after_pretraining: float | None = None
+    reward_heldout: dict[str, float] = field(default_factory=dict)
+    reward_stats: tuple[float, float] | None = None
+    reward_train_s: float = 0.0
+    critic_was_reset: bool = False
 
+    def state_dict(self) -> dict:
+        return asdict(self)
 
-def relabel(rb, store, ensemble, normalise: bool = False):
-    """Rewrite every stored transition's reward; correct once the circular buffers wrapped.
-
-    The SAC buffer keeps no frames: it and the trajectory store have the same capacity
-    and receive the same steps in the same order, so slot ``i`` of one is slot ``i`` of
-    the other, and the frames are read from the store (one uint8 frame per step in all).
-
-    With ``normalise`` the rewards are standardised over the buffer: a tanh-bounded
-    model trained on segment sums can rank segments right with per-step differences
-    of a few hundredths, which SAC's entropy bonus drowns. Returns the seconds taken
-    and the ``(mean, std)`` used (None without ``normalise``), which new transitions
-    then share until the next round.
-    """
-    if rb.write_count != store.num_written or len(rb) != len(store):
-        raise RuntimeError(
-            f"the SAC buffer ({rb.write_count} steps written) and the trajectory store "
-            f"({store.num_written}) are out of step; they must share capacity and receive "
-            "the same steps in the same order."
-        )
-    start = time.perf_counter()
-    # Storage slots [0, len) are exactly the live transitions, wrapped or not. Only the
-    # reward column is written: Storage.set of a whole sampled chunk corrupted other
-    # entries (observations turned NaN) in torchrl 0.15.
-    rewards, steps = rb.storage._storage["reward"], store.storage._storage
-    for first in range(0, len(rb), 4096):
-        index = torch.arange(first, min(first + 4096, len(rb)))
-        rewards[index] = learned_reward(ensemble, steps["pixels"][index], steps["action"][index])
-    stats = None
-    if normalise:
-        live = rewards[: len(rb)]
-        stats = (live.mean().item(), live.std().clamp_min(1e-6).item())
-        live.sub_(stats[0]).div_(stats[1])
-    return time.perf_counter() - start, stats
+    def load_state_dict(self, state: dict) -> None:
+        for name, value in state.items():
+            setattr(self, name, value)
 
 
-def feedback_round(cfg, store, ensemble, selector, teacher, buffer, mean_return) -> dict:
-    """Select queries, ask the teacher, and commit the answered pairs to the buffer."""
-    length = cfg.pebble.segment
-    asked_so_far = teacher.counts.asked
-    k = min(cfg.pebble.feedback_per_round, cfg.pebble.max_feedback - asked_so_far)
-    n_candidates = selector.num_candidates(k)
-    segments = store.sample_segments(2 * n_candidates, length)
-    candidates = TensorDict(
-        segments=segments.reshape(n_candidates, 2, length), batch_size=[n_candidates]
-    )
-    if selector.reads_probs:
-        probs = member_preference_probs(ensemble, candidates.to(cfg.device))
-        candidates["member_probs"] = probs.cpu()
-    if selector.reads_features:
-        candidates["features"] = pair_features(candidates, ("segments", "observation"))
-    queries = candidates[selector.select(candidates, k)]
-    if isinstance(teacher, SimulatedTeacher):
-        teacher.update_thresholds(mean_return, length, episode_length(cfg))
-    labels, answered = teacher.label(queries)
-    queries["label"] = labels
-    teacher.committed(buffer.extend(queries[answered].exclude("member_probs", "features")))
-    return queries, {f"feedback/{name}": v for name, v in teacher.counts.as_dict().items()}
-
-
-def recover_labels(teacher, buffer) -> int:
-    """Move answers the teacher holds but the buffer lacks (a killed run, offline labelling)."""
-    moved = 0
-    while (pairs := teacher.recover()) is not None:
-        teacher.committed(buffer.extend(pairs))
-        moved += pairs.batch_size[0]
-    return moved
+def heldout_scores(cfg, store, ensemble) -> dict[str, float]:
+    """``reward/heldout_*``: ``torchrl_pref.reward_scores`` on fresh pairs of the store."""
+    n, length = cfg.reward.heldout_pairs, cfg.pebble.segment
+    segments = store.sample_segments(2 * n, length).reshape(n, 2, length)
+    scores = reward_scores(ensemble, TensorDict(segments=segments, batch_size=[n]))
+    return {f"reward/heldout_{k}": v for k, v in scores.items() if not math.isnan(v)}
 
 
 def save_query_clips(cfg, queries, round_index: int, logger) -> list[Path]:
@@ -188,55 +129,6 @@ def save_query_clips(cfg, queries, round_index: int, logger) -> list[Path]:
     return paths
 
 
-def train_reward(cfg, buffer, pref_loss, optimizer) -> dict:
-    """``reward.epochs`` passes over the preference buffer (batches drawn with replacement)."""
-    steps = cfg.reward.epochs * math.ceil(len(buffer) / cfg.reward.batch_pairs)
-    metrics = {}
-    for _ in range(steps):
-        out = pref_loss(buffer.sample(cfg.reward.batch_pairs).to(cfg.device))
-        optimizer.zero_grad()
-        (out["loss_ce"] + out["loss_inv"]).backward()
-        optimizer.step()
-        metrics = out
-    result = {
-        "reward/loss_ce": metrics["loss_ce"].item(),
-        "reward/loss_inv": metrics["loss_inv"].item(),
-        "reward/accuracy": metrics["accuracy"].item(),
-    }
-    if "accuracy_aug" in metrics:
-        result["reward/accuracy_aug"] = metrics["accuracy_aug"].item()
-    return result
-
-
-@torch.no_grad()
-def evaluate_reward(cfg, store, ensemble, num_pairs: int) -> dict:
-    """Preference accuracy of the learned reward on fresh pairs, against the true reward.
-
-    ``reward/heldout_accuracy``: pairs whose true returns differ by more than 1% of
-    their spread; ``reward/heldout_goal_accuracy``: pairs where exactly one segment
-    reaches the goal (the flag; sweep-into's success), which should rank first.
-    """
-    length = cfg.pebble.segment
-    segments = store.sample_segments(2 * num_pairs, length).reshape(num_pairs, 2, length)
-    true = segments["true_reward"].sum(-1)
-    flat = segments.reshape(-1)
-    learned = learned_reward(ensemble, flat["pixels"], flat["action"]).cpu()
-    learned = learned.reshape(num_pairs, 2, length).sum(-1)
-    gap = true[:, 1] - true[:, 0]
-    agree = (learned[:, 1] - learned[:, 0]).sign() == gap.sign()
-    decided = gap.abs() > 0.01 * (true.max() - true.min()).clamp_min(1e-8)
-    out = {}
-    if decided.any():
-        out["reward/heldout_accuracy"] = agree[decided].float().mean().item()
-    goal = segments["goal"].any(-1)
-    one_goal = goal[:, 0] != goal[:, 1]
-    if one_goal.any():
-        ranks_goal_first = (learned[:, 1] > learned[:, 0]) == goal[:, 1]
-        out["reward/heldout_goal_accuracy"] = ranks_goal_first[one_goal].float().mean().item()
-        out["reward/heldout_goal_pairs"] = int(one_goal.sum())
-    return out
-
-
 def pixel_sac_losses(loss, encoder, batch) -> tuple[torch.Tensor, ...]:
     """SAC's losses for a pixel policy, with the encoder outside ``SACLoss`` (DrQ-v2 style).
 
@@ -255,17 +147,15 @@ def pixel_sac_losses(loss, encoder, batch) -> tuple[torch.Tensor, ...]:
     return loss_actor, loss_qvalue, loss_alpha
 
 
-def sac_update(loss, optimizers, target_updater, batch, encoder=None) -> dict:
+def sac_update(loss, optimizer, target_updater, batch, encoder=None) -> dict:
     if encoder is None:
         out = loss(batch)
         losses = out["loss_actor"], out["loss_qvalue"], out["loss_alpha"]
     else:
         losses = pixel_sac_losses(loss, encoder, batch)
-    for optimizer in optimizers.values():
-        optimizer.zero_grad()
+    optimizer.zero_grad()
     sum(losses).backward()
-    for optimizer in optimizers.values():
-        optimizer.step()
+    optimizer.step()
     target_updater.step()
     return {"train/loss_qvalue": losses[1].item(), "train/alpha": loss.log_alpha.exp().item()}
 
@@ -304,212 +194,203 @@ def main(cfg: DictConfig) -> None:
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+
+    # ---------------------------------------------------------------- build
     train_env, eval_env = make_environment(cfg), make_environment(cfg, seed_offset=1000)
     policy, actor, qvalue, encoder = make_sac_agent(cfg, train_env)
     entropy_encoder = make_entropy_encoder(cfg, train_env)
     entropy_key = ("next", "observation") if encoder is None else ("next", "entropy_features")
     loss, target_updater = make_loss_module(cfg, actor, qvalue)
-    optimizers = make_sac_optimizers(cfg, loss, encoder)
+    optimizer = make_sac_optimizer(cfg, loss, encoder)
     rb, store = make_replay_buffer(cfg), make_trajectory_store(cfg)
+    frame = reward_frame(cfg)  # the frame r(s, a) reads; the store keeps it, slot for slot
     ensemble = make_reward_model(cfg, train_env)
-    pref_loss = make_preference_loss(cfg, ensemble)
-    reward_optim = torch.optim.Adam(ensemble.parameters(), lr=cfg.reward.lr)
+    trainer = make_reward_trainer(cfg, ensemble)
     buffer, teacher = make_preference_buffer(cfg), make_teacher(cfg)
-    first_selector, selector = make_selectors(cfg)
+    round_ = make_preference_round(cfg, store, buffer, teacher, trainer)
     entropy = StateEntropyReward(k=cfg.pebble.knn_k, standardise=cfg.pebble.entropy_standardise)
     logger = make_logger(cfg)
-
-    loop = {
-        "frames": 0,
-        "rounds": 0,
-        "last_round": 0,
-        "next_eval": cfg.eval.interval,
-        "next_checkpoint": cfg.checkpoint.interval,
-        "episode_returns": [],
-        "best_eval": None,
-        "eval_after_pretraining": None,
-        "reward_heldout": {},
-        "reward_stats": None,
+    state = RunState(next_eval=cfg.eval.interval, next_checkpoint=cfg.checkpoint.interval)
+    # everything a checkpoint holds, saved and restored as one list
+    stateful = {
+        "loss": loss,
+        "optimizer": optimizer,
+        "ensemble": ensemble,
+        "reward_optimizer": trainer.optimizer,
+        "teacher": teacher,
+        "round": round_,
+        "entropy": entropy,
+        "run": state,
     }
+    if encoder is not None:
+        stateful["encoder"] = encoder
     if cfg.resume:
         saved = load_checkpoint(run_dir, rb, store)
-        loss.load_state_dict(saved["loss"])
-        if encoder is not None:
-            encoder.load_state_dict(saved["encoder"])
-        for name, optimizer in optimizers.items():
-            optimizer.load_state_dict(saved["optimizers"][name])
-        ensemble.load_state_dict(saved["ensemble"])
-        reward_optim.load_state_dict(saved["reward_optim"])
-        teacher.load_state_dict(saved["teacher"])
-        first_selector.generator.set_state(saved["selector_generator"])
-        entropy.mean, entropy.std = saved["entropy"]
-        loop = saved["loop"]
+        for name, item in stateful.items():
+            item.load_state_dict(saved[name])
         set_rng_state(saved["rng"])
-        print(f"resumed {run_dir} at frame {loop['frames']} ({len(buffer)} labels on disk)")
+        print(f"resumed {run_dir} at frame {state.frames} ({len(buffer)} labels on disk)")
 
     def checkpoint() -> None:
-        state = {
-            "loss": loss.state_dict(),
-            "encoder": None if encoder is None else encoder.state_dict(),
-            "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
-            "ensemble": ensemble.state_dict(),
-            "reward_optim": reward_optim.state_dict(),
-            "teacher": teacher.state_dict(),
-            "selector_generator": first_selector.generator.get_state(),
-            "entropy": (entropy.mean, entropy.std),
-            "loop": loop,
-            "rng": rng_state(),
-        }
-        save_checkpoint(run_dir, state, rb, store)
+        saved = {name: item.state_dict() for name, item in stateful.items()}
+        save_checkpoint(run_dir, {**saved, "rng": rng_state()}, rb, store)
 
     seed_end = cfg.collector.init_random_frames
     pretrain_end = seed_end + cfg.pebble.unsupervised_frames
-    remaining = cfg.collector.total_frames - loop["frames"]
+    remaining = cfg.collector.total_frames - state.frames
     if remaining <= 0:
-        print(f"nothing to do: {run_dir} already holds {loop['frames']} frames")
+        print(f"nothing to do: {run_dir} already holds {state.frames} frames")
         return
     collector = make_collector(
         cfg,
         train_env,
         policy,
         total_frames=remaining,
-        random_frames=max(0, seed_end - loop["frames"]),
+        random_frames=max(0, seed_end - state.frames),
     )
-    if isinstance(teacher, HumanTeacher):
-        teacher.set_status(f"pre-training; the first queries come at frame {pretrain_end}")
-        teacher.set_budget(teacher.counts.asked, cfg.pebble.max_feedback)
+    teacher.set_status(f"pre-training; the first queries come at frame {pretrain_end}")
+    teacher.set_budget(teacher.counts.asked, cfg.pebble.max_feedback)
+    if cfg.teacher.kind == "human":
         print(f"labelling page: {teacher.url or 'served apart (teacher.serve=false)'}")
     stop = StopRequest()
-    running = None  # an episode in progress is not carried over a resume
-    start = time.perf_counter()
-    start_frames = loop["frames"]
-    bar = tqdm.tqdm(total=cfg.collector.total_frames, initial=loop["frames"], desc="pebble_aug")
+    start, start_frames = time.perf_counter(), state.frames
+    bar = tqdm.tqdm(total=cfg.collector.total_frames, initial=state.frames, desc="pebble_aug")
     for data in collector:
         data = data.reshape(-1)
-        loop["frames"] += data.numel()
-        frames = loop["frames"]
-        bar.update(data.numel())
+        n = data.numel()
+        state.frames += n
+        frames = state.frames
+        bar.update(n)
         metrics = {}
-        store.extend(segment_steps(data, first_step=frames - data.numel()))
-        steps = transitions(data, pixels=encoder is not None, entropy_encoder=entropy_encoder)
-        if not cfg.reward.learned:  # the ceiling: SAC on the true reward
-            steps["reward"] = steps["true_reward"]
-        elif loop["rounds"]:
-            steps["reward"] = learned_reward(
-                ensemble, data["next", "pixels"], data["action"], loop["reward_stats"]
-            ).to(steps.device)
-        else:
-            steps["reward"] = torch.zeros_like(steps["true_reward"])
-        rb.extend(steps)
 
-        # true and learned returns of the episodes that ended in this batch
-        rewards, done = data["next", "reward"].squeeze(-1), data["next", "done"].squeeze(-1)
-        learned = steps["reward"].squeeze(-1)
-        for r, lr, d in zip(rewards.tolist(), learned.tolist(), done.tolist(), strict=True):
-            running = (r, lr) if running is None else (running[0] + r, running[1] + lr)
-            if d:
-                loop["episode_returns"].append(running[0])
-                metrics["train/true_return"], metrics["train/learned_return"] = running
-                running = None
+        # --------------------------------------------- every phase: store the steps
+        with timeit("store"):
+            store.extend(segment_steps(data, first_step=frames - n, store_frame=frame))
+            steps = transitions(data, frame, encoder is not None, entropy_encoder)
+            if not cfg.reward.learned:  # the ceiling: SAC on the true reward
+                steps["next", "reward"] = steps["true_reward"]
+            elif round_.rounds:
+                steps["next", "reward"] = (
+                    ensemble_rewards(ensemble, data, frame, "action", stats=state.reward_stats)
+                    .unsqueeze(-1)
+                    .to(steps.device)
+                )
+            rb.extend(steps)
+        done = data["next", "done"].squeeze(-1)
+        if done.any():
+            returns = data["next", "episode_reward"].squeeze(-1)[done].tolist()
+            state.episode_returns.extend(returns)
+            metrics["train/true_return"] = returns[-1]
 
-        if frames >= pretrain_end and frames - data.numel() < pretrain_end:
+        # ------------------------------- end of unsupervised pre-training: its eval
+        if frames >= pretrain_end and frames - n < pretrain_end:
             evaluation = evaluate(eval_env, policy, cfg.eval.episodes)
-            loop["eval_after_pretraining"] = evaluation["eval/return"]
+            state.eval_after_pretraining = evaluation["eval/return"]
             record_evaluation(run_dir, frames, "after_pretraining", evaluation)
             metrics.update({f"{k}_after_pretraining": v for k, v in evaluation.items()})
-            if cfg.optim.critic_reset:
-                reset_critic(loss)
 
+        # ------------------------------------------ feedback: a round, then relabel
         budget_left = cfg.reward.learned and teacher.counts.asked < cfg.pebble.max_feedback
-        rounds = loop["rounds"]
-        due = rounds == 0 or frames - loop["last_round"] >= cfg.pebble.num_interact
+        due = round_.rounds == 0 or frames - state.last_round >= cfg.pebble.num_interact
         if frames >= pretrain_end and budget_left and due:
-            recovered = recover_labels(teacher, buffer)
-            if recovered:
-                print(f"{recovered} answers given while the run was away added to the buffer")
-            recent = loop["episode_returns"][-10:] or [0.0]
-            queries, counts = feedback_round(
-                cfg,
-                store,
-                ensemble,
-                first_selector if rounds == 0 else selector,
-                teacher,
-                buffer,
-                sum(recent) / len(recent),
-            )
-            metrics.update(counts)
-            save_query_clips(cfg, queries, rounds, logger)
-            if len(buffer):
-                tic = time.perf_counter()
-                metrics.update(train_reward(cfg, buffer, pref_loss, reward_optim))
-                metrics["time/reward_train"] = time.perf_counter() - tic
-                heldout = evaluate_reward(cfg, store, ensemble, cfg.reward.heldout_pairs)
-                loop["reward_heldout"] = heldout
-                metrics.update(heldout)
-                seconds, loop["reward_stats"] = relabel(rb, store, ensemble, cfg.reward.normalise)
-                metrics["time/relabel"] = seconds
-            loop["rounds"], loop["last_round"] = rounds + 1, frames
-            if isinstance(teacher, HumanTeacher):
-                teacher.set_budget(teacher.counts.asked, cfg.pebble.max_feedback)
-                teacher.set_status(
-                    f"collecting experience; the next queries come near frame "
-                    f"{frames + cfg.pebble.num_interact} of {cfg.collector.total_frames}"
+            with timeit("feedback"):
+                k = min(
+                    cfg.pebble.feedback_per_round, cfg.pebble.max_feedback - teacher.counts.asked
                 )
+                recent = state.episode_returns[-10:] or [0.0]
+                result = round_(k, sum(recent) / len(recent), episode_length(cfg))
+                if result.recovered:
+                    print(
+                        f"{result.recovered} answers given while the run was away joined the buffer"
+                    )
+                metrics.update(result.metrics)
+                state.reward_train_s += result.metrics.get("time/reward_train", 0.0)
+                save_query_clips(cfg, result.queries, round_.rounds - 1, logger)
+                if len(buffer):
+                    state.reward_heldout = heldout_scores(cfg, store, ensemble)
+                    metrics.update(state.reward_heldout)
+                    seconds, state.reward_stats = relabel(
+                        rb, store, ensemble, pixels_key="pixels", normalise=cfg.reward.normalise
+                    )
+                    metrics["time/relabel"] = seconds
+                state.last_round = frames
+            teacher.set_budget(teacher.counts.asked, cfg.pebble.max_feedback)
+            teacher.set_status(
+                f"collecting experience; the next queries come near frame "
+                f"{frames + cfg.pebble.num_interact} of {cfg.collector.total_frames}"
+            )
+            if cfg.optim.critic_reset and not state.critic_was_reset:
+                # PEBBLE: fresh critic on the first learned reward, then reset_updates steps
+                reset_critic(cfg, train_env, loss, optimizer)
+                state.critic_was_reset = True
+                for _ in range(cfg.optim.reset_updates):
+                    batch = attach_policy_frames(cfg, rb.sample(), store, frame, encoder)
+                    sac_update(loss, optimizer, target_updater, batch, encoder)
 
+        # ------------------- SAC: on the state entropy while pre-training, then learned
         if frames >= seed_end:
-            for _ in range(max(1, int(data.numel() * cfg.optim.utd_ratio))):
-                batch = rb.sample()
-                if frames < pretrain_end:
-                    # a view of the stored states only (not a copy of every frame)
-                    reference = rb.storage._storage[entropy_key][: len(rb)]
-                    reward = entropy(batch[entropy_key], reference).unsqueeze(-1)
-                else:
-                    reward = batch["reward"]
-                batch.set(("next", "reward"), reward)
-                if encoder is not None:  # the frame after the action lives in the store
-                    index = batch["index"].cpu()
-                    batch["next", "pixels"] = store.storage._storage["pixels"][index].to(cfg.device)
-                metrics.update(sac_update(loss, optimizers, target_updater, batch, encoder))
+            with timeit("sac"):
+                for _ in range(max(1, int(n * cfg.optim.utd_ratio))):
+                    batch = attach_policy_frames(cfg, rb.sample(), store, frame, encoder)
+                    if frames < pretrain_end:
+                        reference = rb.storage.get(slice(None)).get(entropy_key)
+                        intrinsic = entropy(batch[entropy_key], reference).unsqueeze(-1)
+                        batch.set(("next", "reward"), intrinsic)
+                    metrics.update(sac_update(loss, optimizer, target_updater, batch, encoder))
 
-        if frames >= loop["next_eval"]:
+        if frames >= state.next_eval:
             evaluation = evaluate(eval_env, policy, cfg.eval.episodes)
             record_evaluation(run_dir, frames, "periodic", evaluation)
-            loop["best_eval"] = max(loop["best_eval"] or -math.inf, evaluation["eval/return"])
+            state.best_eval = max(state.best_eval or -math.inf, evaluation["eval/return"])
             metrics.update(evaluation)
-            loop["next_eval"] += cfg.eval.interval
+            state.next_eval += cfg.eval.interval
         metrics["time/steps_per_s"] = (frames - start_frames) / (time.perf_counter() - start)
+        metrics.update(timeit.todict(percall=False, prefix="time"))
         log_metrics(logger, metrics, frames)
-        bar.set_postfix(labels=teacher.counts.labelled, rounds=loop["rounds"])
-        if frames >= loop["next_checkpoint"] or stop.requested:
-            loop["next_checkpoint"] = frames + cfg.checkpoint.interval
+        bar.set_postfix(labels=teacher.counts.labelled, rounds=round_.rounds)
+        if frames >= state.next_checkpoint or stop.requested:
+            state.next_checkpoint = frames + cfg.checkpoint.interval
             checkpoint()
         if stop.requested:
             print(f"stopped at frame {frames}; resume with resume={run_dir}")
             break
     bar.close()
     collector.shutdown()
-    if isinstance(teacher, HumanTeacher):
-        teacher.set_status("the run has finished")
-        teacher.close()
+    teacher.set_status("the run has finished")
+    teacher.close()
     final = None
     if not stop.requested:
         final = evaluate(eval_env, policy, cfg.eval.episodes)
-        record_evaluation(run_dir, loop["frames"], "final", final)
-        log_metrics(logger, {f"{k}_final": v for k, v in final.items()}, loop["frames"])
+        record_evaluation(run_dir, state.frames, "final", final)
+        log_metrics(logger, {f"{k}_final": v for k, v in final.items()}, state.frames)
         checkpoint()
+    train_env.close()
+    eval_env.close()
+    times = timeit.todict(percall=False)
     summary = {
-        "frames": loop["frames"],
+        "frames": state.frames,
         "final_eval_return": None if final is None else final["eval/return"],
-        "eval_return_after_pretraining": loop["eval_after_pretraining"],
-        "best_eval_return": loop["best_eval"],
-        **{k.replace("reward/", "reward_"): v for k, v in loop["reward_heldout"].items()},
+        "eval_return_after_pretraining": state.eval_after_pretraining,
+        "best_eval_return": state.best_eval,
+        **{k.replace("reward/", "reward_"): v for k, v in state.reward_heldout.items()},
         "labels": teacher.counts.labelled,
         "asked": teacher.counts.asked,
         "wall_s": round(time.perf_counter() - start, 1),
+        "reward_train_s": round(state.reward_train_s, 1),
+        "feedback_s": round(times.get("feedback", 0.0), 1),
+        "sac_s": round(times.get("sac", 0.0), 1),
         "run_dir": str(run_dir.resolve()),
     }
     (run_dir / "summary.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(summary)))
     print("summary:", summary)
+
+
+def attach_policy_frames(cfg, batch, store, frame, encoder):
+    """A pixel policy's batch gets the frame the SAC buffer left in the trajectory store."""
+    if encoder is not None:
+        index = batch["index"].cpu()
+        batch[frame] = store.storage.get(index)["pixels"].to(cfg.device)
+    return batch
 
 
 if __name__ == "__main__":

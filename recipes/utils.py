@@ -15,18 +15,19 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequ
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import ExplorationType, set_exploration_type
+from torchrl.envs import ExplorationType, RewardSum, set_exploration_type
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.objectives import SACLoss, SoftUpdate
+from torchrl.objectives import SACLoss, SoftUpdate, group_optimizers
 from torchrl.record.loggers import get_logger
 
 from torchrl_pref import (
-    HumanTeacher,
     MotionMaskAugment,
     PixelEncoder,
     PreferenceBuffer,
     PreferenceLoss,
+    PreferenceRound,
     RewardEnsemble,
+    RewardTrainer,
     SimulatedTeacher,
     Teacher,
     TrajectoryStore,
@@ -39,8 +40,12 @@ from torchrl_pref.exploration import HeldRandomPolicy
 
 
 def make_environment(cfg: DictConfig, seed_offset: int = 0):
-    """A training (or, with another seed offset, evaluation) env of the configured domain."""
-    return make_env(
+    """A training (or, with another seed offset, evaluation) env of the configured domain.
+
+    ``RewardSum`` keeps each episode's true return (``episode_reward``); a reset that
+    no ``done`` preceded (the switch from seed actions to the policy) starts it anew.
+    """
+    env = make_env(
         cfg.env.domain,
         seed=cfg.seed + seed_offset,
         size=cfg.env.size,
@@ -49,6 +54,7 @@ def make_environment(cfg: DictConfig, seed_offset: int = 0):
         fast_render=cfg.env.fast_render,
         device=cfg.device,  # outputs on the learner's device; rendering stays on the CPU
     )
+    return env.append_transform(RewardSum())
 
 
 def episode_length(cfg: DictConfig) -> int:
@@ -93,10 +99,7 @@ def make_sac_agent(cfg: DictConfig, env):
         default_interaction_type=ExplorationType.RANDOM,
         return_log_prob=False,
     )
-    qvalue = ValueOperator(
-        MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=hidden),
-        in_keys=[obs_key, "action"],
-    )
+    qvalue = make_qvalue(cfg, env)
     policy = actor if encoder is None else TensorDictSequential(encoder, actor)
     policy.to(cfg.device)
     qvalue.to(cfg.device)
@@ -105,6 +108,20 @@ def make_sac_agent(cfg: DictConfig, env):
         policy(td)
         qvalue(td)
     return policy, actor, qvalue, encoder
+
+
+def make_qvalue(cfg: DictConfig, env) -> ValueOperator:
+    """A Q-network on the policy's input and the action (also what the critic reset builds)."""
+    act_dim = env.action_spec_unbatched.shape[-1]
+    if cfg.policy.obs == "pixels":
+        obs_key, obs_dim = "embedding", cfg.policy.feature_dim
+    else:
+        obs_key, obs_dim = "observation", env.observation_spec["observation"].shape[-1]
+    qvalue = ValueOperator(
+        MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=list(cfg.policy.hidden)),
+        in_keys=[obs_key, "action"],
+    )
+    return qvalue.to(cfg.device)
 
 
 def make_entropy_encoder(cfg: DictConfig, env) -> PixelEncoder | None:
@@ -132,34 +149,40 @@ def make_loss_module(cfg: DictConfig, actor, qvalue) -> tuple[SACLoss, SoftUpdat
     return loss, SoftUpdate(loss, tau=cfg.optim.tau)
 
 
-def make_sac_optimizers(
+def make_sac_optimizer(
     cfg: DictConfig, loss: SACLoss, encoder: TensorDictModule | None = None
-) -> dict[str, torch.optim.Optimizer]:
-    """Adam for actor, critic and temperature; the pixel encoder learns with the critic."""
-    optimizers = {
-        "actor": torch.optim.Adam(
-            loss.actor_network_params.flatten_keys().values(), lr=cfg.optim.lr
-        ),
-        "critic": torch.optim.Adam(
-            loss.qvalue_network_params.flatten_keys().values(), lr=cfg.optim.lr
-        ),
-        "alpha": torch.optim.Adam([loss.log_alpha], lr=cfg.optim.lr),
-    }
+) -> torch.optim.Optimizer:
+    """One Adam over actor, critic and temperature (``group_optimizers``); the pixel
+    encoder learns with the critic."""
+    lr = cfg.optim.lr
+    optimizers = [
+        torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=lr),
+        torch.optim.Adam(critic_parameters(loss), lr=lr),
+        torch.optim.Adam([loss.log_alpha], lr=lr),
+    ]
     if encoder is not None:
-        optimizers["encoder"] = torch.optim.Adam(encoder.parameters(), lr=cfg.optim.lr)
-    return optimizers
+        optimizers.append(torch.optim.Adam(encoder.parameters(), lr=lr))
+    return group_optimizers(*optimizers)
 
 
-def reset_critic(loss: SACLoss) -> None:
-    """Fresh Q-networks (and targets), as PEBBLE does after unsupervised pre-training."""
+def critic_parameters(loss: SACLoss) -> list[torch.Tensor]:
+    return list(loss.qvalue_network_params.flatten_keys().values())
+
+
+def reset_critic(cfg: DictConfig, env, loss: SACLoss, optimizer: torch.optim.Optimizer) -> None:
+    """PEBBLE's critic reset: fresh Q-networks, their target, and no optimiser state.
+
+    The fresh networks are initialised exactly as at construction: a new Q-network
+    from :func:`make_qvalue` goes through the same ``SACLoss`` construction, and its
+    parameters replace the loss's; the target is copied from them; the critic's
+    Adam moments are dropped (B-Pref rebuilds the critic's optimiser).
+    """
+    fresh, _ = make_loss_module(cfg, loss.actor_network, make_qvalue(cfg, env))
     with torch.no_grad():
-        for key, value in loss.qvalue_network_params.flatten_keys().items():
-            if key.endswith("weight"):
-                for net in range(value.shape[0]):
-                    nn.init.kaiming_uniform_(value[net], a=5**0.5)
-            else:
-                value.zero_()
-        loss.target_qvalue_network_params.update_(loss.qvalue_network_params)
+        loss.qvalue_network_params.update_(fresh.qvalue_network_params.data)
+        loss.target_qvalue_network_params.update_(loss.qvalue_network_params.data)
+    for param in critic_parameters(loss):
+        optimizer.state.pop(param, None)
 
 
 # ------------------------------------------------------------------------ collection
@@ -225,14 +248,27 @@ def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     )
 
 
+def reward_frame(cfg: DictConfig) -> tuple[str, ...]:
+    """Where the frame the reward model reads comes from: PEBBLE's ``r(s_t, a_t)`` reads
+    the frame before the action (``reward.frame=before``); ``after`` reads the next one."""
+    if cfg.reward.frame not in ("before", "after"):
+        raise ValueError(f"reward.frame must be 'before' or 'after', got {cfg.reward.frame!r}.")
+    return ("pixels",) if cfg.reward.frame == "before" else ("next", "pixels")
+
+
 def transitions(
-    data: TensorDictBase, pixels: bool = False, entropy_encoder: PixelEncoder | None = None
+    data: TensorDictBase,
+    store_frame: tuple[str, ...] = ("pixels",),
+    pixels: bool = False,
+    entropy_encoder: PixelEncoder | None = None,
 ) -> TensorDictBase:
     """What the SAC buffer keeps of collected steps: state, action, flags, true reward.
 
-    The frame after the action stays in the trajectory store, slot for slot (see
-    ``relabel``); a pixel policy also keeps the frame before it (``pixels``) and, for
-    the state entropy, the random encoder's features of the frame after it.
+    The frame the reward model reads (``store_frame``) stays in the trajectory store,
+    slot for slot (see ``torchrl_pref.relabel``); a pixel policy also keeps the other
+    frame of the transition here and, for the state entropy, the random encoder's
+    features of the frame after the action. The learned reward goes to
+    ``("next", "reward")``.
     """
     out = data.select(
         "observation",
@@ -243,23 +279,28 @@ def transitions(
         ("next", "truncated"),
     )
     out["true_reward"] = data["next", "reward"]
+    out["next", "reward"] = torch.zeros_like(data["next", "reward"])
     if pixels:
-        out["pixels"] = data["pixels"]
+        other = ("next", "pixels") if store_frame == ("pixels",) else ("pixels",)
+        out[other] = data[other]
     if entropy_encoder is not None:
         with torch.no_grad():
             out["next", "entropy_features"] = entropy_encoder(data["next", "pixels"])
     return out
 
 
-def segment_steps(data: TensorDictBase, first_step: int) -> TensorDictBase:
-    """What the trajectory store keeps for queries: frame after the action, action, true reward.
+def segment_steps(
+    data: TensorDictBase, first_step: int, store_frame: tuple[str, ...] = ("pixels",)
+) -> TensorDictBase:
+    """What the trajectory store keeps for queries: the reward model's frame, the action,
+    the state at the same time, the true reward and whether the step reached the goal.
 
     ``step_id`` numbers the run's steps from ``first_step`` (names segments in exports).
     """
     out = data.select("action", "is_init", ("next", "done"))
     out["step_id"] = torch.arange(first_step, first_step + data.numel()).reshape(data.shape)
-    out["pixels"] = data["next", "pixels"]
-    out["observation"] = data["next", "observation"]
+    out["pixels"] = data[store_frame]
+    out["observation"] = data[(*store_frame[:-1], "observation")]
     out["true_reward"] = data["next", "reward"].squeeze(-1)
     out["goal"] = reached_goal(data)
     return out
@@ -290,6 +331,35 @@ def make_preference_loss(cfg: DictConfig, ensemble: RewardEnsemble) -> Preferenc
     return PreferenceLoss(ensemble, augment=augment, lambda_inv=cfg.reward.lambda_inv)
 
 
+def make_reward_trainer(cfg: DictConfig, ensemble: RewardEnsemble) -> RewardTrainer:
+    """B-Pref's reward training: per-member orders, stop at ``reward.stop_accuracy``."""
+    return RewardTrainer(
+        make_preference_loss(cfg, ensemble),
+        torch.optim.Adam(ensemble.parameters(), lr=cfg.reward.lr),
+        batch_pairs=cfg.reward.batch_pairs,
+        max_epochs=cfg.reward.epochs,
+        stop_accuracy=cfg.reward.stop_accuracy,
+        sampling=cfg.reward.sampling,
+        seed=cfg.seed,
+        device=cfg.device,
+    )
+
+
+def make_preference_round(
+    cfg: DictConfig, store: TrajectoryStore, buffer: PreferenceBuffer, teacher, trainer
+) -> PreferenceRound:
+    """PEBBLE's round: the first queries uniform, later ones by ``pebble.selector``."""
+    return PreferenceRound(
+        store,
+        buffer,
+        teacher,
+        trainer,
+        selector=make_selector(cfg.pebble.selector, large_batch=cfg.pebble.large_batch),
+        first_selector=make_selector("uniform", seed=cfg.seed),
+        segment_length=cfg.pebble.segment,
+    )
+
+
 def make_trajectory_store(cfg: DictConfig) -> TrajectoryStore:
     return TrajectoryStore(capacity=cfg.replay_buffer.size)
 
@@ -303,6 +373,8 @@ def make_teacher(cfg: DictConfig) -> Teacher:
     """``teacher=simulated`` (B-Pref presets, the default) or ``teacher=human`` (browser)."""
     t = cfg.teacher
     if t.kind == "human":
+        from torchrl_pref import HumanTeacher
+
         return HumanTeacher(
             Path(cfg.run_dir) / "human",
             timeout_s=t.timeout_s,
@@ -315,13 +387,6 @@ def make_teacher(cfg: DictConfig) -> Teacher:
     if t.kind != "simulated":
         raise ValueError(f"teacher.kind must be 'simulated' or 'human', got {t.kind!r}.")
     return SimulatedTeacher.from_preset(t.preset, seed=cfg.seed, equal_threshold=t.equal_threshold)
-
-
-def make_selectors(cfg: DictConfig):
-    """The first round's (uniform) and the later rounds' selectors."""
-    first = make_selector("uniform", seed=cfg.seed)
-    later = make_selector(cfg.pebble.selector, large_batch=cfg.pebble.large_batch)
-    return first, later
 
 
 # -------------------------------------------------------------------------- logging

@@ -54,9 +54,11 @@ def reference_augment(
     masks = np.zeros((steps, 1, *frames.shape[2:]), bool)
     for t in range(steps):
         frame = frames[t].astype(np.float64)
-        if t > 0 and not starts[t]:
+        first = t == 0 or starts[t]
+        if not first:
             masks[t, 0] = (np.abs(frame - frames[t - 1].astype(np.float64)) > threshold).any(0)
         use_blur = masks[t] if region == "moving" else ~masks[t]
+        use_blur &= not first  # s_0 is kept as it is, for either region
         hwc = np.ascontiguousarray(frames[t].transpose(1, 2, 0).astype(np.float32))
         for k, (sigma, size) in enumerate(zip(sigmas, kernel_sizes, strict=True)):
             blurred = cv2.GaussianBlur(
@@ -326,16 +328,32 @@ class TestMotionMaskAugment:
     def test_cv2_uint8_reference(self):
         """Against cv2.GaussianBlur on the uint8 frames themselves: within 1 level."""
         frames = moving_square_frames(steps=4)
-        out = MotionMaskAugment(sigmas=SIGMAS, region="static")(
+        out = MotionMaskAugment(sigmas=SIGMAS, region="static", mask_key="m")(
             TensorDict(pixels=frames[None], batch_size=[1, 4])
-        )["pixels_aug"][0]
-        # frame 0 has an empty mask, so region="static" blurs all of it
-        hwc = frames[0].permute(1, 2, 0).numpy()
+        )
+        # frame 1's static pixels (mask off) are blurred by region="static"
+        still = ~out["m"][0, 1, 0].numpy()
+        hwc = frames[1].permute(1, 2, 0).numpy()
         for k, sigma in enumerate(SIGMAS):
             size = 2 * math.ceil(3 * sigma) + 1
             ref = cv2.GaussianBlur(hwc, (size, size), sigma, borderType=cv2.BORDER_REFLECT_101)
-            diff = np.abs(out[0, k].permute(1, 2, 0).numpy().astype(int) - ref.astype(int))
-            assert diff.max() <= 1
+            copy = out["pixels_aug"][0, 1, k].permute(1, 2, 0).numpy()
+            diff = np.abs(copy.astype(int) - ref.astype(int))[still]
+            assert still.sum() > 0 and diff.max() <= 1
+
+    @pytest.mark.parametrize("backend", ["numba", "torch"])
+    def test_static_region_keeps_frames_without_predecessor(self, backend):
+        """s_0, an is_init frame and a frame after done are copied, not blurred."""
+        frames = moving_square_frames(steps=8)[None]
+        td = TensorDict(pixels=frames, batch_size=[1, 8])
+        td["is_init"] = torch.zeros(1, 8, dtype=torch.bool)
+        td["is_init"][0, 3] = True
+        td["next", "done"] = torch.zeros(1, 8, 1, dtype=torch.bool)
+        td["next", "done"][0, 5] = True  # frame 6 starts an episode
+        out = MotionMaskAugment(sigmas=SIGMAS, region="static", backend=backend)(td)
+        for t in (0, 3, 6):
+            assert torch.equal(out["pixels_aug"][0, t], frames[0, t].expand(2, -1, -1, -1)), t
+        assert not torch.equal(out["pixels_aug"][0, 1], frames[0, 1].expand(2, -1, -1, -1))
 
     @pytest.mark.parametrize("dtype", [torch.uint8, torch.float32])
     def test_threshold_mask_is_exact(self, dtype):

@@ -7,10 +7,11 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from torch import nn
 
 from tests._synthetic import labelled_square_pairs
-from torchrl_pref import MotionMaskAugment, PreferenceLoss, RewardEnsemble
+from torchrl_pref import MotionMaskAugment, PreferenceLoss, RewardEnsemble, RewardModel
 
 
 class LinearMeanReward(nn.Module):
@@ -29,6 +30,11 @@ class LinearMeanReward(nn.Module):
         if self.action_dim:
             r = r + self.v * action[..., :1]
         return r
+
+
+def as_module(model, pixels="pixels", action="action"):
+    """The tiny ensemble as the TensorDictModule the loss reads."""
+    return TensorDictModule(model, in_keys=[pixels, action], out_keys=["member_rewards"])
 
 
 def make_pairs(batch=3, steps=4, size=16, seed=0):
@@ -86,7 +92,7 @@ def hand_loss(model, pairs, augment=None, lambda_ce=1.0, lambda_inv=0.6, detach_
 class TestPreferenceLoss:
     def test_pebble_matches_hand_computation(self):
         model, pairs = LinearMeanReward(), make_pairs()
-        out = PreferenceLoss(model)(pairs)
+        out = PreferenceLoss(as_module(model))(pairs)
         ce, _ = hand_loss(model, pairs)
         assert torch.allclose(out["loss_ce"], ce, atol=1e-5)
         assert out["loss_inv"] == 0
@@ -95,7 +101,7 @@ class TestPreferenceLoss:
     def test_augmented_matches_hand_computation(self):
         model, pairs = LinearMeanReward(), make_pairs()
         augment = MotionMaskAugment(sigmas=(1.0, 2.0))
-        out = PreferenceLoss(model, augment=augment)(pairs)
+        out = PreferenceLoss(as_module(model), augment=augment)(pairs)
         ce, inv = hand_loss(model, pairs, augment)
         assert torch.allclose(out["loss_ce"], ce, atol=1e-5)
         assert torch.allclose(out["loss_inv"], inv, atol=1e-5)
@@ -105,9 +111,9 @@ class TestPreferenceLoss:
     def test_lambda_inv_zero_keeps_augmented_pairs(self):
         model, pairs = LinearMeanReward(), make_pairs()
         augment = MotionMaskAugment(sigmas=(1.0, 2.0))
-        out = PreferenceLoss(model, augment=augment, lambda_inv=0.0)(pairs)
+        out = PreferenceLoss(as_module(model), augment=augment, lambda_inv=0.0)(pairs)
         ce, _ = hand_loss(model, pairs, augment)
-        plain = PreferenceLoss(model)(pairs)
+        plain = PreferenceLoss(as_module(model))(pairs)
         assert out["loss_inv"] == 0
         assert torch.allclose(out["loss_ce"], ce, atol=1e-5)
         assert not torch.allclose(out["loss_ce"], plain["loss_ce"])
@@ -115,8 +121,12 @@ class TestPreferenceLoss:
     def test_lambdas_scale(self):
         model, pairs = LinearMeanReward(), make_pairs()
         augment = MotionMaskAugment(sigmas=(1.0,))
-        base = PreferenceLoss(model, augment=augment, lambda_ce=1.0, lambda_inv=1.0)(pairs)
-        scaled = PreferenceLoss(model, augment=augment, lambda_ce=2.0, lambda_inv=0.5)(pairs)
+        base = PreferenceLoss(as_module(model), augment=augment, lambda_ce=1.0, lambda_inv=1.0)(
+            pairs
+        )
+        scaled = PreferenceLoss(as_module(model), augment=augment, lambda_ce=2.0, lambda_inv=0.5)(
+            pairs
+        )
         assert torch.allclose(scaled["loss_ce"], 2 * base["loss_ce"])
         assert torch.allclose(scaled["loss_inv"], 0.5 * base["loss_inv"])
 
@@ -125,7 +135,9 @@ class TestPreferenceLoss:
         pairs = make_pairs()
         augment = MotionMaskAugment(sigmas=(1.0,))
         model = LinearMeanReward()
-        loss = PreferenceLoss(model, augment=augment, inv_grad_through_original=through_original)
+        loss = PreferenceLoss(
+            as_module(model), augment=augment, inv_grad_through_original=through_original
+        )
         loss(pairs)["loss_inv"].backward()
         grad = model.w.grad.clone()
         reference = LinearMeanReward()
@@ -142,54 +154,84 @@ class TestPreferenceLoss:
         for member in ens.members:
             assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in member.parameters())
 
-    def test_set_keys(self):
+    def test_set_keys_and_in_keys(self):
         model, pairs = LinearMeanReward(), make_pairs()
         renamed = TensorDict(
             pair=pairs["segments"].rename_key_("pixels", "obs").rename_key_("action", "act"),
             pref=pairs["label"],
             batch_size=pairs.batch_size,
         )
-        loss = PreferenceLoss(model)
-        loss.set_keys(segments="pair", pixels="obs", action="act", label="pref")
+        loss = PreferenceLoss(as_module(model, pixels="obs", action="act"))
+        loss.set_keys(segments="pair", label="pref")
+        assert loss.in_keys == [("pair", "obs"), ("pair", "act"), "pref"]
+        assert list(loss.out_keys) == ["loss_ce", "loss_inv"]
         assert torch.allclose(
-            loss(renamed)["loss_ce"], PreferenceLoss(model)(make_pairs())["loss_ce"]
+            loss(renamed)["loss_ce"], PreferenceLoss(as_module(model))(make_pairs())["loss_ce"]
         )
         with pytest.raises(ValueError, match="not an accepted"):
             loss.set_keys(pixel="x")
 
+    def test_reward_model_face_with_nested_keys(self):
+        ensemble = RewardEnsemble((3, 16, 16), num_members=2, encoder="drq", feature_dim=8)
+        pairs = labelled_square_pairs(3, steps=4, size=16)
+        assert PreferenceLoss(ensemble).in_keys == [("segments", "pixels"), "label"]
+        plain = PreferenceLoss(ensemble)(pairs)["loss_ce"]
+        via_model = PreferenceLoss(RewardModel(ensemble))(pairs)["loss_ce"]
+        assert torch.allclose(plain, via_model)
+
     def test_reductions(self):
         model, pairs = LinearMeanReward(), make_pairs(batch=4)
         augment = MotionMaskAugment(sigmas=(1.0, 2.0))
-        mean = PreferenceLoss(model, augment=augment)(pairs)
-        total = PreferenceLoss(model, augment=augment, reduction="sum")(pairs)
-        none = PreferenceLoss(model, augment=augment, reduction="none")(pairs)
+        mean = PreferenceLoss(as_module(model), augment=augment)(pairs)
+        total = PreferenceLoss(as_module(model), augment=augment, reduction="sum")(pairs)
+        none = PreferenceLoss(as_module(model), augment=augment, reduction="none")(pairs)
         assert none["loss_ce"].shape == (4, 3, 2)  # pairs, 1 + K, members
         assert none["loss_inv"].shape == (4, 2, 2)  # pairs, segments, members
         assert torch.allclose(total["loss_ce"], none["loss_ce"].sum())
         assert torch.allclose(mean["loss_ce"], none["loss_ce"].mean((0, 1)).sum())
         assert torch.allclose(mean["loss_inv"], none["loss_inv"].mean((0, 1)).sum())
 
-    def test_sequence_batch(self):
-        model, pairs = LinearMeanReward(), make_pairs(batch=4)
-        loss = PreferenceLoss(model, augment=MotionMaskAugment(sigmas=(1.0,)))
-        flat = loss(pairs)
-        nested = loss(pairs.reshape(2, 2))
-        assert torch.allclose(flat["loss_ce"], nested["loss_ce"])
-        assert torch.allclose(flat["loss_inv"], nested["loss_inv"])
+    @pytest.mark.parametrize("augmented", [False, True])
+    def test_one_batch_per_member(self, augmented):
+        """Pairs [E, B]: member e's loss is its loss on its own batch e, alone."""
+        model = LinearMeanReward()
+        augment = MotionMaskAugment(sigmas=(1.0,)) if augmented else None
+        first, second = make_pairs(batch=3, seed=0), make_pairs(batch=3, seed=1)
+        loss = PreferenceLoss(as_module(model), augment=augment, reduction="none")
+        each = loss(torch.stack([first, second]))
+        alone = [loss(first), loss(second)]
+        for member in range(2):
+            expected = alone[member]["loss_ce"][..., member]
+            assert torch.allclose(each["loss_ce"][member], expected, atol=1e-6)
+            if augmented:
+                assert torch.allclose(
+                    each["loss_inv"][member], alone[member]["loss_inv"][..., member], atol=1e-6
+                )
+        mean = PreferenceLoss(as_module(model), augment=augment)(torch.stack([first, second]))
+        expected = sum(alone[m]["loss_ce"][..., m].mean() for m in range(2))
+        assert torch.allclose(mean["loss_ce"], expected, atol=1e-6)
 
-    def test_member_weights(self):
-        model, pairs = LinearMeanReward(), make_pairs(batch=4)
-        none = PreferenceLoss(model, reduction="none")(pairs)["loss_ce"][:, 0]  # [4, E]
-        weights = torch.tensor([[1.0, 0.0], [0.0, 2.0], [1.0, 1.0], [3.0, 0.0]])
-        pairs["member_weights"] = weights
-        out = PreferenceLoss(model)(pairs)
-        expected = ((none * weights).sum(0) / weights.sum(0)).sum()
-        assert torch.allclose(out["loss_ce"], expected)
+    def test_one_batch_per_member_on_the_ensemble_matches_the_generic_path(self):
+        torch.manual_seed(0)
+        ensemble = RewardEnsemble(
+            (3, 16, 16), num_members=2, encoder="drq", feature_dim=8, precision="float32"
+        )
+        pairs = torch.stack([labelled_square_pairs(3, steps=4, size=16, seed=s) for s in (0, 1)])
+        augment = MotionMaskAugment(sigmas=(1.0,))
+        fast = PreferenceLoss(ensemble, augment=augment)(pairs)
+        generic = PreferenceLoss(
+            TensorDictModule(ensemble, in_keys=["pixels"], out_keys=["member_rewards"]),
+            augment=augment,
+        )(pairs)
+        assert torch.allclose(fast["loss_ce"], generic["loss_ce"], atol=1e-5)
+        assert torch.allclose(fast["loss_inv"], generic["loss_inv"], atol=1e-5)
+        with pytest.raises(ValueError, match=r"\[E=2, B\]"):
+            PreferenceLoss(ensemble)(torch.stack([pairs[0]] * 3))
 
     def test_accuracy_ignores_equal_labels(self):
         model = LinearMeanReward()
         pairs = make_pairs(batch=3)
-        out = PreferenceLoss(model)(pairs)
+        out = PreferenceLoss(as_module(model))(pairs)
         returns = torch.stack(
             [
                 model(pairs["segments", "pixels"][:, j], pairs["segments", "action"][:, j]).sum(1)
@@ -221,15 +263,15 @@ class TestPreferenceLoss:
     )
     def test_bad_input(self, mutate, error, match):
         with pytest.raises(error, match=match):
-            PreferenceLoss(LinearMeanReward())(mutate(make_pairs()))
+            PreferenceLoss(as_module(LinearMeanReward()))(mutate(make_pairs()))
 
     def test_bad_options(self):
         with pytest.raises(ValueError, match="reduction"):
-            PreferenceLoss(LinearMeanReward(), reduction="max")
+            PreferenceLoss(as_module(LinearMeanReward()), reduction="max")
         with pytest.raises(ValueError, match="lambda"):
-            PreferenceLoss(LinearMeanReward(), lambda_inv=-1)
+            PreferenceLoss(as_module(LinearMeanReward()), lambda_inv=-1)
         with pytest.raises(ValueError, match="time_dim"):
-            PreferenceLoss(LinearMeanReward(), augment=MotionMaskAugment(time_dim=None))
+            PreferenceLoss(as_module(LinearMeanReward()), augment=MotionMaskAugment(time_dim=None))
 
 
 def train(ensemble, pairs, augment=None, epochs=12, batch=32, seed=0):

@@ -91,7 +91,7 @@ def test_member_preference_probs_and_features():
         segments=TensorDict(pixels=pixels, action=action, observation=obs, batch_size=[5, 2, 3]),
         batch_size=[5],
     )
-    probs = member_preference_probs(ens, pairs, chunk_pairs=2)
+    probs = member_preference_probs(ens, pairs, chunk=3)
     with torch.no_grad():
         returns = ens(pixels, action).sum(2)
     assert probs.shape == (5, 2)

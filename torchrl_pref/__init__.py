@@ -1,14 +1,23 @@
-"""torchrl_pref: TorchRL components for preference-based RL from pixels."""
+"""torchrl_pref: TorchRL components for preference-based RL from pixels.
+
+``import torchrl_pref`` loads only the core components (torch, torchrl, tensordict,
+numpy, OpenCV, Numba). :class:`HumanTeacher` needs the ``human`` extra (Starlette,
+uvicorn) and is imported when first used; the environment factories
+(``torchrl_pref.envs``) need the ``envs`` extra.
+"""
 
 from torchrl_pref.data import PreferenceBuffer, TrajectoryStore
+from torchrl_pref.evaluation import pair_scores, reward_scores, step_scores
+from torchrl_pref.feedback import PreferenceRound, RoundResult, relabel
 from torchrl_pref.modules import (
     PixelEncoder,
     PixelRewardNet,
     RewardEnsemble,
     RewardModel,
+    ensemble_rewards,
     random_shift,
 )
-from torchrl_pref.objectives import PreferenceLoss
+from torchrl_pref.objectives import PreferenceLoss, RewardTrainer
 from torchrl_pref.queries import (
     DisagreementSelector,
     EntropySelector,
@@ -21,7 +30,7 @@ from torchrl_pref.queries import (
     member_preference_probs,
     pair_features,
 )
-from torchrl_pref.teachers import FeedbackCounts, HumanTeacher, SimulatedTeacher, Teacher
+from torchrl_pref.teachers import FeedbackCounts, SimulatedTeacher, Teacher
 from torchrl_pref.transforms import MotionMaskAugment
 
 __version__ = "0.1.0"
@@ -39,16 +48,32 @@ __all__ = [
     "PixelRewardNet",
     "PreferenceBuffer",
     "PreferenceLoss",
+    "PreferenceRound",
     "QuerySelector",
     "RewardEnsemble",
     "RewardModel",
+    "RewardTrainer",
+    "RoundResult",
     "SimulatedTeacher",
     "Teacher",
     "TrajectoryStore",
     "UniformSelector",
     "__version__",
+    "ensemble_rewards",
     "make_selector",
     "member_preference_probs",
     "pair_features",
+    "pair_scores",
     "random_shift",
+    "relabel",
+    "reward_scores",
+    "step_scores",
 ]
+
+
+def __getattr__(name: str):
+    if name == "HumanTeacher":  # needs the `human` extra: imported on first use
+        from torchrl_pref.teachers import HumanTeacher
+
+        return HumanTeacher
+    raise AttributeError(f"module 'torchrl_pref' has no attribute {name!r}")

@@ -39,6 +39,7 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
+from torchrl_pref._extras import require
 from torchrl_pref.transforms.frames import PrepareFrames
 
 Domain = Literal["mountaincar", "quadruped_walk", "sweep_into"]
@@ -217,6 +218,10 @@ def make_env(
         >>> td["pixels"].shape, td["pixels"].dtype, td["observation"].shape
         (torch.Size([3, 84, 84]), torch.uint8, torch.Size([2]))
     """
+    require(
+        "envs",
+        {"mountaincar": "gymnasium", "quadruped_walk": "dm_control"}.get(domain, "metaworld"),
+    )
     if domain not in DOMAINS:
         raise ValueError(f"Unknown domain {domain!r}; expected one of {DOMAINS}.")
     if frame_stack < 1:

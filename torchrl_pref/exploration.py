@@ -78,6 +78,13 @@ class StateEntropyReward:
         scale = torch.maximum(self.std, 1e-2 * self.mean).clamp_min(1e-8)
         return reward / scale
 
+    def state_dict(self) -> dict:
+        """The running statistics, for checkpoints."""
+        return {"mean": self.mean, "std": self.std}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.mean, self.std = state["mean"], state["std"]
+
 
 class HeldRandomPolicy(TensorDictModuleBase):
     """Uniform random actions, each held for ``repeat`` steps: temporally extended noise.

@@ -20,6 +20,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from torchrl_pref.modules.inference import ensemble_rewards
 from torchrl_pref.modules.reward import RewardEnsemble
 
 
@@ -27,18 +28,21 @@ from torchrl_pref.modules.reward import RewardEnsemble
 def member_preference_probs(
     reward_model: RewardEnsemble,
     pairs: TensorDictBase,
-    pixels_key: NestedKey = ("segments", "pixels"),
-    action_key: NestedKey = ("segments", "action"),
-    chunk_pairs: int = 16,
+    segments_key: NestedKey = "segments",
+    pixels_key: NestedKey = "pixels",
+    action_key: NestedKey = "action",
+    chunk: int = 1024,
 ) -> torch.Tensor:
-    """``P[segment 1 preferred]`` per member, ``[N, E]``, from the summed learned rewards."""
-    probs = []
-    for start in range(0, pairs.batch_size[0], chunk_pairs):
-        chunk = pairs[start : start + chunk_pairs]
-        action = chunk.get(action_key) if reward_model.action_dim else None
-        returns = reward_model(chunk.get(pixels_key), action).sum(2)  # [n, 2, E]
-        probs.append(torch.sigmoid(returns[:, 1] - returns[:, 0]))
-    return torch.cat(probs)
+    """``P[segment 1 preferred]`` per member, ``[N, E]``, from the summed learned rewards.
+
+    The frames are scored ``chunk`` at a time by :func:`~torchrl_pref.ensemble_rewards`.
+    """
+    segments = pairs.get(segments_key)
+    rewards = ensemble_rewards(
+        reward_model, segments, pixels_key, action_key, chunk=chunk, reduce="none"
+    )
+    returns = rewards.sum(2)  # [N, 2, E]
+    return torch.sigmoid(returns[:, 1] - returns[:, 0])
 
 
 def pair_features(

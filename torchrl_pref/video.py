@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchrl_pref._extras import require
+
 
 def pair_frames(pixels: torch.Tensor, scale: int = 4, gap: int = 8) -> np.ndarray:
     """One clip of a query: ``[2, T, C, H, W]`` uint8 -> ``[T, H', W', 3]`` uint8.
@@ -53,6 +55,7 @@ def write_mp4(frames: np.ndarray, path: str | Path, fps: int = 15) -> Path:
     The file is written beside ``path`` and moved into place, so a reader never sees
     a half-written clip.
     """
+    require("human", "imageio_ffmpeg")
     import imageio_ffmpeg
 
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:

@@ -41,7 +41,8 @@ optim:
   tau: 0.005
   alpha_init: 0.1
   min_alpha: 0.01            # temperature floor: keeps exploring after the critic reset
-  critic_reset: true
+  critic_reset: true         # PEBBLE: fresh Q-networks after the first feedback round...
+  reset_updates: 100         # ...then this many SAC updates (B-Pref's reset_update)
 
 pebble:
   unsupervised_frames: 9000  # state-entropy pre-training, after the seed steps
@@ -63,8 +64,11 @@ reward:
   lambda_inv: 0.6
   members: 3
   use_action: true
+  frame: before              # r(s_t, a_t) reads the frame before the action (PEBBLE) | after
   lr: 3.0e-4
-  epochs: 50
+  epochs: 50                 # the cap of epochs per round (B-Pref's reward_update)
+  stop_accuracy: 0.97        # B-Pref stops a round's training past this training accuracy
+  sampling: permutation      # each member its own order per epoch (B-Pref) | bootstrap
   batch_pairs: 128
   heldout_pairs: 256         # fresh pairs scored against the true reward after each round
 

@@ -173,6 +173,21 @@ class PreferenceBuffer:
         positions = torch.arange(len(self))[index]
         return self._storage.get(self._slots(positions)).clone()
 
+    def entry(self, key) -> torch.Tensor:
+        """One entry of every live pair, oldest first, without reading the others.
+
+        E.g. ``entry(("segments", "observation"))`` for k-center's labelled centres,
+        which would otherwise read every stored frame.
+        """
+        if len(self) == 0:
+            raise RuntimeError(f"the preference buffer in {self.directory} is empty.")
+        stored = self._storage.get(slice(None))  # a view of the memory-mapped files
+        if key not in stored.keys(True, True):
+            raise KeyError(
+                f"the buffer stores no {key!r}; it has {sorted(map(str, stored.keys(True, True)))}."
+            )
+        return stored.get(key)[self._slots(torch.arange(len(self)))].clone()
+
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> TensorDictBase:
         """``batch_size`` pairs drawn uniformly (with replacement) from the live ones."""
         if len(self) == 0:

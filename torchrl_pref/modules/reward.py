@@ -221,6 +221,44 @@ class RewardEnsemble(nn.Module):
             outputs = [self.members[i](flat, action) for i in indices]
         return torch.stack(outputs, dim=-1).float().view(*batch, len(outputs))
 
+    def forward_each(
+        self, frames: torch.Tensor, action: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Member ``e`` on its own slice ``frames[e]``: ``[E, *B, C, H, W]`` -> ``[E, *B]``.
+
+        B-Pref trains each member on its own permutation of the labelled pairs; this
+        runs those ``E`` batches at the cost of one forward per member.
+
+        Args:
+            frames: ``[E, *B, C, H, W]`` uint8 or float, slice ``e`` for member ``e``.
+            action: ``[E, *B, A]``, required when ``action_dim > 0``.
+
+        Examples:
+            >>> import torch
+            >>> ensemble = RewardEnsemble((1, 36, 36), num_members=2)
+            >>> frames = torch.rand(2, 4, 5, 1, 36, 36)
+            >>> each = ensemble.forward_each(frames)
+            >>> each.shape
+            torch.Size([2, 4, 5])
+            >>> torch.allclose(each[1], ensemble(frames[1])[..., 1], atol=1e-2)
+            True
+        """
+        if frames.ndim < 4 or frames.shape[0] != self.num_members:
+            raise ValueError(
+                f"frames must have shape [E={self.num_members}, *B, C, H, W] (one slice per "
+                f"member), got {tuple(frames.shape)}."
+            )
+        if self.action_dim and (action is None or action.shape[0] != self.num_members):
+            raise ValueError(
+                f"this ensemble reads an action of size {self.action_dim}: pass `action` "
+                f"[E={self.num_members}, *B, {self.action_dim}]."
+            )
+        outputs = [
+            self(frames[e], None if not self.action_dim else action[e], members=[e])[..., 0]
+            for e in range(self.num_members)
+        ]
+        return torch.stack(outputs)
+
     @staticmethod
     def mean(rewards: torch.Tensor) -> torch.Tensor:
         """The ensemble's reward, the mean over the last (member) dim."""
@@ -233,10 +271,12 @@ class RewardEnsemble(nn.Module):
 
 
 class RewardModel(TensorDictModuleBase):
-    """TensorDict face of a :class:`RewardEnsemble` for TorchRL pipelines.
+    """TensorDict face of a :class:`RewardEnsemble` for TorchRL pipelines and losses.
 
-    Reads ``pixels`` (and ``action``), writes the per-member rewards
-    ``[*B, E]`` and their mean ``[*B, 1]`` (the learned RL reward).
+    Reads ``pixels`` (and ``action``), writes the per-member rewards ``[*B, E]`` and
+    their mean ``[*B, 1]`` (the learned RL reward). Keys may be nested
+    (``("segments", "pixels")``); :class:`~torchrl_pref.PreferenceLoss` reads the
+    model's ``in_keys`` inside the pairs' segments.
 
     Args:
         ensemble: the networks.
@@ -253,6 +293,8 @@ class RewardModel(TensorDictModuleBase):
         ...                 action=torch.zeros(6, 1), batch_size=[6])
         >>> model(td)["learned_reward"].shape
         torch.Size([6, 1])
+        >>> model.in_keys, model.out_keys
+        (['pixels', 'action'], ['member_rewards', 'learned_reward'])
     """
 
     def __init__(
@@ -264,15 +306,47 @@ class RewardModel(TensorDictModuleBase):
         reward_key: NestedKey = "learned_reward",
     ) -> None:
         super().__init__()
+        if not isinstance(ensemble, RewardEnsemble):
+            raise TypeError(f"ensemble must be a RewardEnsemble, got {type(ensemble).__name__}.")
         self.ensemble = ensemble
         self.pixels_key, self.action_key = pixels_key, action_key
         self.member_rewards_key, self.reward_key = member_rewards_key, reward_key
         self.in_keys = [pixels_key] + ([action_key] if ensemble.action_dim else [])
         self.out_keys = [member_rewards_key, reward_key]
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        frames = tensordict.get(self.pixels_key)
-        action = tensordict.get(self.action_key) if self.ensemble.action_dim else None
+    @property
+    def num_members(self) -> int:
+        return self.ensemble.num_members
+
+    @property
+    def reads_action(self) -> bool:
+        return bool(self.ensemble.action_dim)
+
+    def _inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
+        frames = tensordict.get(self.pixels_key, None)
+        if frames is None:
+            raise KeyError(f"the reward model reads '{self.pixels_key}'; it is missing.")
+        action = None
+        if self.reads_action:
+            action = tensordict.get(self.action_key, None)
+            if action is None:
+                raise KeyError(
+                    f"the reward model reads actions but '{self.action_key}' is missing "
+                    "(build the ensemble with action_dim=0 for a frames-only reward)."
+                )
+        return frames, action
+
+    def forward(self, tensordict: TensorDictBase, each_member: bool = False) -> TensorDictBase:
+        """Writes the rewards; with ``each_member`` the leading batch dim is the member's.
+
+        ``each_member=True`` reads a tensordict ``[E, *B]`` whose slice ``e`` belongs to
+        member ``e`` (B-Pref's per-member batches) and writes only
+        ``member_rewards [E, *B]``.
+        """
+        frames, action = self._inputs(tensordict)
+        if each_member:
+            tensordict.set(self.member_rewards_key, self.ensemble.forward_each(frames, action))
+            return tensordict
         rewards = self.ensemble(frames, action)
         tensordict.set(self.member_rewards_key, rewards)
         tensordict.set(self.reward_key, self.ensemble.mean(rewards).unsqueeze(-1))

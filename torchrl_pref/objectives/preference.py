@@ -8,10 +8,11 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from torchrl_pref.modules.reward import RewardEnsemble
+from torchrl_pref.modules.reward import RewardEnsemble, RewardModel
 from torchrl_pref.transforms.motion_mask import MotionMaskAugment
 
 Reduction = Literal["mean", "sum", "none"]
@@ -20,11 +21,18 @@ Reduction = Literal["mean", "sum", "none"]
 class PreferenceLoss(LossModule):
     """``lambda_CE * L_CE + lambda_I * L_I`` for a reward ensemble trained from preferences.
 
-    The input is a batch ``[B]`` of labelled pairs: the two segments under
-    ``segments`` (batch ``[B, 2, T]``, with ``pixels [B, 2, T, C, H, W]``, the
-    ``action [B, 2, T, A]`` when the ensemble reads one, and optionally
-    ``is_init``) and ``label [B]`` in ``[0, 1]``, the probability that segment 1
-    is preferred (0.5: equally good).
+    The input is a batch of labelled pairs: the two segments under ``segments``
+    (batch ``[B, 2, T]``, holding the reward model's ``in_keys``: ``pixels
+    [B, 2, T, C, H, W]``, the ``action [B, 2, T, A]`` when the ensemble reads one,
+    and optionally ``is_init``) and ``label [B]`` in ``[0, 1]``, the probability
+    that segment 1 is preferred (0.5: equally good).
+
+    Two layouts:
+
+    * ``[B]``: every member trains on the same ``B`` pairs;
+    * ``[E, B]``: slice ``e`` holds member ``e``'s own pairs, as B-Pref trains its
+      ensemble (each member draws its own permutation of the labelled pairs;
+      :class:`~torchrl_pref.RewardTrainer` builds these batches).
 
     * ``L_CE`` is the Bradley-Terry cross-entropy on the summed per-step rewards,
       with soft labels, for every ensemble member.
@@ -36,11 +44,14 @@ class PreferenceLoss(LossModule):
     * ``augment=None`` is exactly PEBBLE's loss.
 
     Members' losses are summed (each member's gradient is that of its own loss);
-    pairs are averaged (``reduction="mean"``). An optional ``member_weights``
-    entry ``[B, E]`` (e.g. bootstrap counts) weighs the pairs of each member.
+    pairs are averaged (``reduction="mean"``). Callers sum the ``loss_*`` entries.
 
     Args:
-        reward_model: the :class:`RewardEnsemble` being trained.
+        reward_model: a ``TensorDictModule`` whose ``in_keys`` (frames first, e.g.
+            ``pixels`` and ``action``) are read inside ``segments`` and whose first
+            ``out_key`` holds the per-member rewards ``[*S, E]``, as
+            :class:`~torchrl_pref.RewardModel` does; a :class:`RewardEnsemble` is
+            wrapped in a ``RewardModel``.
         augment: the augmentation, or None for plain PEBBLE.
         lambda_ce: weight of ``L_CE`` (paper: 1.0).
         lambda_inv: weight of ``L_I`` (paper: 0.6).
@@ -55,6 +66,8 @@ class PreferenceLoss(LossModule):
         >>> from torchrl_pref import MotionMaskAugment, PreferenceLoss, RewardEnsemble
         >>> ensemble = RewardEnsemble((3, 48, 48), action_dim=1, num_members=2)
         >>> loss = PreferenceLoss(ensemble, augment=MotionMaskAugment(sigmas=(1.0,)))
+        >>> loss.in_keys
+        [('segments', 'pixels'), ('segments', 'action'), 'label']
         >>> pairs = TensorDict(
         ...     segments=TensorDict(
         ...         pixels=torch.randint(0, 256, (4, 2, 5, 3, 48, 48), dtype=torch.uint8),
@@ -63,7 +76,11 @@ class PreferenceLoss(LossModule):
         >>> out = loss(pairs)
         >>> sorted(k for k in out.keys() if k.startswith("loss_"))
         ['loss_ce', 'loss_inv']
+        >>> total = out["loss_ce"] + out["loss_inv"]
         >>> out["accuracy_member"].shape
+        torch.Size([2])
+        >>> per_member = torch.stack([pairs, pairs])  # [E, B]: member e's own pairs
+        >>> loss(per_member)["accuracy_member"].shape
         torch.Size([2])
     """
 
@@ -71,19 +88,16 @@ class PreferenceLoss(LossModule):
     class _AcceptedKeys:
         """Tensordict keys the loss reads; change them with ``set_keys``.
 
+        The frames and actions are read inside ``segments`` under the reward
+        model's own ``in_keys``.
+
         Attributes:
             segments: sub-tensordict with the two segments, batch ``[B, 2, T]``.
-            pixels: frames inside ``segments``.
-            action: actions inside ``segments``.
             label: probability that segment 1 is preferred, ``[B]``.
-            member_weights: optional per-member pair weights ``[B, E]``.
         """
 
         segments: NestedKey = "segments"
-        pixels: NestedKey = "pixels"
-        action: NestedKey = "action"
         label: NestedKey = "label"
-        member_weights: NestedKey = "member_weights"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -91,7 +105,7 @@ class PreferenceLoss(LossModule):
 
     def __init__(
         self,
-        reward_model: RewardEnsemble,
+        reward_model: RewardModel | RewardEnsemble,
         augment: MotionMaskAugment | None = None,
         lambda_ce: float = 1.0,
         lambda_inv: float = 0.6,
@@ -99,6 +113,13 @@ class PreferenceLoss(LossModule):
         reduction: Reduction = "mean",
     ) -> None:
         super().__init__()
+        if isinstance(reward_model, RewardEnsemble):
+            reward_model = RewardModel(reward_model)
+        if not isinstance(reward_model, TensorDictModuleBase):
+            raise TypeError(
+                "reward_model must be a TensorDictModule (e.g. a RewardModel) or a "
+                f"RewardEnsemble, got {type(reward_model).__name__}."
+            )
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"Unknown reduction={reduction!r}; expected 'mean', 'sum' or 'none'.")
         if lambda_ce < 0 or lambda_inv < 0:
@@ -109,6 +130,11 @@ class PreferenceLoss(LossModule):
             raise ValueError(
                 f"augment must treat the segment's time as its last batch dim (time_dim=-1), "
                 f"got time_dim={augment.time_dim}."
+            )
+        if augment is not None and augment.in_keys[0] != reward_model.in_keys[0]:
+            raise ValueError(
+                f"augment reads '{augment.in_keys[0]}' but the reward model reads its frames "
+                f"from '{reward_model.in_keys[0]}': give both the same frames key."
             )
         self.reward_model = reward_model
         self.augment = augment
@@ -121,29 +147,74 @@ class PreferenceLoss(LossModule):
     def functional(self) -> bool:
         return False
 
-    def _segment_rewards(
-        self, segments: TensorDictBase
-    ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Per-step rewards ``[B, 2, T, E]`` and, with ``augment``, ``[B, 2, T, K, E]``."""
-        keys = self.tensor_keys
-        pixels = segments.get(keys.pixels)
-        action = segments.get(keys.action, None) if self.reward_model.action_dim else None
-        if self.reward_model.action_dim and action is None:
-            raise KeyError(
-                f"the reward model reads actions but '{keys.action}' is missing from "
-                f"'{keys.segments}'."
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """Absolute keys read from the pairs: the model's inputs inside segments, the label."""
+        segments = self.tensor_keys.segments
+        prefix = segments if isinstance(segments, tuple) else (segments,)
+        inside = [
+            (*prefix, *(key if isinstance(key, tuple) else (key,)))
+            for key in self.reward_model.in_keys
+        ]
+        return [*inside, self.tensor_keys.label]
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def _rewards_key(self) -> NestedKey:
+        model = self.reward_model
+        return model.member_rewards_key if isinstance(model, RewardModel) else model.out_keys[0]
+
+    def _member_rewards(self, inputs: TensorDictBase, each: bool) -> torch.Tensor:
+        """Per-step rewards ``[..., E]``; with ``each``, member ``e`` reads ``inputs[e]``."""
+        model = self.reward_model
+        if each and isinstance(model, RewardModel):
+            return model(inputs, each_member=True).get(self._rewards_key).movedim(0, -1)
+        rewards = model(inputs).get(self._rewards_key)
+        if not each:
+            return rewards
+        if rewards.shape[-1] != rewards.shape[0]:
+            raise ValueError(
+                f"pairs [E, B] need one batch per member: the model gives {rewards.shape[-1]} "
+                f"members' rewards for {rewards.shape[0]} batches."
             )
+        # A generic module scores every slice with every member: keep member e on slice e.
+        return torch.stack([rewards[e, ..., e] for e in range(rewards.shape[0])], dim=-1)
+
+    def _segment_rewards(
+        self, segments: TensorDictBase, each: bool
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Per-step rewards ``[N, 2, T, E]`` and, with ``augment``, ``[N, 2, T, K, E]``.
+
+        ``segments`` has batch ``[N, 2, T]`` or, with ``each``, ``[E, N, 2, T]``.
+        """
+        keys = list(self.reward_model.in_keys)
+        missing = [key for key in keys if key not in segments.keys(True, True)]
+        if missing:
+            raise KeyError(
+                f"the reward model reads {missing} inside '{self.tensor_keys.segments}'; "
+                f"missing from its entries {sorted(map(str, segments.keys(True, True)))}."
+            )
+        inputs = segments.select(*keys)
         if self.augment is None:
-            return self.reward_model(pixels, action), None
-        augmented = self.augment(segments.select(*self._augment_inputs(segments)).clone(False))
-        copies = augmented.get(self.augment.out_keys[0])  # [B, 2, T, K, C, H, W]
-        k = copies.shape[3]
-        # One forward over originals and copies: [B, 2, T, 1 + K, C, H, W].
-        frames = torch.cat([pixels.unsqueeze(3), copies], dim=3)
-        actions = None
-        if action is not None:
-            actions = action.unsqueeze(3).expand(*action.shape[:3], 1 + k, action.shape[-1])
-        rewards = self.reward_model(frames, actions)  # [B, 2, T, 1 + K, E]
+            return self._member_rewards(inputs, each), None
+        flat = segments.reshape(-1, *segments.batch_size[-2:])
+        augmented = self.augment(flat.select(*self._augment_inputs(flat)).clone(False))
+        copies = augmented.get(self.augment.out_keys[0])  # [n, 2, T, K, C, H, W]
+        copies = copies.reshape(*segments.batch_size, *copies.shape[-4:])
+        k = copies.shape[-4]
+        # One forward over originals and copies: batch [..., 2, T, 1 + K].
+        frames = inputs.get(keys[0])
+        both = TensorDict(
+            {keys[0]: torch.cat([frames.unsqueeze(-4), copies], dim=-4)},
+            batch_size=[*segments.batch_size, 1 + k],
+        )
+        for key in keys[1:]:
+            value = inputs.get(key)
+            rest = value.shape[segments.batch_dims :]
+            both.set(key, value.unsqueeze(segments.batch_dims).expand(*both.batch_size, *rest))
+        rewards = self._member_rewards(both, each)
         return rewards[:, :, :, 0], rewards[:, :, :, 1:]
 
     def _augment_inputs(self, segments: TensorDictBase) -> list[NestedKey]:
@@ -153,18 +224,31 @@ class PreferenceLoss(LossModule):
                 keys.append(flag)
         return keys
 
-    def _check(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor]:
+    def _check(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor, bool]:
         keys = self.tensor_keys
+        members = getattr(self.reward_model, "num_members", None)
         segments = tensordict.get(keys.segments, None)
         if segments is None:
             raise KeyError(
                 f"'{keys.segments}' (the pair's two segments) not found in {tensordict}."
             )
         batch = tensordict.batch_size
+        if len(batch) not in (1, 2) or (
+            len(batch) == 2 and members is not None and batch[0] != members
+        ):
+            raise ValueError(
+                f"pairs must have batch [B] (shared by the members) or [E={members}, B] "
+                f"(one batch per member), got {tuple(batch)}."
+            )
+        each = len(batch) == 2
         if segments.batch_dims != len(batch) + 2 or segments.batch_size[len(batch)] != 2:
             raise ValueError(
                 f"'{keys.segments}' must have batch [*B, 2, T] with B={tuple(batch)}, got "
                 f"{tuple(segments.batch_size)}."
+            )
+        if segments.batch_size[-1] == 0 or batch.numel() == 0:
+            raise ValueError(
+                f"'{keys.segments}' holds no steps or no pairs: batch {tuple(segments.batch_size)}."
             )
         label = tensordict.get(keys.label, None)
         if label is None:
@@ -177,42 +261,33 @@ class PreferenceLoss(LossModule):
         label = label.float()
         if ((label < 0) | (label > 1)).any() or not torch.isfinite(label).all():
             raise ValueError(f"'{keys.label}' must lie in [0, 1] (P[segment 1 preferred]).")
-        return segments, label
+        return segments, label, each
 
-    def _reduce(self, values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        """Reduce per-pair, per-member values ``[..., E]`` (pairs first) with pair weights."""
-        members = values.shape[-1]
-        flat = values.reshape(-1, members)
-        w = weights.reshape(-1, members)
-        total = (flat * w).sum(0)
+    def _reduce(self, values: torch.Tensor) -> torch.Tensor:
+        """Reduce per-pair, per-member values ``[N, ..., E]`` to a scalar (members summed)."""
+        per_member = values.reshape(-1, values.shape[-1])
         if self.reduction == "sum":
-            return total.sum()
-        return (total / w.sum(0).clamp_min(1e-12)).sum()
+            return per_member.sum()
+        return per_member.mean(0).sum()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        segments, label = self._check(tensordict)
-        batch = tensordict.batch_size
-        flat_segments = segments.reshape(-1, *segments.batch_size[-2:])
-        rewards, aug_rewards = self._segment_rewards(flat_segments)
+        segments, label, each = self._check(tensordict)
+        rewards, aug_rewards = self._segment_rewards(segments, each)  # pairs first, E last
         members = rewards.shape[-1]
-        flat_label = label.reshape(-1)
-        weights = tensordict.get(self.tensor_keys.member_weights, None)
-        if weights is None:
-            weights = torch.ones(flat_label.shape[0], members, device=rewards.device)
-        else:
-            weights = weights.reshape(-1, members).to(rewards.device, torch.float32)
+        # target [N, E]: member e's label of its own pair n
+        target = (label.t() if each else label.unsqueeze(-1)).to(rewards.device)
+        target = target.expand(rewards.shape[0], members)
 
         returns = rewards.sum(2)  # [N, 2, E]
         logits = returns[:, 1] - returns[:, 0]  # [N, E]: log-odds that segment 1 wins
-        target = flat_label.to(logits.device)[:, None]
-        ce = F.binary_cross_entropy_with_logits(logits, target.expand_as(logits), reduction="none")
-        decided = (target != 0.5).float().expand_as(logits)
+        ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+        decided = (target != 0.5).float()
         correct = ((logits > 0).float() == target.round()).float()
 
         out = {}
         if aug_rewards is None:
             ce_all = ce.unsqueeze(1)  # [N, 1, E]
-            inv = torch.zeros(flat_label.shape[0], 2, members, device=rewards.device)
+            inv = torch.zeros(rewards.shape[0], 2, members, device=rewards.device)
             aug_correct = None
         else:
             aug_returns = aug_rewards.sum(2)  # [N, 2, K, E]
@@ -225,22 +300,26 @@ class PreferenceLoss(LossModule):
             inv = gap.pow(2).sum(2).clamp_min(1e-24).sqrt().mean(2)  # [N, 2, E]
             aug_correct = ((aug_logits > 0).float() == aug_target.round()).float()
 
-        ce_weights = weights.unsqueeze(1).expand_as(ce_all)
-        inv_weights = weights.unsqueeze(1).expand_as(inv)
         if self.reduction == "none":
-            loss_ce = self.lambda_ce * ce_all.reshape(*batch, *ce_all.shape[1:])
-            loss_inv = self.lambda_inv * inv.reshape(*batch, *inv.shape[1:])
+            shape = tensordict.batch_size[-1:]
+            if each:  # [E, B, ...]: member first, as the input
+                ce_all, inv = ce_all.movedim(-1, 0), inv.movedim(-1, 0)
+                shape = tensordict.batch_size
+            loss_ce = self.lambda_ce * ce_all.reshape(*shape, *ce_all.shape[len(shape) :])
+            loss_inv = self.lambda_inv * inv.reshape(*shape, *inv.shape[len(shape) :])
         else:
-            loss_ce = self.lambda_ce * self._reduce(ce_all, ce_weights)
-            loss_inv = self.lambda_inv * self._reduce(inv, inv_weights)
+            loss_ce = self.lambda_ce * self._reduce(ce_all)
+            loss_inv = self.lambda_inv * self._reduce(inv)
         out["loss_ce"] = loss_ce
         out["loss_inv"] = loss_inv
 
         with torch.no_grad():
-            n_decided = decided.sum(0).clamp_min(1)
-            acc_member = (correct * decided).sum(0) / n_decided  # [E]
+            n_decided = decided.sum(0)
+            acc_member = (correct * decided).sum(0) / n_decided.clamp_min(1)  # [E]
             out["accuracy_member"] = acc_member
             out["accuracy"] = acc_member.mean()
+            out["correct_member"] = (correct * decided).sum(0)
+            out["decided_member"] = n_decided
             out["ce_member"] = ce.detach().mean(0)
             out["inv_member"] = inv.detach().mean((0, 1))
             if aug_correct is not None:

@@ -59,3 +59,27 @@ class Teacher(abc.ABC):
         """Answered pairs that never reached the preference buffer (a run killed while a
         round was open, or labels given offline), with their ``label``; None if none."""
         return None
+
+    # Hooks a training loop calls whatever the teacher; each does nothing by default.
+
+    def prepare(  # noqa: B027
+        self, mean_episode_return: float, segment_length: int, episode_length: int | None
+    ) -> None:
+        """Before a round: the recent mean true episode return (a simulated teacher
+        scales its skip / equal thresholds to it)."""
+
+    def set_status(self, message: str) -> None:  # noqa: B027
+        """What the run is doing, for a person waiting to label (the page shows it)."""
+
+    def set_budget(self, used: int, total: int) -> None:  # noqa: B027
+        """Queries asked so far out of the run's feedback budget."""
+
+    def close(self) -> None:  # noqa: B027
+        """Release what the teacher holds open (a web server, a database)."""
+
+    def state_dict(self) -> dict:
+        """Counters (and any state a resumed run needs), for checkpoints."""
+        return {"counts": dict(vars(self.counts))}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.counts = FeedbackCounts(**state["counts"])

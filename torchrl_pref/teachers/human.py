@@ -179,13 +179,6 @@ class HumanTeacher(Teacher):
             return pairs
         return None
 
-    def state_dict(self) -> dict:
-        """Counters, for checkpoints (the answers themselves live in the database)."""
-        return {"counts": dict(vars(self.counts))}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.counts = FeedbackCounts(**state["counts"])
-
     def close(self) -> None:
         if self.server is not None:
             self.server.stop()

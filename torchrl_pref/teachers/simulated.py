@@ -46,8 +46,10 @@ class SimulatedTeacher(Teacher):
     ``margin = mean_episode_return * segment_length / episode_length``, then
     ``skip = margin * eps_skip`` and ``equal = margin * eps_equal``. Unlike
     B-Pref, each update starts from the margin, so the thresholds are never
-    multiplied by ``eps`` twice, and skipped queries are counted apart
-    (``counts.skipped``) instead of silently using up the budget.
+    multiplied by ``eps`` twice. Skipped queries use up the feedback budget, as in
+    B-Pref (a query shown costs the teacher's time whether answered or not):
+    ``counts.asked`` counts them and is what the budget is compared with;
+    ``counts.skipped`` reports them apart.
 
     Args:
         beta: rationality; ``float("inf")`` (default) or <= 0 is deterministic.
@@ -116,6 +118,14 @@ class SimulatedTeacher(Teacher):
     @property
     def deterministic(self) -> bool:
         return math.isinf(self.beta) or self.beta <= 0
+
+    def prepare(
+        self, mean_episode_return: float, segment_length: int, episode_length: int | None
+    ) -> None:
+        """Rescale the skip / equal thresholds to the recent mean true episode return."""
+        if episode_length is None:
+            raise ValueError("a simulated teacher's thresholds need the episode_length.")
+        self.update_thresholds(mean_episode_return, segment_length, episode_length)
 
     def update_thresholds(
         self, mean_episode_return: float, segment_length: int, episode_length: int

@@ -106,8 +106,9 @@ def _numba_kernel():
                     for w in range(width):
                         mask_out[n, h, w] = mask[h, w]
             # Rows without a pixel to blur are copied: motion is sparse in real frames.
+            # A frame without predecessor is copied whole, whichever region is blurred.
             blur_row = np.zeros(height, np.bool_)
-            for h in range(height):
+            for h in range(height if j >= 0 else 0):
                 for w in range(width):
                     if mask[h, w] == blur_moving:
                         blur_row[h] = True
@@ -242,6 +243,7 @@ def _augment_torch(cur, ref, ref_idx, sigmas, sizes, threshold, blur_moving, wan
     else:
         blurred = blurred.to(cur.dtype)
     use_blur = moved if blur_moving else ~moved
+    use_blur &= has_ref.to(cur.device).view(-1, 1, 1, 1)  # a first frame is copied whole
     out = torch.where(use_blur.unsqueeze(1), blurred, cur.unsqueeze(1))
     return out, (moved if want_mask else None)
 
@@ -263,7 +265,7 @@ def augment_frames(
         cur: frames ``[N, C, H, W]`` (uint8 or floating point).
         ref: frames the predecessors are read from, same trailing shape as ``cur``.
         ref_idx: int64 ``[N]``; ``ref[ref_idx[n]]`` precedes ``cur[n]``, ``-1``
-            marks a first frame (empty mask, copied unchanged).
+            marks a first frame (empty mask, copied unchanged for either region).
         sigmas: blur standard deviations, one output copy each.
         kernel_sizes: odd kernel size per sigma.
         threshold: a pixel moved where any channel differs by more than this.

@@ -33,8 +33,8 @@ class MotionMaskAugment(Transform):
 
     with ``G`` a per-channel Gaussian blur (reflect-101 border, as OpenCV's
     default). The first frame of an episode has no predecessor: its mask is empty
-    and, for ``region="moving"``, it is copied unchanged (the paper's ``tau_g``
-    keeps ``s_0``).
+    and it is copied unchanged, for either region (the paper's ``tau_g`` keeps
+    ``s_0``).
 
     The transform works on three layouts:
 

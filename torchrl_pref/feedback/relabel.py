@@ -1,0 +1,75 @@
+"""Relabelling: the learned reward written into a replay buffer's reward entry."""
+
+from __future__ import annotations
+
+import time
+
+import torch
+from tensordict.utils import NestedKey
+from torchrl.data import ReplayBuffer
+
+from torchrl_pref.data.segments import TrajectoryStore
+from torchrl_pref.modules.inference import ensemble_rewards
+from torchrl_pref.modules.reward import RewardEnsemble
+
+
+def relabel(
+    replay_buffer: ReplayBuffer,
+    store: TrajectoryStore,
+    ensemble: RewardEnsemble,
+    reward_key: NestedKey = ("next", "reward"),
+    pixels_key: NestedKey = "pixels",
+    action_key: NestedKey = "action",
+    normalise: bool = False,
+    chunk: int = 4096,
+) -> tuple[float, tuple[float, float] | None]:
+    """Rewrite every stored transition's reward with the ensemble's; correct once wrapped.
+
+    The replay buffer keeps no frames: it and the trajectory store have the same
+    capacity and receive the same steps in the same order, so slot ``i`` of one is
+    slot ``i`` of the other, and the frames and actions are read from the store
+    (one uint8 frame per step in all). Only ``reward_key`` is written.
+
+    With ``normalise`` the rewards are standardised over the buffer: a tanh-bounded
+    model trained on segment sums can rank segments right with per-step differences
+    of a few hundredths, which SAC's entropy bonus drowns.
+
+    Returns:
+        The seconds taken and the ``(mean, std)`` used (None without ``normalise``),
+        which new transitions then share until the next relabelling.
+
+    Examples:
+        >>> import torch
+        >>>         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_pref import RewardEnsemble, TrajectoryStore
+        >>> steps = TensorDict(pixels=torch.zeros(30, 1, 36, 36, dtype=torch.uint8),
+        ...                    batch_size=[30])
+        >>> store, rb = TrajectoryStore(20), TensorDictReplayBuffer(storage=LazyTensorStorage(20))
+        >>> store.extend(steps)  # 30 steps into 20 slots: both wrap the same way
+        >>> _ = rb.extend(TensorDict({("next", "reward"): torch.zeros(30, 1)}, [30]))
+        >>> seconds, stats = relabel(rb, store, RewardEnsemble((1, 36, 36), num_members=2))
+        >>> rb[:]["next", "reward"].shape, stats
+        (torch.Size([20, 1]), None)
+    """
+    if replay_buffer.write_count != store.num_written or len(replay_buffer) != len(store):
+        raise RuntimeError(
+            f"the replay buffer ({replay_buffer.write_count} steps written) and the trajectory "
+            f"store ({store.num_written}) are out of step; they must share capacity and "
+            "receive the same steps in the same order."
+        )
+    start = time.perf_counter()
+    rewards = ensemble_rewards(
+        ensemble, store.storage, pixels_key, action_key, torch.arange(len(store)), chunk
+    )
+    stats = None
+    if normalise and rewards.numel():
+        stats = (rewards.mean().item(), rewards.std().clamp_min(1e-6).item())
+        rewards = (rewards - stats[0]) / stats[1]
+    # Storage slots [0, len) are exactly the live transitions, wrapped or not. They are
+    # written through the storage's view: Storage.set on slots already written counts
+    # them as new ones in torchrl 0.15 (len grows; tests/test_relabel.py keeps a strict
+    # xfail reproduction so we learn when that is fixed).
+    live = replay_buffer.storage.get(slice(0, len(store)))
+    target = live.get(reward_key)
+    target.copy_(rewards.reshape(target.shape).to(target.device))
+    return time.perf_counter() - start, stats

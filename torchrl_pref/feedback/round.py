@@ -1,0 +1,197 @@
+"""PreferenceRound: PEBBLE's feedback round, select -> ask -> commit -> train, in one call."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+
+from torchrl_pref.data.preferences import PreferenceBuffer
+from torchrl_pref.data.segments import TrajectoryStore
+from torchrl_pref.objectives.trainer import RewardTrainer
+from torchrl_pref.queries import QuerySelector, member_preference_probs, pair_features
+from torchrl_pref.teachers.base import Teacher
+
+
+@dataclass
+class RoundResult:
+    """What a round did.
+
+    Attributes:
+        queries: the pairs shown ``[k]`` with their ``label`` and ``answered`` mask.
+        metrics: ``feedback/*`` counts and, when the reward was trained, ``reward/*``
+            and ``time/reward_train``.
+        recovered: answers given while the run was away, moved into the buffer first.
+    """
+
+    queries: TensorDictBase
+    metrics: dict[str, float] = field(default_factory=dict)
+    recovered: int = 0
+
+
+class PreferenceRound:
+    """One PEBBLE feedback round, callable from any loop that fills a trajectory store.
+
+    Each call:
+
+    1. moves answers the teacher holds but the buffer lacks into the buffer
+       (``teacher.recover()``: a run killed while a round was open, offline labels);
+    2. draws ``selector.num_candidates(k)`` candidate pairs of ``segment_length``
+       steps from the store and keeps ``k`` with the selector (``first_selector`` in
+       the first round, PEBBLE's uniform one); k-center selectors get the labelled
+       pairs' features as existing centres, as B-Pref's ``KCenterGreedy`` does;
+    3. asks the teacher (``teacher.prepare`` first rescales a simulated teacher's
+       skip/equal thresholds when ``mean_episode_return`` is given);
+    4. commits the answered pairs to the preference buffer and tells the teacher
+       where they went (``teacher.committed``);
+    5. trains the reward ensemble on the whole buffer (:class:`RewardTrainer`).
+
+    Args:
+        store: the trajectory store the segments are drawn from.
+        buffer: the persistent preference buffer.
+        teacher: who labels.
+        trainer: trains the reward ensemble (its loss holds the ensemble).
+        selector: picks the queries of rounds after the first.
+        first_selector: picks the first round's (default: ``selector``).
+        segment_length: steps per segment (PEBBLE: 50).
+        features_key: what k-center selectors compare, inside each pair (B-Pref: the
+            states of both segments).
+        keep_keys: entries of the segments written to the buffer (default: all).
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_pref import (PreferenceBuffer, PreferenceLoss, PreferenceRound,
+        ...     RewardEnsemble, RewardTrainer, SimulatedTeacher, TrajectoryStore, make_selector)
+        >>> store = TrajectoryStore(capacity=500)
+        >>> store.extend(TensorDict(
+        ...     pixels=torch.randint(0, 255, (400, 1, 36, 36), dtype=torch.uint8),
+        ...     observation=torch.randn(400, 2), true_reward=torch.randn(400),
+        ...     is_init=(torch.arange(400) % 100 == 0), batch_size=[400]))
+        >>> ensemble = RewardEnsemble((1, 36, 36), num_members=3)
+        >>> trainer = RewardTrainer(PreferenceLoss(ensemble),
+        ...     torch.optim.Adam(ensemble.parameters(), lr=3e-4), batch_pairs=8, max_epochs=2)
+        >>> round_ = PreferenceRound(store, PreferenceBuffer(tempfile.mkdtemp(), capacity=64),
+        ...     SimulatedTeacher.from_preset("oracle"), trainer,
+        ...     selector=make_selector("kcenter_disagreement", large_batch=2),
+        ...     first_selector=make_selector("uniform", seed=0), segment_length=10)
+        >>> result = round_(8)
+        >>> result.queries.batch_size, result.metrics["feedback/labelled"]
+        (torch.Size([8]), 8)
+        >>> len(round_(8).queries), len(round_.buffer)
+        (8, 16)
+    """
+
+    def __init__(
+        self,
+        store: TrajectoryStore,
+        buffer: PreferenceBuffer,
+        teacher: Teacher,
+        trainer: RewardTrainer,
+        selector: QuerySelector,
+        first_selector: QuerySelector | None = None,
+        segment_length: int = 50,
+        features_key: NestedKey = ("segments", "observation"),
+        keep_keys: list[NestedKey] | None = None,
+    ) -> None:
+        if segment_length < 1:
+            raise ValueError(f"segment_length must be >= 1, got {segment_length}.")
+        self.store, self.buffer, self.teacher, self.trainer = store, buffer, teacher, trainer
+        self.selector = selector
+        self.first_selector = first_selector if first_selector is not None else selector
+        self.segment_length = segment_length
+        self.features_key = features_key
+        self.keep_keys = keep_keys
+        self.rounds = 0
+
+    @property
+    def ensemble(self):
+        return self.trainer.loss.reward_model.ensemble
+
+    def recover(self) -> int:
+        """Move the answers the teacher holds but the buffer lacks; how many moved."""
+        moved = 0
+        while (pairs := self.teacher.recover()) is not None:
+            self.teacher.committed(self.buffer.extend(self._to_keep(pairs)))
+            moved += pairs.batch_size[0]
+        return moved
+
+    def _to_keep(self, pairs: TensorDictBase) -> TensorDictBase:
+        if self.keep_keys is None:
+            return pairs
+        return TensorDict(
+            segments=pairs.get("segments").select(*self.keep_keys),
+            label=pairs.get("label"),
+            batch_size=pairs.batch_size,
+        )
+
+    def candidates(self, selector: QuerySelector, k: int) -> TensorDictBase:
+        """Candidate pairs ``[N]`` with what ``selector`` reads."""
+        n = selector.num_candidates(k)
+        segments = self.store.sample_segments(2 * n, self.segment_length)
+        candidates = TensorDict(
+            segments=segments.reshape(n, 2, self.segment_length), batch_size=[n]
+        )
+        if selector.reads_probs:
+            candidates[selector.probs_key] = member_preference_probs(self.ensemble, candidates)
+        if selector.reads_features:
+            candidates[selector.features_key] = pair_features(candidates, self.features_key)
+        return candidates
+
+    def labelled(self, selector: QuerySelector) -> TensorDictBase | None:
+        """The labelled pairs' k-center features, the centres new queries keep away from."""
+        if not selector.reads_features or len(self.buffer) == 0:
+            return None
+        features = self.buffer.entry(self.features_key).reshape(len(self.buffer), -1).float()
+        return TensorDict({selector.features_key: features}, batch_size=[len(self.buffer)])
+
+    def __call__(
+        self,
+        num_queries: int,
+        mean_episode_return: float | None = None,
+        episode_length: int | None = None,
+        train: bool = True,
+    ) -> RoundResult:
+        """Run a round of ``num_queries`` queries; see the class docstring.
+
+        Args:
+            num_queries: queries to ask (the budget left is the caller's to count).
+            mean_episode_return: recent mean true return, for simulated teachers'
+                thresholds (with ``episode_length``).
+            episode_length: steps of a full episode.
+            train: train the reward on the buffer after committing.
+        """
+        if num_queries < 1:
+            raise ValueError(f"num_queries must be >= 1, got {num_queries}.")
+        recovered = self.recover()
+        selector = self.first_selector if self.rounds == 0 else self.selector
+        candidates = self.candidates(selector, num_queries)
+        chosen = selector.select(candidates, num_queries, self.labelled(selector))
+        queries = candidates[chosen].exclude(selector.probs_key, selector.features_key)
+        if mean_episode_return is not None:
+            self.teacher.prepare(mean_episode_return, self.segment_length, episode_length)
+        labels, answered = self.teacher.label(queries)
+        queries["label"], queries["answered"] = labels, answered
+        slots = self.buffer.extend(self._to_keep(queries[answered].exclude("answered")))
+        self.teacher.committed(slots)
+        metrics = {f"feedback/{name}": v for name, v in self.teacher.counts.as_dict().items()}
+        if train and len(self.buffer):
+            metrics.update(self.trainer.train(self.buffer))
+        self.rounds += 1
+        return RoundResult(queries=queries, metrics=metrics, recovered=recovered)
+
+    def state_dict(self) -> dict:
+        state = {"rounds": self.rounds, "trainer": self.trainer.state_dict()}
+        for name in ("first_selector", "selector"):
+            generator = getattr(getattr(self, name), "generator", None)
+            if generator is not None:
+                state[f"{name}_generator"] = generator.get_state()
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rounds = state["rounds"]
+        self.trainer.load_state_dict(state["trainer"])
+        for name in ("first_selector", "selector"):
+            if f"{name}_generator" in state:
+                getattr(self, name).generator.set_state(state[f"{name}_generator"])

@@ -1,0 +1,160 @@
+"""RewardTrainer: trains a reward ensemble on labelled pairs the way B-Pref does."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Literal, Protocol
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_pref.objectives.preference import PreferenceLoss
+
+Sampling = Literal["permutation", "bootstrap"]
+SAMPLINGS = ("permutation", "bootstrap")
+
+
+class PairSource(Protocol):
+    """Anything that holds labelled pairs: a :class:`PreferenceBuffer` or a tensordict."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, index: torch.Tensor) -> TensorDictBase: ...
+
+
+class RewardTrainer:
+    """Epochs over the labelled pairs, each member on its own order, until accurate enough.
+
+    As B-Pref (``train_PEBBLE.py``'s ``learn_reward``, ``reward_model.py``'s
+    ``train_reward``):
+
+    * an epoch is ``ceil(N / batch_pairs)`` steps; in each, member ``e`` trains on
+      the next ``batch_pairs`` pairs of its own random permutation of the ``N``
+      labelled pairs (``sampling="permutation"``), so the members see different
+      batches, which is where the ensemble's disagreement comes from;
+      ``sampling="bootstrap"`` draws each member's order with replacement instead;
+    * the members' losses are summed and take one optimiser step;
+    * training stops after the first epoch whose training accuracy (the members'
+      mean, on the pairs with a decided label) exceeds ``stop_accuracy``, or after
+      ``max_epochs``.
+
+    Args:
+        loss: the :class:`PreferenceLoss` (its reward model must be an ensemble whose
+            members' rewards come last, as :class:`~torchrl_pref.RewardModel` gives).
+        optimizer: over the reward model's parameters.
+        batch_pairs: pairs per member per step (B-Pref: 128).
+        max_epochs: the cap (B-Pref's ``reward_update``: 50, 10 for sweep-into).
+        stop_accuracy: stop once the epoch's training accuracy exceeds it (B-Pref:
+            0.97); ``None`` or above 1 always runs ``max_epochs``.
+        sampling: ``"permutation"`` (B-Pref) or ``"bootstrap"``.
+        seed: seed of the trainer's own generator (the members' orders).
+        device: where batches are sent (default: the reward model's device).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_pref import PreferenceLoss, RewardEnsemble, RewardTrainer
+        >>> ensemble = RewardEnsemble((1, 36, 36), num_members=2)
+        >>> frames = torch.zeros(40, 2, 3, 1, 36, 36, dtype=torch.uint8)
+        >>> frames[:, 1, :, :, :8] = 255  # segment 1 is brighter, and preferred
+        >>> pairs = TensorDict(segments=TensorDict(pixels=frames, batch_size=[40, 2, 3]),
+        ...                    label=torch.ones(40), batch_size=[40])
+        >>> loss = PreferenceLoss(ensemble)
+        >>> trainer = RewardTrainer(loss, torch.optim.Adam(ensemble.parameters(), lr=1e-3),
+        ...                         batch_pairs=16, max_epochs=20, seed=0)
+        >>> metrics = trainer.train(pairs)
+        >>> metrics["reward/accuracy"] > 0.97, metrics["reward/epochs"] < 20
+        (True, True)
+    """
+
+    def __init__(
+        self,
+        loss: PreferenceLoss,
+        optimizer: torch.optim.Optimizer,
+        batch_pairs: int = 128,
+        max_epochs: int = 50,
+        stop_accuracy: float | None = 0.97,
+        sampling: Sampling = "permutation",
+        seed: int | None = None,
+        device: str | torch.device | None = None,
+    ) -> None:
+        if batch_pairs < 1:
+            raise ValueError(f"batch_pairs must be >= 1, got {batch_pairs}.")
+        if max_epochs < 1:
+            raise ValueError(f"max_epochs must be >= 1, got {max_epochs}.")
+        if stop_accuracy is not None and not stop_accuracy > 0:
+            raise ValueError(f"stop_accuracy must be > 0 or None, got {stop_accuracy}.")
+        if sampling not in SAMPLINGS:
+            raise ValueError(f"Unknown sampling={sampling!r}; expected one of {SAMPLINGS}.")
+        members = getattr(loss.reward_model, "num_members", None)
+        if members is None:
+            raise TypeError("the loss's reward model must say its num_members (a RewardModel).")
+        self.loss, self.optimizer = loss, optimizer
+        self.batch_pairs, self.max_epochs = batch_pairs, max_epochs
+        self.stop_accuracy, self.sampling = stop_accuracy, sampling
+        self.num_members = members
+        self.device = device
+        self.generator = torch.Generator()
+        if seed is not None:
+            self.generator.manual_seed(seed)
+
+    def _device(self) -> torch.device:
+        if self.device is not None:
+            return torch.device(self.device)
+        return next(self.loss.reward_model.parameters()).device
+
+    def _orders(self, n: int) -> torch.Tensor:
+        """Each member's order of the ``n`` pairs for one epoch, ``[E, n]``."""
+        if self.sampling == "bootstrap":
+            return torch.randint(n, (self.num_members, n), generator=self.generator)
+        return torch.stack(
+            [torch.randperm(n, generator=self.generator) for _ in range(self.num_members)]
+        )
+
+    def epoch(self, pairs: PairSource) -> dict[str, float]:
+        """One pass over the pairs; the epoch's training accuracy and mean losses."""
+        n = len(pairs)
+        orders = self._orders(n)
+        device = self._device()
+        correct = torch.zeros(self.num_members)
+        decided = torch.zeros(self.num_members)
+        loss_ce = loss_inv = 0.0
+        steps = math.ceil(n / self.batch_pairs)
+        for step in range(steps):
+            index = orders[:, step * self.batch_pairs : (step + 1) * self.batch_pairs]
+            batch = pairs[index.reshape(-1)].reshape(*index.shape).to(device)
+            out = self.loss(batch)
+            self.optimizer.zero_grad()
+            (out["loss_ce"] + out["loss_inv"]).backward()
+            self.optimizer.step()
+            correct += out["correct_member"].cpu()
+            decided += out["decided_member"].cpu()
+            loss_ce += out["loss_ce"].item() / steps
+            loss_inv += out["loss_inv"].item() / steps
+        accuracy = (correct / decided.clamp_min(1)).mean().item() if decided.sum() else math.nan
+        return {"reward/accuracy": accuracy, "reward/loss_ce": loss_ce, "reward/loss_inv": loss_inv}
+
+    def train(self, pairs: PairSource) -> dict[str, float]:
+        """Epochs until the stop rule; metrics of the last epoch, the epochs run and seconds."""
+        if len(pairs) == 0:
+            raise ValueError("no labelled pairs to train the reward model on.")
+        start = time.perf_counter()
+        self.loss.reward_model.train()
+        metrics: dict[str, float] = {}
+        epochs = 0
+        for epochs in range(1, self.max_epochs + 1):  # noqa: B007  (read after the loop)
+            metrics = self.epoch(pairs)
+            accuracy = metrics["reward/accuracy"]
+            if self.stop_accuracy is not None and accuracy > self.stop_accuracy:
+                break
+        self.loss.reward_model.eval()
+        metrics["reward/epochs"] = epochs
+        metrics["time/reward_train"] = time.perf_counter() - start
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
