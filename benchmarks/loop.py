@@ -26,10 +26,12 @@ import torch
 from omegaconf import OmegaConf
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
+from torchrl_pref import ensemble_rewards
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "recipes"))
 
-from pebble_aug import learned_reward, sac_update  # noqa: E402
+from pebble_aug import sac_update  # noqa: E402
 from utils import (  # noqa: E402
     make_collector,
     make_environment,
@@ -37,7 +39,7 @@ from utils import (  # noqa: E402
     make_replay_buffer,
     make_reward_model,
     make_sac_agent,
-    make_sac_optimizers,
+    make_sac_optimizer,
     make_trajectory_store,
     segment_steps,
     transitions,
@@ -50,8 +52,10 @@ def rate(fn, frames: int) -> float:
     return frames / (time.perf_counter() - start)
 
 
-def storage_bytes(rb) -> int:
-    return sum(v.numel() * v.element_size() for v in rb.storage._storage.values(True, True))
+def bytes_per_step(rb) -> int:
+    """Bytes one stored step takes in a storage (every entry of one slot)."""
+    row = rb.storage.get(slice(0, 1))
+    return sum(v.numel() * v.element_size() for v in row.values(True, True))
 
 
 def main() -> None:
@@ -78,7 +82,7 @@ def main() -> None:
 
     def sac_loop(pebble: bool):
         loss, updater = make_loss_module(cfg, actor, qvalue)
-        optimizers = make_sac_optimizers(cfg, loss)
+        optimizer = make_sac_optimizer(cfg, loss)
         rb = (
             make_replay_buffer(cfg)
             if pebble
@@ -94,15 +98,13 @@ def main() -> None:
             steps = transitions(data)
             if pebble:
                 store.extend(segment_steps(data, first_step=written))
-                steps["reward"] = learned_reward(ensemble, data["next", "pixels"], data["action"])
+                steps["next", "reward"] = ensemble_rewards(ensemble, data).unsqueeze(-1)
             else:
-                steps["reward"] = steps["true_reward"]
+                steps["next", "reward"] = steps["true_reward"]
             rb.extend(steps)
             written += data.numel()
             for _ in range(data.numel()):
-                batch = rb.sample()
-                batch.set(("next", "reward"), batch["reward"])
-                sac_update(loss, optimizers, updater, batch)
+                sac_update(loss, optimizer, updater, rb.sample())
         return rb, store
 
     results = {
@@ -123,8 +125,7 @@ def main() -> None:
     )
     frame = env.observation_spec["pixels"].shape.numel()
     rb, store = holder["rb"], holder["store"]
-    sac_bytes = storage_bytes(rb) / len(rb)
-    store_bytes = storage_bytes(store) / len(store)
+    sac_bytes, store_bytes = bytes_per_step(rb), bytes_per_step(store)
     print(
         f"bytes per transition: SAC buffer {sac_bytes:.0f} ({sac_bytes / frame:.2f} frames), "
         f"trajectory store {store_bytes:.0f} ({store_bytes / frame:.2f} frames); "

@@ -6,8 +6,10 @@ budget and variant (``none``: PEBBLE's reward learning; ``moving`` / ``static``:
 motion-mask augmentation blurring the moving or the unchanged pixels), label uniformly
 drawn pairs with the simulated teacher, train the ensemble and measure on held-out data:
 
-* ``heldout_accuracy``: agreement with the teacher (noise-free) on pairs whose true
-  returns differ; ``goal_accuracy``: on pairs where exactly one segment reaches the goal;
+* ``heldout_accuracy``, ``goal_accuracy``, ``*_segment``, ``*_step``: the package's
+  definitions (``torchrl_pref.evaluation``, the recipe's ``reward/heldout_*`` metrics):
+  agreement with the true return on pairs it decides; on pairs where exactly one
+  segment reaches the goal, the goal segment ranked first;
 * ``pearson_step`` / ``spearman_step``: learned vs true per-step rewards;
   ``pearson_segment`` / ``spearman_segment``: the same for segment returns;
 * ablations at one budget: ``moving_sigma3`` (one copy, sigma 3) and ``moving_detached``
@@ -46,8 +48,12 @@ from torchrl_pref import (
     MotionMaskAugment,
     PreferenceLoss,
     RewardEnsemble,
+    RewardTrainer,
     SimulatedTeacher,
     TrajectoryStore,
+    ensemble_rewards,
+    reward_scores,
+    step_scores,
 )
 from torchrl_pref.envs import make_env, seed_everything
 from torchrl_pref.exploration import HeldRandomPolicy
@@ -144,6 +150,7 @@ def draw_pairs(store: TrajectoryStore, n: int, length: int, generator) -> Tensor
 
 
 def train(cfg: DictConfig, variant: str, pairs: TensorDict, frame_shape, action_dim, seed: int):
+    """The package's reward training: RewardTrainer, B-Pref's per-member orders and stop rule."""
     torch.manual_seed(seed)
     ensemble = RewardEnsemble(frame_shape, action_dim=action_dim, num_members=cfg.members)
     ensemble = ensemble.to(cfg.device)
@@ -156,38 +163,25 @@ def train(cfg: DictConfig, variant: str, pairs: TensorDict, frame_shape, action_
     loss = PreferenceLoss(
         ensemble, augment=augment, lambda_inv=cfg.lambda_inv, inv_grad_through_original=through
     )
-    optimizer = torch.optim.Adam(ensemble.parameters(), lr=cfg.lr)
-    generator = torch.Generator().manual_seed(seed)
-    steps = cfg.epochs * math.ceil(pairs.batch_size[0] / cfg.batch_pairs)
-    for _ in range(steps):
-        index = torch.randint(pairs.batch_size[0], (cfg.batch_pairs,), generator=generator)
-        out = loss(pairs[index].to(cfg.device))
-        optimizer.zero_grad()
-        (out["loss_ce"] + out["loss_inv"]).backward()
-        optimizer.step()
-    return ensemble.eval()
+    trainer = RewardTrainer(
+        loss,
+        torch.optim.Adam(ensemble.parameters(), lr=cfg.lr),
+        batch_pairs=cfg.batch_pairs,
+        max_epochs=cfg.epochs,
+        stop_accuracy=cfg.stop_accuracy,
+        seed=seed,
+        device=cfg.device,
+    )
+    metrics = trainer.train(pairs)
+    return ensemble.eval(), int(metrics["reward/epochs"])
 
 
 # -------------------------------------------------------------------- evaluation
 
 
-@torch.no_grad()
-def predict(ensemble, pixels: torch.Tensor, action: torch.Tensor, device, chunk=2048):
-    out = []
-    for i in range(0, pixels.shape[0], chunk):
-        a = action[i : i + chunk].to(device) if ensemble.action_dim else None
-        out.append(ensemble(pixels[i : i + chunk].to(device), a).mean(-1).float().cpu())
-    return torch.cat(out)
-
-
-def rank(x: torch.Tensor) -> torch.Tensor:
-    return x.argsort().argsort().double()
-
-
-def pearson(x: torch.Tensor, y: torch.Tensor) -> float:
-    x, y = x.double() - x.double().mean(), y.double() - y.double().mean()
-    denom = (x.norm() * y.norm()).item()
-    return float((x * y).sum() / denom) if denom > 0 else float("nan")
+def predict(ensemble, pixels: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    steps = TensorDict(pixels=pixels, action=action, batch_size=pixels.shape[:1])
+    return ensemble_rewards(ensemble, steps, chunk=2048)
 
 
 def static_mask(pixels: torch.Tensor) -> torch.Tensor:
@@ -214,37 +208,26 @@ def perturb(pixels: torch.Tensor, mask: torch.Tensor, kind: str, generator) -> t
 
 
 def evaluate(cfg, ensemble, heldout_pairs, heldout_episodes, generator) -> dict[str, float]:
-    length = cfg.segment
-    flat = heldout_pairs["segments"].reshape(-1)
-    learned = predict(ensemble, flat["pixels"], flat["action"], cfg.device)
-    learned_returns = learned.reshape(-1, 2, length).sum(-1)
-    true_returns = heldout_pairs["segments", "true_reward"].sum(-1)
-    gap = true_returns[:, 1] - true_returns[:, 0]
-    agree = (learned_returns[:, 1] - learned_returns[:, 0]).sign() == gap.sign()
-    decided = gap.abs() > 1e-6
-    goal = heldout_pairs["segments", "goal"].any(-1)
-    one_goal = goal[:, 0] != goal[:, 1]
+    """The package's scores (``torchrl_pref.reward_scores``, ``step_scores``) and invariances."""
+    scores = reward_scores(ensemble, heldout_pairs)
     out = {
-        "heldout_accuracy": agree[decided].float().mean().item(),
-        "goal_accuracy": agree[one_goal].float().mean().item() if one_goal.any() else math.nan,
-        "pearson_segment": pearson(learned_returns.flatten(), true_returns.flatten()),
-        "spearman_segment": pearson(rank(learned_returns.flatten()), rank(true_returns.flatten())),
+        "heldout_accuracy": scores["accuracy"],
+        "goal_accuracy": scores.get("goal_accuracy", math.nan),
+        "pearson_segment": scores["pearson_segment"],
+        "spearman_segment": scores["spearman_segment"],
     }
     step_learned, step_true = [], []
     changes = {kind: [] for kind in PERTURBATIONS}
     for episode in heldout_episodes:
-        r = predict(ensemble, episode["pixels"], episode["action"], cfg.device)
+        r = predict(ensemble, episode["pixels"], episode["action"])
         step_learned.append(r)
         step_true.append(episode["true_reward"])
         mask = static_mask(episode["pixels"])
         for kind in PERTURBATIONS:
             frames = perturb(episode["pixels"], mask, kind, generator)
-            changes[kind].append(
-                (predict(ensemble, frames, episode["action"], cfg.device) - r).abs()
-            )
+            changes[kind].append((predict(ensemble, frames, episode["action"]) - r).abs())
     step_learned, step_true = torch.cat(step_learned), torch.cat(step_true)
-    out["pearson_step"] = pearson(step_learned, step_true)
-    out["spearman_step"] = pearson(rank(step_learned), rank(step_true))
+    out.update(step_scores(step_learned, step_true))
     scale = step_learned.std().clamp_min(1e-8)
     for kind in PERTURBATIONS:
         out[f"invariance_{kind}"] = (torch.cat(changes[kind]).mean() / scale).item()
@@ -268,7 +251,8 @@ def confidence_interval(values: np.ndarray) -> tuple[float, float]:
 def summarise(rows: list[dict], out_dir: Path) -> list[dict]:
     import csv
 
-    metrics = [k for k in rows[0] if k not in ("domain", "variant", "budget", "seed", "train_s")]
+    skip = ("domain", "variant", "budget", "seed", "epochs", "train_s")
+    metrics = [k for k in rows[0] if k not in skip]
     summary = []
     for variant in VARIANTS:
         for budget in sorted({r["budget"] for r in rows}):
@@ -361,13 +345,13 @@ def main(cfg: DictConfig) -> None:
         for budget, variant in runs:
             pairs = pool[:budget][answered[:budget]]
             tic = time.perf_counter()
-            ensemble = train(cfg, variant, pairs, frame_shape, action_dim, seed)
+            ensemble, epochs = train(cfg, variant, pairs, frame_shape, action_dim, seed)
             train_s = time.perf_counter() - tic
             metrics = evaluate(
                 cfg, ensemble, heldout_pairs, heldout, torch.Generator().manual_seed(seed)
             )
             row = {"domain": cfg.domain, "variant": variant, "budget": budget, "seed": seed}
-            rows.append({**row, **metrics, "train_s": round(train_s, 1)})
+            rows.append({**row, **metrics, "epochs": epochs, "train_s": round(train_s, 1)})
             print(
                 f"seed {seed} budget {budget:4d} {variant:6s}: "
                 f"acc {metrics['heldout_accuracy']:.3f} goal {metrics['goal_accuracy']:.3f} "

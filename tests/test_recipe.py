@@ -55,12 +55,15 @@ def test_recipe_runs_each_domain(tmp_path, domain):
     summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
     assert summary["frames"] == 400
     assert summary["asked"] == 16 and summary["labels"] == 16  # two rounds of 8 (oracle)
+    assert 0 < summary["reward_train_s"] <= summary["feedback_s"] < summary["wall_s"]
     assert len(PreferenceBuffer(run_dir / "preferences")) == 16  # labels persisted
     for name in (
         "eval/return_after_pretraining",
         "reward/loss_ce",
         "reward/loss_inv",
         "reward/accuracy",
+        "reward/epochs",
+        "reward/heldout_accuracy",
         "feedback/asked",
         "train/loss_qvalue",
         "time/relabel",
@@ -79,53 +82,78 @@ def test_baseline_through_the_same_path(tmp_path):
     ).exists()
 
 
-def test_relabel_is_correct_after_the_buffer_wraps():
-    sys.path.insert(0, str(REPO / "recipes"))
-    import torch
+def tiny_cfg(**changes):
     from omegaconf import OmegaConf
-    from pebble_aug import learned_reward, relabel
-    from utils import (
-        make_environment,
-        make_replay_buffer,
-        make_reward_model,
-        make_trajectory_store,
-        segment_steps,
-        transitions,
-    )
 
     cfg = OmegaConf.load(REPO / "recipes" / "config" / "pebble_aug.yaml")
-    cfg.replay_buffer.size = 100
-    env = make_environment(cfg)
-    data = env.rollout(150, break_when_any_done=False)
-    steps = transitions(data)
-    steps["reward"] = torch.zeros_like(steps["true_reward"])
-    rb, store = make_replay_buffer(cfg), make_trajectory_store(cfg)
-    for part in (slice(0, 80), slice(80, 150)):  # 150 steps in 100 slots: 50 overwritten
-        rb.extend(steps[part])
-        store.extend(segment_steps(data[part], first_step=part.start))
-    ensemble = make_reward_model(cfg, env)
-    before = rb.storage.get(torch.arange(100)).clone()
-    relabel(rb, store, ensemble)
-    after = rb.storage.get(torch.arange(100))
-    assert torch.equal(before["observation"], after["observation"])  # only rewards change
-    # slot i holds transition i of the last 100 (rolled by the wrap); its reward is the
-    # learned reward of that transition's own frame and action
-    order = torch.cat([torch.arange(100, 150), torch.arange(50, 100)])
-    assert torch.equal(after["observation"], steps["observation"][order])
-    expected = learned_reward(ensemble, data["next", "pixels"][order], data["action"][order])
-    assert torch.allclose(after["reward"], expected)
-    _, stats = relabel(rb, store, ensemble, normalise=True)
-    standardised = rb.storage.get(torch.arange(100))["reward"]
-    assert stats == pytest.approx((expected.mean().item(), expected.std().item()), rel=1e-4)
-    assert torch.allclose(standardised, (expected - stats[0]) / stats[1], atol=1e-5)
-    fresh = learned_reward(ensemble, data["next", "pixels"][:5], data["action"][:5], stats)
-    raw = learned_reward(ensemble, data["next", "pixels"][:5], data["action"][:5])
-    assert torch.allclose(fresh, (raw - stats[0]) / stats[1])  # new steps share the stats
-    store.extend(
-        segment_steps(data[:3], first_step=150)
-    )  # the store runs ahead of the buffer: refused
-    with pytest.raises(RuntimeError, match="out of step"):
-        relabel(rb, store, ensemble)
+    for key, value in changes.items():
+        OmegaConf.update(cfg, key, value)
+    return cfg
+
+
+def test_critic_reset_is_a_fresh_construction_and_drops_the_critic_moments():
+    import torch
+
+    utils = recipe_module("utils")
+    cfg = tiny_cfg()
+    env = utils.make_environment(cfg)
+    _, actor, qvalue, _ = utils.make_sac_agent(cfg, env)
+    loss, _ = utils.make_loss_module(cfg, actor, qvalue)
+    optimizer = utils.make_sac_optimizer(cfg, loss)
+    batch = env.rollout(32, break_when_any_done=False)
+    out = loss(batch)
+    (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+    optimizer.step()
+    actor_before = loss.actor_network_params.clone()
+    torch.manual_seed(7)
+    utils.reset_critic(cfg, env, loss, optimizer)
+    torch.manual_seed(7)  # the same draws build the network the reset must equal
+    fresh, _ = utils.make_loss_module(cfg, actor, utils.make_qvalue(cfg, env))
+    assert (loss.qvalue_network_params == fresh.qvalue_network_params).all()
+    assert (loss.target_qvalue_network_params == loss.qvalue_network_params).all()
+    biases = [v for k, v in loss.qvalue_network_params.items(True, True) if k[-1] == "bias"]
+    assert all(b.abs().sum() > 0 for b in biases)  # initialised, not zeroed
+    critic = set(map(id, utils.critic_parameters(loss)))
+    assert not any(id(p) in critic for p in optimizer.state)  # no stale Adam moments
+    assert len(optimizer.state) > 0  # the actor's and the temperature's remain
+    assert (loss.actor_network_params == actor_before).all()
+    env.close()
+
+
+def test_episode_returns_restart_when_the_collector_switches_to_the_policy():
+    """The cut-off seed episode is not added to the next one (the teacher's thresholds)."""
+    import torch
+    from torchrl.envs import StepCounter
+
+    utils = recipe_module("utils")
+    cfg = tiny_cfg(**{"collector.frames_per_batch": 50})
+    env = utils.make_environment(cfg).append_transform(StepCounter(max_steps=80))
+    policy, *_ = utils.make_sac_agent(cfg, env)
+    collector = utils.make_collector(cfg, env, policy, total_frames=150, random_frames=50)
+    data = torch.cat([batch.reshape(-1) for batch in collector])
+    collector.shutdown()
+    done = data["next", "done"].squeeze(-1)
+    first_end = int(done.nonzero()[0])
+    assert first_end == 50 + 79  # the policy's first episode ends at its 80th step
+    expected = data["next", "reward"][50 : first_end + 1].sum()
+    assert torch.isclose(data["next", "episode_reward"][first_end].squeeze(), expected)
+    env.close()
+
+
+def test_reward_frame_before_is_the_frame_the_action_was_taken_on():
+    utils = recipe_module("utils")
+    env = utils.make_environment(tiny_cfg())
+    data = env.rollout(5, break_when_any_done=False)
+    before = utils.segment_steps(data, 0, utils.reward_frame(tiny_cfg()))
+    after = utils.segment_steps(data, 0, utils.reward_frame(tiny_cfg(**{"reward.frame": "after"})))
+    assert (before["pixels"] == data["pixels"]).all()
+    assert (before["observation"] == data["observation"]).all()
+    assert (after["pixels"] == data["next", "pixels"]).all()
+    assert (after["observation"] == data["next", "observation"]).all()
+    steps = utils.transitions(data, ("pixels",), pixels=True)
+    assert ("next", "pixels") in steps.keys(True) and "pixels" not in steps
+    with pytest.raises(ValueError, match=r"reward\.frame"):
+        utils.reward_frame(tiny_cfg(**{"reward.frame": "during"}))
     env.close()
 
 
@@ -166,7 +194,7 @@ def test_sigterm_writes_a_checkpoint(tmp_path):
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err.decode()[-3000:]
     state = torch.load(run_dir / "checkpoint" / "state.pt", weights_only=False)
-    assert 200 <= state["loop"]["frames"] < 100000
+    assert 200 <= state["run"]["frames"] < 100000
     assert len(PreferenceBuffer(run_dir / "preferences")) == state["teacher"]["counts"]["labelled"]
 
 
@@ -269,25 +297,6 @@ def test_seed_steps_hold_their_random_actions():
     policy_actions = batches[2]["action"].squeeze(-1)
     assert (policy_actions[1:] != policy_actions[:-1]).float().mean() > 0.9  # the policy's own
     env.close()
-
-
-def test_labels_given_while_the_run_was_away_join_the_buffer(tmp_path):
-    """A round's answers that never reached the buffer are moved in at the next round."""
-    import torch
-    from tensordict import TensorDict
-
-    from torchrl_pref import HumanTeacher
-
-    recipe = recipe_module("pebble_aug")
-    teacher = HumanTeacher(tmp_path / "human", serve=False)
-    pixels = torch.randint(0, 255, (2, 2, 5, 1, 16, 16), dtype=torch.uint8)
-    teacher.publish(TensorDict({("segments", "pixels"): pixels}, [2]))
-    teacher.db.answer(0, "ada", "left")  # offline, after the run stopped
-    buffer = PreferenceBuffer(tmp_path / "prefs", capacity=8)
-    assert recipe.recover_labels(teacher, buffer) == 1
-    assert buffer[:]["label"].tolist() == [0.0]
-    assert recipe.recover_labels(teacher, buffer) == 0  # moved once
-    teacher.close()
 
 
 def _cuda_available() -> bool:

@@ -8,7 +8,7 @@ import sys
 import threading
 import time
 
-import httpx
+import httpx2
 import pytest
 import torch
 from tensordict import TensorDict
@@ -31,7 +31,7 @@ def make_pairs(n=3, steps=4):
 def answer_over_http(url, choices, annotator="ada"):
     """A labeller: waits for each query, answers it through the page's API."""
     base = url.rstrip("/")
-    with httpx.Client(base_url=base, timeout=10) as client:
+    with httpx2.Client(base_url=base, timeout=10) as client:
         for choice in choices:
             while (
                 q := client.get("/api/next", params={"annotator": annotator}).json()["query"]
@@ -140,7 +140,7 @@ def test_killing_the_page_server_between_answers_loses_nothing(tmp_path):
         server.send_signal(signal.SIGKILL)  # no shutdown, no flush
         server.wait()
         server, url = start_page(tmp_path / "human", port)
-        with httpx.Client(base_url=url.rstrip("/")) as client:
+        with httpx2.Client(base_url=url.rstrip("/")) as client:
             pending = client.get("/api/next", params={"annotator": "bob"}).json()
         assert pending["query"]["position"] == 1  # the unanswered ones are still shown
         answer_over_http(url, ["left", "equal"], annotator="bob")

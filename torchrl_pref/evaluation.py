@@ -77,7 +77,7 @@ def pair_scores(
     decided = true_gap.abs() > tie_tol
     agree = learned_gap.sign() == true_gap.sign()
     out = {
-        "accuracy": agree[decided].float().mean().item() if decided.any() else math.nan,
+        "accuracy": agree[decided].double().mean().item() if decided.any() else math.nan,
         "decided_pairs": int(decided.sum()),
         "pearson_segment": pearson(learned_returns, true_returns),
         "spearman_segment": spearman(learned_returns, true_returns),

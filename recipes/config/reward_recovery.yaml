@@ -23,7 +23,8 @@ segment: 25
 use_action: true           # r(s, a): MountainCar's true reward charges the action
 members: 3
 lr: 3.0e-4
-epochs: 4
+epochs: 4                  # the cap; training stops past stop_accuracy (B-Pref)
+stop_accuracy: 0.97
 batch_pairs: 32
 sigmas: [1.0, 2.0]
 lambda_inv: 0.6

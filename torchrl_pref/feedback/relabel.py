@@ -40,7 +40,8 @@ def relabel(
 
     Examples:
         >>> import torch
-        >>>         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
         >>> from torchrl_pref import RewardEnsemble, TrajectoryStore
         >>> steps = TensorDict(pixels=torch.zeros(30, 1, 36, 36, dtype=torch.uint8),
         ...                    batch_size=[30])

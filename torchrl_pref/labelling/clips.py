@@ -59,7 +59,10 @@ class QueryArchive:
         if round_index not in self._cache:
             state = torch.load(self._round_path(round_index), weights_only=True)
             first = next(iter(state["segments"].values()))
-            self._cache = {round_index: TensorDict(state, batch_size=first.shape[:1])}
+            pairs = TensorDict(state, batch_size=first.shape[:1])
+            # the segments keep their [B, 2, T] batch, as when they were saved
+            pairs["segments"] = TensorDict(state["segments"], batch_size=first.shape[:3])
+            self._cache = {round_index: pairs}
         return self._cache[round_index]
 
     def clip(self, query_id: int, round_index: int, position: int) -> Path:

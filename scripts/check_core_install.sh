@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# The core install alone: build the sdist and the wheel, install the wheel with its core
+# dependencies only into a fresh venv, import the package and run README's short example.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PYTHON="${PYTHON:-python3}"
+TORCH_SPEC="${TORCH_SPEC:-torch==2.13.0}"
+work="$(mktemp -d)"
+trap 'rm -rf "$work"' EXIT
+.venv/bin/python -m build --sdist --wheel --outdir "$work/dist" . >/dev/null
+"$PYTHON" -m venv "$work/venv"
+"$work/venv/bin/python" -m pip install --quiet --upgrade pip
+"$work/venv/bin/python" -m pip install --quiet "$TORCH_SPEC"
+"$work/venv/bin/python" -m pip install --quiet "$work"/dist/*.whl
+# the README's first python block (the short example) runs on the core install
+"$work/venv/bin/python" - README.md <<'PY'
+import re, sys
+text = open(sys.argv[1]).read()
+example = re.search(r"## A short example\n.*?```python\n(.*?)```", text, re.S).group(1)
+exec(compile(example, "README example", "exec"))
+import torchrl_pref
+missing = [m for m in ("starlette", "wandb", "hydra", "gymnasium", "dm_control") if m in sys.modules]
+assert not missing, f"the core import loaded {missing}"
+try:
+    torchrl_pref.HumanTeacher
+except ImportError as err:
+    assert "torchrl-pref[human]" in str(err), err
+else:
+    raise AssertionError("HumanTeacher imported without the human extra")
+print("core install: README example ran;", torchrl_pref.__version__)
+PY
+ls "$work/dist"

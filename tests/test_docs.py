@@ -1,0 +1,24 @@
+"""The documentation's runnable examples run."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+
+from .test_recipe import REPO
+
+
+def python_blocks(page: str) -> list[str]:
+    return re.findall(r"```python\n(.*?)```", (REPO / "docs" / page).read_text(), re.S)
+
+
+def test_a_round_in_your_own_loop_runs(tmp_path):
+    example = python_blocks("reward_learning.md")[0]
+    assert "PreferenceRound" in example and "Collector" in example
+    done = subprocess.run(
+        [sys.executable, "-c", example], capture_output=True, text=True, timeout=600, cwd=tmp_path
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    lines = [line.split() for line in done.stdout.strip().splitlines()[-2:]]
+    assert [int(labelled) for labelled, _ in lines] == [10, 20]  # two rounds of 10, oracle

@@ -1,0 +1,83 @@
+"""Tests of torchrl_pref.feedback.relabel, and the TorchRL behaviour it works around."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_pref import RewardEnsemble, TrajectoryStore, ensemble_rewards, relabel
+
+
+def steps(n: int, start: int = 0) -> TensorDict:
+    gen = torch.Generator().manual_seed(start)
+    return TensorDict(
+        pixels=torch.randint(0, 255, (n, 1, 16, 16), generator=gen, dtype=torch.uint8),
+        action=torch.rand(n, 1, generator=gen),
+        observation=torch.arange(start, start + n).float().unsqueeze(-1),
+        batch_size=[n],
+    )
+
+
+def transitions(data: TensorDict) -> TensorDict:
+    out = data.select("observation", "action")
+    out["next", "reward"] = torch.zeros(data.batch_size[0], 1)
+    return out
+
+
+@pytest.fixture
+def wrapped():
+    """150 steps into 100 slots of both the SAC buffer and the store: 50 overwritten."""
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=8)
+    store = TrajectoryStore(capacity=100)
+    data = steps(150)
+    for part in (slice(0, 80), slice(80, 150)):
+        rb.extend(transitions(data[part]))
+        store.extend(data[part])
+    ensemble = RewardEnsemble(
+        (1, 16, 16), action_dim=1, num_members=2, encoder="drq", feature_dim=8
+    )
+    return rb, store, ensemble, data
+
+
+def test_relabel_writes_each_slot_from_its_own_frame_after_the_wrap(wrapped):
+    rb, store, ensemble, data = wrapped
+    before = rb[:]
+    seconds, stats = relabel(rb, store, ensemble)
+    after = rb[:]
+    assert len(rb) == 100 and seconds >= 0 and stats is None
+    assert torch.equal(before["observation"], after["observation"])  # only rewards change
+    order = torch.cat([torch.arange(100, 150), torch.arange(50, 100)])  # slot -> step
+    assert torch.equal(after["observation"].squeeze(-1), order.float())
+    expected = ensemble_rewards(ensemble, data[order])
+    assert torch.allclose(after["next", "reward"].squeeze(-1), expected)
+
+
+def test_normalised_relabel_returns_the_stats_new_steps_share(wrapped):
+    rb, store, ensemble, data = wrapped
+    _, stats = relabel(rb, store, ensemble, normalise=True)
+    raw = ensemble_rewards(ensemble, store.storage, index=torch.arange(100))
+    assert stats == pytest.approx((raw.mean().item(), raw.std().item()), rel=1e-4)
+    assert torch.allclose(rb[:]["next", "reward"].squeeze(-1), (raw - stats[0]) / stats[1])
+    fresh = ensemble_rewards(ensemble, data[:5], stats=stats)
+    assert torch.allclose(fresh, (ensemble_rewards(ensemble, data[:5]) - stats[0]) / stats[1])
+
+
+def test_a_store_ahead_of_the_buffer_is_refused(wrapped):
+    rb, store, ensemble, data = wrapped
+    store.extend(data[:3])
+    with pytest.raises(RuntimeError, match="out of step"):
+        relabel(rb, store, ensemble)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="torchrl 0.15: Storage.set on slots already written grows len (relabel writes "
+    "through the storage's view instead); when this passes, relabel can use Storage.set",
+)
+def test_torchrl_storage_set_on_written_slots_keeps_len():
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100))
+    rb.extend(TensorDict({("next", "reward"): torch.zeros(30, 1)}, [30]))
+    rb.storage.set(torch.arange(30), TensorDict({("next", "reward"): torch.ones(30, 1)}, [30]))
+    assert len(rb) == 30
