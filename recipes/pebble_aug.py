@@ -44,6 +44,7 @@ from torchrl._utils import timeit
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from utils import (
+    CHECKPOINTS,
     episode_length,
     evaluate,
     load_checkpoint,
@@ -69,6 +70,7 @@ from utils import (
     segment_steps,
     set_rng_state,
     transitions,
+    validate_config,
 )
 
 from torchrl_pref import ensemble_rewards, random_shift, relabel, reward_scores
@@ -188,12 +190,14 @@ class StopRequest:
 
 @hydra.main(config_path="config", config_name="pebble_aug", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    validate_config(cfg)  # before anything is collected, labelled or written
     seed_everything(cfg.seed)
     if cfg.resume:
         cfg.run_dir = str(cfg.resume)
+        if not any((Path(cfg.resume) / name / "state.pt").exists() for name in CHECKPOINTS):
+            raise FileNotFoundError(f"resume={cfg.resume}: no checkpoint to resume from there.")
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
 
     # ---------------------------------------------------------------- build
     train_env, eval_env = make_environment(cfg), make_environment(cfg, seed_offset=1000)
@@ -230,6 +234,8 @@ def main(cfg: DictConfig) -> None:
             item.load_state_dict(saved[name])
         set_rng_state(saved["rng"])
         print(f"resumed {run_dir} at frame {state.frames} ({len(buffer)} labels on disk)")
+    # written once the run is known to start (a refused resume leaves the old one)
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
 
     def checkpoint() -> None:
         saved = {name: item.state_dict() for name, item in stateful.items()}

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import os
+import pickle
 import random
 import shutil
 from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
@@ -59,6 +60,66 @@ def make_environment(cfg: DictConfig, seed_offset: int = 0):
 
 def episode_length(cfg: DictConfig) -> int:
     return EPISODE_LENGTHS[cfg.env.domain]
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Refuse a bad configuration before any work, naming the key (and the rule it breaks)."""
+    at_least = {
+        "collector.total_frames": 1,
+        "collector.frames_per_batch": 1,
+        "collector.init_random_frames": 0,
+        "collector.random_action_repeat": 1,
+        "replay_buffer.size": 1,
+        "replay_buffer.batch_size": 1,
+        "pebble.unsupervised_frames": 0,
+        "pebble.num_interact": 1,
+        "pebble.max_feedback": 0,
+        "pebble.feedback_per_round": 1,
+        "pebble.segment": 1,
+        "pebble.large_batch": 1,
+        "pebble.knn_k": 1,
+        "reward.members": 1,
+        "reward.epochs": 1,
+        "reward.batch_pairs": 1,
+        "reward.heldout_pairs": 1,
+        "eval.interval": 1,
+        "eval.episodes": 1,
+        "checkpoint.interval": 1,
+        "optim.reset_updates": 0,
+    }
+    for key, low in at_least.items():
+        value = OmegaConf.select(cfg, key)
+        if not isinstance(value, int) or isinstance(value, bool) or value < low:
+            raise ValueError(f"{key} must be an integer >= {low}, got {value!r}.")
+    for key in ("optim.lr", "reward.lr", "optim.tau", "optim.gamma"):
+        value = OmegaConf.select(cfg, key)
+        if not isinstance(value, (int, float)) or not 0 < value <= 1:
+            raise ValueError(f"{key} must be a number in (0, 1], got {value!r}.")
+    if cfg.env.domain not in EPISODE_LENGTHS:
+        raise ValueError(
+            f"env.domain must be one of {list(EPISODE_LENGTHS)}, got {cfg.env.domain!r}."
+        )
+    length = EPISODE_LENGTHS[cfg.env.domain]
+    if cfg.pebble.segment > length:
+        raise ValueError(
+            f"pebble.segment={cfg.pebble.segment} is longer than an episode of {cfg.env.domain} "
+            f"({length} steps)."
+        )
+    if cfg.replay_buffer.size < cfg.pebble.segment:
+        raise ValueError(
+            f"replay_buffer.size={cfg.replay_buffer.size} must hold at least one segment "
+            f"(pebble.segment={cfg.pebble.segment})."
+        )
+    if cfg.collector.total_frames < cfg.collector.frames_per_batch:
+        raise ValueError(
+            f"collector.total_frames={cfg.collector.total_frames} is less than one batch "
+            f"(collector.frames_per_batch={cfg.collector.frames_per_batch})."
+        )
+    if cfg.reward.stop_accuracy is not None and not cfg.reward.stop_accuracy > 0:
+        raise ValueError(
+            f"reward.stop_accuracy must be > 0 or null, got {cfg.reward.stop_accuracy!r}."
+        )
+    reward_frame(cfg)
 
 
 # ---------------------------------------------------------------------------- agent
@@ -366,7 +427,13 @@ def make_trajectory_store(cfg: DictConfig) -> TrajectoryStore:
 
 def make_preference_buffer(cfg: DictConfig) -> PreferenceBuffer:
     path = Path(cfg.run_dir) / "preferences"
-    return PreferenceBuffer(path, capacity=max(cfg.pebble.max_feedback, 1))
+    try:
+        return PreferenceBuffer(path, capacity=max(cfg.pebble.max_feedback, 1))
+    except ValueError as err:
+        raise ValueError(
+            f"pebble.max_feedback={cfg.pebble.max_feedback} does not match the run's "
+            f"preference buffer: {err} Resume with the budget the run was started with."
+        ) from err
 
 
 def make_teacher(cfg: DictConfig) -> Teacher:
@@ -432,17 +499,36 @@ def evaluate(env, actor, episodes: int) -> dict[str, float]:
 
 
 def rng_state() -> dict:
+    """Every RNG's state as tensors and plain numbers (``torch.load(weights_only=True)``)."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()  # noqa: NPY002  (envs draw)
+    version, internal, gauss = random.getstate()
     return {
         "torch": torch.get_rng_state(),
-        "numpy": np.random.get_state(),  # noqa: NPY002  (the envs draw from it)
-        "python": random.getstate(),
+        "numpy": {
+            "kind": kind,
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
+        "python": {"version": version, "internal": list(internal), "gauss": gauss},
     }
 
 
 def set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])  # noqa: NPY002
-    random.setstate(state["python"])
+    numpy = state["numpy"]
+    np.random.set_state(  # noqa: NPY002
+        (
+            numpy["kind"],
+            numpy["keys"].numpy().astype(np.uint32),
+            numpy["pos"],
+            numpy["has_gauss"],
+            numpy["cached_gaussian"],
+        )
+    )
+    python = state["python"]
+    random.setstate((python["version"], tuple(python["internal"]), python["gauss"]))
 
 
 def save_checkpoint(run_dir: Path, state: dict, rb, store) -> None:
@@ -465,12 +551,24 @@ def save_checkpoint(run_dir: Path, state: dict, rb, store) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+#: The checkpoint directories of a run, newest first.
+CHECKPOINTS = ("checkpoint", "checkpoint.old")
+
+
 def load_checkpoint(run_dir: Path, rb, store) -> dict:
     """The latest whole checkpoint of ``run_dir`` (falls back to the previous one)."""
-    for name in ("checkpoint", "checkpoint.old"):
+    for name in CHECKPOINTS:
         path = run_dir / name
         if (path / "state.pt").exists():
             rb.loads(path / "replay_buffer")
             store.loads(path / "trajectories")
-            return torch.load(path / "state.pt", weights_only=False)
+            # tensors and plain containers only: a crafted pickle cannot run code here
+            try:
+                return torch.load(path / "state.pt", weights_only=True)
+            except pickle.UnpicklingError as err:
+                raise RuntimeError(
+                    f"refused to resume from {path / 'state.pt'}: it holds objects other than "
+                    "tensors and plain containers, which torch.load(weights_only=True) will "
+                    "not unpickle (a checkpoint this recipe wrote never does)."
+                ) from err
     raise FileNotFoundError(f"no checkpoint to resume from in {run_dir}.")

@@ -30,3 +30,14 @@ def _seed_global_rngs():
 
     torch.manual_seed(0)
     np.random.seed(0)  # noqa: NPY002  (third-party code draws from the legacy global RNG)
+
+
+def pytest_unconfigure(config):
+    """Free the MuJoCo renderers of closed envs while EGL is still up.
+
+    dm_control frees a renderer's GL context in ``__del__``; left to the interpreter's
+    exit, that runs after EGL's own clean-up and prints tracebacks after pytest's summary.
+    """
+    import gc
+
+    gc.collect()

@@ -177,6 +177,15 @@ def test_export_csv_names_the_segments(setup):
     assert client.get("/api/export", params={"format": "xml"}).status_code == 400
 
 
+def test_export_csv_neutralises_spreadsheet_formulas(setup):
+    db, archive, client = setup
+    queries, _ = publish_round(db, archive, n=1)
+    answer(client, queries[0].id, "left", annotator='=HYPERLINK("http://evil.example")')
+    row = client.get("/api/export", params={"format": "csv"}).text.splitlines()[1]
+    assert "'=HYPERLINK" in row and ",=HYPERLINK" not in row
+    assert '"annotator": "=HYPERLINK' in client.get("/api/export?format=jsonl").text  # data kept
+
+
 def test_database_is_wal_and_answers_survive_a_new_connection(tmp_path):
     db = LabelDB(tmp_path / "l.sqlite")
     db.publish(0, [(0, 1)], length=4)

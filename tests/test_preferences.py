@@ -90,6 +90,27 @@ def test_bad_input(tmp_path):
     assert len(buffer) == 2  # failed appends wrote nothing
 
 
+@pytest.mark.parametrize(
+    "spoil, error, match",
+    [
+        (lambda td: td.set("label", torch.tensor([0.0, float("nan")])), ValueError, r"\[1\]"),
+        (lambda td: td.set("label", torch.tensor([0, 1])), TypeError, "floating"),
+        (lambda td: td.set("label", torch.tensor([0.0, 1.5])), ValueError, "positions"),
+        (lambda td: make_pairs(4, 2, steps=5), ValueError, "pixels"),
+        (lambda td: td.set("seq", td["seq"].float()), ValueError, "seq"),
+    ],
+)
+def test_a_refused_append_to_a_full_buffer_evicts_nothing(tmp_path, spoil, error, match):
+    """Validation comes first: a full buffer refusing an append keeps every committed pair."""
+    buffer = PreferenceBuffer(tmp_path, capacity=4)
+    buffer.extend(make_pairs(0, 4))
+    with pytest.raises(error, match=match):
+        buffer.extend(spoil(make_pairs(4, 2)))
+    reopened = PreferenceBuffer(tmp_path)
+    assert len(reopened) == 4 and reopened[:]["seq"].tolist() == [0, 1, 2, 3]
+    assert_intact(reopened[:])
+
+
 WRITER = textwrap.dedent(
     """
     import sys, torch

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -91,6 +92,41 @@ def tiny_cfg(**changes):
     return cfg
 
 
+@pytest.mark.parametrize(
+    "key, value, match",
+    [
+        ("pebble.segment", 0, r"pebble\.segment must be an integer >= 1"),
+        ("reward.epochs", 0, r"reward\.epochs"),
+        ("pebble.feedback_per_round", 0, r"pebble\.feedback_per_round"),
+        ("reward.batch_pairs", 0, r"reward\.batch_pairs"),
+        ("eval.episodes", 0, r"eval\.episodes"),
+        ("collector.frames_per_batch", 0, r"collector\.frames_per_batch"),
+        ("pebble.max_feedback", -1, r"pebble\.max_feedback"),
+        ("collector.total_frames", 10, r"collector\.total_frames=10 is less than one batch"),
+        ("pebble.segment", 5000, r"pebble\.segment=5000 is longer than an episode"),
+        ("replay_buffer.size", 20, r"replay_buffer\.size=20 must hold at least one segment"),
+        ("reward.lr", 0.0, r"reward\.lr"),
+        ("env.domain", "pong", r"env\.domain"),
+        ("reward.frame", "during", r"reward\.frame"),
+    ],
+)
+def test_bad_config_values_are_refused_naming_the_key(key, value, match):
+    utils = recipe_module("utils")
+    cfg = tiny_cfg(**{key: value})
+    with pytest.raises(ValueError, match=match):
+        utils.validate_config(cfg)
+
+
+def test_resume_of_a_directory_without_a_run_writes_nothing(tmp_path):
+    empty = tmp_path / "not_a_run"
+    empty.mkdir()
+    cmd = [sys.executable, str(REPO / "recipes" / "pebble_aug.py"), *TINY, f"resume={empty}"]
+    cmd += [f"hydra.run.dir={tmp_path / 'h'}"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert done.returncode != 0 and "no checkpoint to resume from" in done.stderr
+    assert list(empty.iterdir()) == []
+
+
 def test_critic_reset_is_a_fresh_construction_and_drops_the_critic_moments():
     import torch
 
@@ -130,7 +166,7 @@ def test_episode_returns_restart_when_the_collector_switches_to_the_policy():
     env = utils.make_environment(cfg).append_transform(StepCounter(max_steps=80))
     policy, *_ = utils.make_sac_agent(cfg, env)
     collector = utils.make_collector(cfg, env, policy, total_frames=150, random_frames=50)
-    data = torch.cat([batch.reshape(-1) for batch in collector])
+    data = torch.cat([batch.reshape(-1).exclude("loc", "scale") for batch in collector])
     collector.shutdown()
     done = data["next", "done"].squeeze(-1)
     first_end = int(done.nonzero()[0])
@@ -176,6 +212,24 @@ def test_checkpoint_and_resume_continue_counters(tmp_path):
     assert steps[-1] == "500"  # the fourth round, after the resume
 
 
+def test_resume_never_runs_code_from_a_checkpoint(tmp_path):
+    import pickle
+
+    run_dir = run_recipe(tmp_path)
+    marker = tmp_path / "pwned"
+
+    class Payload:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    (run_dir / "checkpoint" / "state.pt").write_bytes(pickle.dumps({"run": Payload()}))
+    cmd = [sys.executable, str(REPO / "recipes" / "pebble_aug.py"), *TINY]
+    cmd += ["collector.total_frames=600", f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'h'}"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert done.returncode != 0 and not marker.exists()
+    assert "weights_only" in done.stderr and "refused to resume" in done.stderr
+
+
 def test_sigterm_writes_a_checkpoint(tmp_path):
     import signal
     import time
@@ -193,7 +247,7 @@ def test_sigterm_writes_a_checkpoint(tmp_path):
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err.decode()[-3000:]
-    state = torch.load(run_dir / "checkpoint" / "state.pt", weights_only=False)
+    state = torch.load(run_dir / "checkpoint" / "state.pt", weights_only=True)
     assert 200 <= state["run"]["frames"] < 100000
     assert len(PreferenceBuffer(run_dir / "preferences")) == state["teacher"]["counts"]["labelled"]
 
@@ -274,7 +328,7 @@ def test_pixel_policy_runs_and_checkpoints_its_encoder(tmp_path):
     summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
     assert summary["frames"] == 400 and summary["labels"] == 16
     assert all(math.isfinite(v) for v in read_scalar(run_dir, "train/loss_qvalue"))
-    state = torch.load(run_dir / "checkpoint" / "state.pt", weights_only=False)
+    state = torch.load(run_dir / "checkpoint" / "state.pt", weights_only=True)
     assert any(k.startswith("module.convs") for k in state["encoder"])
 
 

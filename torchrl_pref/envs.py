@@ -85,8 +85,19 @@ def _quadruped_walk(seed: int, size: int, fast_render: bool) -> EnvBase:
     base = suite.load("quadruped", "walk", task_kwargs={"random": seed})
     if fast_render:
         _fast_render(base.physics.model)
+
+    class FreeingDMControlWrapper(DMControlWrapper):
+        """Frees the physics' GL contexts on close, while EGL is still up (left to
+        ``__del__`` at exit, dm_control prints tracebacks after everything else)."""
+
+        def close(self, *, raise_if_closed: bool = True) -> None:
+            physics = getattr(self._env, "physics", None)
+            super().close(raise_if_closed=raise_if_closed)
+            if physics is not None:
+                physics.free()
+
     # DMControlEnv renders a fixed 240x320: the wrapper takes the render size.
-    return DMControlWrapper(
+    return FreeingDMControlWrapper(
         base,
         from_pixels=True,
         pixels_only=False,

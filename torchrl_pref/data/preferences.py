@@ -139,19 +139,12 @@ class PreferenceBuffer:
             return torch.empty(0, dtype=torch.long)
         if n > self.capacity:
             raise ValueError(f"cannot append {n} pairs to a buffer of capacity {self.capacity}.")
-        label = pairs.get("label", None)
-        if label is None:
-            raise KeyError("pairs need a 'label' entry (P[segment 1 preferred]).")
-        if ((label < 0) | (label > 1)).any():
-            raise ValueError("'label' values must lie in [0, 1].")
         pairs = pairs.cpu()
+        # Everything is checked before anything changes: a refused append leaves the
+        # buffer, on disk and in memory, as it was.
+        self._validate(pairs)
         if self._storage is None:
             self._allocate(pairs)
-        elif set(pairs.keys(True, True)) != set(self._storage._storage.keys(True, True)):
-            raise KeyError(
-                f"pairs have entries {sorted(map(str, pairs.keys(True, True)))} but the buffer "
-                f"stores {sorted(map(str, self._storage._storage.keys(True, True)))}."
-            )
         # Evict first so the slots written are never live: a crash mid-write
         # then only touches pairs that are already gone.
         new_start = max(self._start, self._end + n - self.capacity)
@@ -165,6 +158,38 @@ class PreferenceBuffer:
         self._end += n
         self._commit()
         return torch.arange(self._end - n, self._end)
+
+    def _validate(self, pairs: TensorDictBase) -> None:
+        label = pairs.get("label", None)
+        if label is None:
+            raise KeyError("pairs need a 'label' entry (P[segment 1 preferred]).")
+        if not label.is_floating_point():
+            raise TypeError(f"'label' must be floating point in [0, 1], got dtype {label.dtype}.")
+        if label.shape not in ((pairs.batch_size[0],), (pairs.batch_size[0], 1)):
+            raise ValueError(f"'label' must have shape [B] or [B, 1], got {tuple(label.shape)}.")
+        bad = (~torch.isfinite(label) | (label < 0) | (label > 1)).reshape(-1)
+        if bad.any():
+            positions = bad.nonzero().flatten().tolist()
+            raise ValueError(
+                f"'label' values must lie in [0, 1] (finite); pairs at positions {positions} "
+                f"have {label.reshape(-1)[bad].tolist()}."
+            )
+        if self._storage is None:
+            return
+        stored = self._storage.get(slice(0, 1))  # one slot: the stored layout
+        keys = set(pairs.keys(True, True))
+        if keys != set(stored.keys(True, True)):
+            raise KeyError(
+                f"pairs have entries {sorted(map(str, keys))} but the buffer stores "
+                f"{sorted(map(str, stored.keys(True, True)))}."
+            )
+        for key in keys:
+            have, want = pairs.get(key), stored.get(key)
+            if have.shape[1:] != want.shape[1:] or have.dtype != want.dtype:
+                raise ValueError(
+                    f"'{key}' has shape {tuple(have.shape[1:])} and dtype {have.dtype} per "
+                    f"pair; the buffer stores {tuple(want.shape[1:])} {want.dtype}."
+                )
 
     def _slots(self, positions: torch.Tensor) -> torch.Tensor:
         return (self._start + positions) % self.num_slots

@@ -67,6 +67,18 @@ class Query:
     length: int
 
 
+def spreadsheet_safe(value):
+    """A text cell a spreadsheet would run as a formula, quoted (OWASP's CSV injection rule).
+
+    Examples:
+        >>> spreadsheet_safe("=HYPERLINK(1)"), spreadsheet_safe("ada"), spreadsheet_safe(-1)
+        ("'=HYPERLINK(1)", 'ada', -1)
+    """
+    if isinstance(value, str) and value[:1] in ("=", "+", "-", "@", "\t", "\r"):
+        return "'" + value
+    return value
+
+
 class LabelDB:
     """Queries shown to people and their answers, in one SQLite file.
 
@@ -369,5 +381,5 @@ class LabelDB:
         out = io.StringIO()
         writer = csv.DictWriter(out, fieldnames=self.EXPORT_FIELDS)
         writer.writeheader()
-        writer.writerows(rows)
+        writer.writerows({k: spreadsheet_safe(v) for k, v in row.items()} for row in rows)
         return out.getvalue()
