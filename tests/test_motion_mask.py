@@ -526,3 +526,39 @@ def test_property_random_shapes(batch, steps, channels, height, width, region, u
         expected, mask = reference_augment(frames[b].numpy(), sigmas, region=region)
         assert (out["m"][b].numpy() == mask).all()
         assert_close_levels(out["pixels_aug"][b], expected, frames.dtype)
+
+
+class TestRefusedInputs:
+    """Inputs the transform refuses, each with an error that names the fault."""
+
+    def test_mask_key_colliding_with_frames_or_copies(self):
+        with pytest.raises(ValueError, match="mask_key='pixels'"):
+            MotionMaskAugment(mask_key="pixels")
+        with pytest.raises(ValueError, match="mask_key='pixels_aug'"):
+            MotionMaskAugment(mask_key="pixels_aug")
+        with pytest.raises(ValueError, match="repeat a key"):
+            MotionMaskAugment(in_keys=["a", "b"], out_keys=["c", "c"])
+
+    def test_channels_last_frames(self):
+        frames = torch.zeros(1, 4, 32, 32, 3, dtype=torch.uint8)
+        with pytest.raises(ValueError, match="channels-last"):
+            MotionMaskAugment(sigmas=(0.5,))(TensorDict(pixels=frames, batch_size=[1, 4]))
+
+    def test_non_finite_float_frames(self):
+        frames = torch.zeros(1, 4, 3, 16, 16)
+        frames[0, 2, 0, 3, 3] = float("nan")
+        with pytest.raises(ValueError, match="non-finite"):
+            MotionMaskAugment()(TensorDict(pixels=frames, batch_size=[1, 4]))
+
+    def test_string_sigmas(self):
+        with pytest.raises(TypeError, match="string '12'"):
+            MotionMaskAugment(sigmas="12")
+        with pytest.raises(TypeError, match="number"):
+            MotionMaskAugment(sigmas=(1.0, "2"))
+
+    def test_float64_is_computed_in_float64(self):
+        frames = moving_square_frames(dtype=torch.float32).double()[None] / 255
+        out = MotionMaskAugment(sigmas=SIGMAS)(TensorDict(pixels=frames, batch_size=[1, 8]))
+        assert out["pixels_aug"].dtype == torch.float64
+        expected, _ = reference_augment(frames[0].numpy(), SIGMAS)
+        assert np.abs(out["pixels_aug"][0].numpy() - expected).max() < 1e-6

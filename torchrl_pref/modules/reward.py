@@ -73,8 +73,12 @@ class PixelRewardNet(nn.Module):
         hidden_dim: int = 256,
     ) -> None:
         super().__init__()
-        if len(frame_shape) != 3:
-            raise ValueError(f"frame_shape must be (C, H, W), got {tuple(frame_shape)}.")
+        if len(frame_shape) != 3 or any(int(d) < 1 for d in frame_shape):
+            raise ValueError(
+                f"frame_shape must be (C, H, W) of sizes >= 1, got {tuple(frame_shape)}."
+            )
+        if action_dim < 0:
+            raise ValueError(f"action_dim must be >= 0 (0: frames only), got {action_dim}.")
         if encoder not in ENCODERS:
             raise ValueError(f"Unknown encoder={encoder!r}; expected one of {ENCODERS}.")
         channels = frame_shape[0]

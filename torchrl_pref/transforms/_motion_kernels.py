@@ -216,7 +216,7 @@ def _blur_torch(frames: torch.Tensor, sigmas, sizes) -> torch.Tensor:
     """Separable reflect-101 blur of float frames ``[N, C, H, W]`` -> ``[N, K, C, H, W]``."""
     n, c, h, w = frames.shape
     table, _ = _kernel_table(tuple(sigmas), tuple(sizes))
-    taps = torch.from_numpy(table).to(frames.device)
+    taps = torch.from_numpy(table).to(frames.device, frames.dtype)
     k, size = taps.shape
     r = size // 2
     planes = frames.reshape(n * c, 1, h, w)
@@ -237,7 +237,8 @@ def _augment_torch(cur, ref, ref_idx, sigmas, sizes, threshold, blur_moving, wan
     else:
         moved = ((cur - predecessor).abs() > threshold).any(dim=1, keepdim=True)
     moved &= has_ref.to(cur.device).view(-1, 1, 1, 1)
-    blurred = _blur_torch(cur.float(), sigmas, sizes)
+    work = cur if cur.dtype == torch.float64 else cur.float()
+    blurred = _blur_torch(work, sigmas, sizes)
     if cur.dtype == torch.uint8:
         blurred = torch.floor(blurred + 0.5).clamp_(0, 255).to(torch.uint8)
     else:
@@ -277,6 +278,8 @@ def augment_frames(
     Returns:
         The augmented copies ``[N, K, C, H, W]`` in ``cur``'s dtype, and the mask or None.
     """
+    if backend == "auto" and cur.dtype == torch.float64:
+        backend = "torch"  # the fused kernel computes in float32
     if backend == "auto":
         backend = "numba" if cur.device.type == "cpu" and numba_available() else "torch"
     if backend == "numba":

@@ -52,7 +52,9 @@ class MotionMaskAugment(Transform):
 
     Frame-stacked pixels (``C = stack * channels``) are handled like any other
     channel layout: every channel is blurred and the mask is the union over
-    channels.
+    channels. Frames must be channels-first (a channels-last layout is refused),
+    float frames finite; float64 frames are computed in float64 (by the PyTorch
+    backend), uint8 and float32 ones by the fused CPU kernel.
 
     Args:
         sigmas: blur standard deviations in pixels, one augmented copy each
@@ -129,6 +131,13 @@ class MotionMaskAugment(Transform):
             )
         if mask_key is not None and len(in_keys) != 1:
             raise ValueError(f"mask_key needs exactly one in_key, got in_keys={in_keys}.")
+        if len(set(out_keys)) != len(out_keys):
+            raise ValueError(f"out_keys {out_keys} repeat a key: each copy needs its own.")
+        if mask_key is not None and unravel_key(mask_key) in (*in_keys, *out_keys):
+            raise ValueError(
+                f"mask_key={mask_key!r} is also an in_key or out_key: the mask would replace "
+                "the frames or their copies; give it a key of its own."
+            )
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.sigmas = _check_sigmas(sigmas)
         self.kernel_sizes = _check_kernel_sizes(kernel_size, self.sigmas)
@@ -342,6 +351,14 @@ class MotionMaskAugment(Transform):
                 f"{tuple(tensordict.batch_size)}, got {tuple(frames.shape)} "
                 f"({frames.ndim} dims, expected {batch_dims + 3})."
             )
+        channels, _, width = frames.shape[-3:]
+        if width in (1, 3, 4) and channels not in (1, 3, 4) and channels > width:
+            raise ValueError(
+                f"'{key}' of shape {tuple(frames.shape)} looks channels-last [..., H, W, C]; "
+                "the transform reads [..., C, H, W] (e.g. PermuteTransform((-1, -3, -2)) first)."
+            )
+        if frames.is_floating_point() and not torch.isfinite(frames).all():
+            raise ValueError(f"'{key}' holds non-finite values (NaN or inf): a mask needs numbers.")
         return frames
 
     # ---------------------------------------------------------------- specs
@@ -389,8 +406,12 @@ def _suffixed(key: NestedKey, suffix: str) -> NestedKey:
 
 
 def _check_sigmas(sigmas: Sequence[float]) -> tuple[float, ...]:
+    if isinstance(sigmas, (str, bytes)):
+        raise TypeError(f"sigmas must be numbers, e.g. (1.0, 2.0), got the string {sigmas!r}.")
     if isinstance(sigmas, (int, float)):
         sigmas = (sigmas,)
+    if any(isinstance(s, (str, bytes, bool)) for s in sigmas):
+        raise TypeError(f"every sigma must be a number, got sigmas={tuple(sigmas)!r}.")
     sigmas = tuple(float(s) for s in sigmas)
     if not sigmas:
         raise ValueError("sigmas must hold at least one blur standard deviation.")
