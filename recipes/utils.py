@@ -278,12 +278,12 @@ class SeededCollector:
                 total_frames=frames,
             )
             yield from self._current
-            self._current.shutdown()
+            self._current.shutdown(close_env=False)  # the next phase steps the same env
             self._current = None
 
     def shutdown(self) -> None:
         if self._current is not None:
-            self._current.shutdown()
+            self._current.shutdown(close_env=False)  # the recipe closes its envs itself
 
 
 def make_collector(

@@ -91,10 +91,13 @@ def _quadruped_walk(seed: int, size: int, fast_render: bool) -> EnvBase:
         ``__del__`` at exit, dm_control prints tracebacks after everything else)."""
 
         def close(self, *, raise_if_closed: bool = True) -> None:
-            physics = getattr(self._env, "physics", None)
             super().close(raise_if_closed=raise_if_closed)
-            if physics is not None:
-                physics.free()
+            physics = getattr(self._env, "physics", None)
+            # Only the GL contexts: the physics stays usable (a closed TorchRL env may be
+            # stepped again) and makes new contexts on its next render.
+            with physics._contexts_lock:
+                if physics._contexts:
+                    physics._free_rendering_contexts()
 
     # DMControlEnv renders a fixed 240x320: the wrapper takes the render size.
     return FreeingDMControlWrapper(

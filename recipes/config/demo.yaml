@@ -1,5 +1,5 @@
 # The CPU demo: PEBBLE + augmentation on MountainCar from a pixel reward model, a state
-# policy, 200 simulated labels; 6-7.5 minutes on 2 CPU cores (3 seeds measured).
+# policy, 200 simulated labels; 5.6-6.4 minutes on 2 CPU cores (3 seeds, docs/recipe.md).
 #   python recipes/pebble_aug.py --config-name demo [teacher=human] [reward.augment=false]
 defaults:
   - pebble_aug
