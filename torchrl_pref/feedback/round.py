@@ -57,7 +57,6 @@ class PreferenceRound:
         segment_length: steps per segment (PEBBLE: 50).
         features_key: what k-center selectors compare, inside each pair (B-Pref: the
             states of both segments).
-        keep_keys: entries of the segments written to the buffer (default: all).
 
     Examples:
         >>> import tempfile, torch
@@ -93,7 +92,6 @@ class PreferenceRound:
         first_selector: QuerySelector | None = None,
         segment_length: int = 50,
         features_key: NestedKey = ("segments", "observation"),
-        keep_keys: list[NestedKey] | None = None,
     ) -> None:
         if segment_length < 1:
             raise ValueError(f"segment_length must be >= 1, got {segment_length}.")
@@ -102,7 +100,6 @@ class PreferenceRound:
         self.first_selector = first_selector if first_selector is not None else selector
         self.segment_length = segment_length
         self.features_key = features_key
-        self.keep_keys = keep_keys
         self.rounds = 0
 
     @property
@@ -113,18 +110,9 @@ class PreferenceRound:
         """Move the answers the teacher holds but the buffer lacks; how many moved."""
         moved = 0
         while (pairs := self.teacher.recover()) is not None:
-            self.teacher.committed(self.buffer.extend(self._to_keep(pairs)))
+            self.teacher.committed(self.buffer.extend(pairs))
             moved += pairs.batch_size[0]
         return moved
-
-    def _to_keep(self, pairs: TensorDictBase) -> TensorDictBase:
-        if self.keep_keys is None:
-            return pairs
-        return TensorDict(
-            segments=pairs.get("segments").select(*self.keep_keys),
-            label=pairs.get("label"),
-            batch_size=pairs.batch_size,
-        )
 
     def candidates(self, selector: QuerySelector, k: int) -> TensorDictBase:
         """Candidate pairs ``[N]`` with what ``selector`` reads."""
@@ -173,7 +161,7 @@ class PreferenceRound:
             self.teacher.prepare(mean_episode_return, self.segment_length, episode_length)
         labels, answered = self.teacher.label(queries)
         queries["label"], queries["answered"] = labels, answered
-        slots = self.buffer.extend(self._to_keep(queries[answered].exclude("answered")))
+        slots = self.buffer.extend(queries[answered].exclude("answered"))
         self.teacher.committed(slots)
         metrics = {f"feedback/{name}": v for name, v in self.teacher.counts.as_dict().items()}
         if train and len(self.buffer):

@@ -158,9 +158,6 @@ class PreferenceLoss(LossModule):
         ]
         return [*inside, self.tensor_keys.label]
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
     @property
     def _rewards_key(self) -> NestedKey:
         model = self.reward_model
