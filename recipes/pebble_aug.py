@@ -105,9 +105,8 @@ class RunState:
 
 def heldout_scores(cfg, store, ensemble) -> dict[str, float]:
     """``reward/heldout_*``: ``torchrl_pref.reward_scores`` on fresh pairs of the store."""
-    n, length = cfg.reward.heldout_pairs, cfg.pebble.segment
-    segments = store.sample_segments(2 * n, length).reshape(n, 2, length)
-    scores = reward_scores(ensemble, TensorDict(segments=segments, batch_size=[n]))
+    pairs = store.sample_pairs(cfg.reward.heldout_pairs, cfg.pebble.segment)
+    scores = reward_scores(ensemble, pairs)
     return {f"reward/heldout_{k}": v for k, v in scores.items() if not math.isnan(v)}
 
 

@@ -141,11 +141,6 @@ def make_store(episodes: list[TensorDict]) -> TrajectoryStore:
     return store
 
 
-def draw_pairs(store: TrajectoryStore, n: int, length: int, generator) -> TensorDict:
-    segments = store.sample_segments(2 * n, length, generator=generator)
-    return TensorDict(segments=segments.reshape(n, 2, length), batch_size=[n])
-
-
 # ---------------------------------------------------------------------- training
 
 
@@ -328,8 +323,8 @@ def main(cfg: DictConfig) -> None:
         f"{len(episodes)} episodes ({sum(e.numel() for e in episodes)} frames), returns "
         f"{min(returns):.1f} .. {max(returns):.1f}; {n_heldout} held out"
     )
-    heldout_pairs = draw_pairs(
-        heldout_store, cfg.heldout_pairs, cfg.segment, torch.Generator().manual_seed(12345)
+    heldout_pairs = heldout_store.sample_pairs(
+        cfg.heldout_pairs, cfg.segment, torch.Generator().manual_seed(12345)
     )
     rows = []
     results = out_dir / "results.csv"
@@ -337,7 +332,7 @@ def main(cfg: DictConfig) -> None:
         generator = torch.Generator().manual_seed(1000 + seed)
         teacher = SimulatedTeacher.from_preset(cfg.teacher, seed=seed)
         largest = max([*cfg.budgets, cfg.ablation_budget if cfg.ablations else 0])
-        pool = draw_pairs(train_store, largest, cfg.segment, generator)
+        pool = train_store.sample_pairs(largest, cfg.segment, generator)
         labels, answered = teacher.label(pool)
         pool["label"] = labels
         runs = [(b, v) for b in cfg.budgets for v in cfg.variants]

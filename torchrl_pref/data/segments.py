@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, Storage
 
@@ -233,3 +233,21 @@ class TrajectoryStore:
         )
         segments = self.storage.get(writes.reshape(-1) % self.capacity)
         return segments.reshape(num_segments, length)
+
+    def sample_pairs(
+        self, num_pairs: int, length: int, generator: torch.Generator | None = None
+    ) -> TensorDictBase:
+        """``num_pairs`` query pairs ``[num_pairs]``, ``segments`` ``[num_pairs, 2, length]``.
+
+        Both segments of every pair are drawn as by :meth:`sample_segments`.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> store = TrajectoryStore(capacity=100)
+            >>> store.extend(TensorDict(pixels=torch.zeros(100, 1, 4, 4), batch_size=[100]))
+            >>> store.sample_pairs(3, length=10)["segments"].batch_size
+            torch.Size([3, 2, 10])
+        """
+        segments = self.sample_segments(2 * num_pairs, length, generator=generator)
+        return TensorDict(segments=segments.reshape(num_pairs, 2, length), batch_size=[num_pairs])

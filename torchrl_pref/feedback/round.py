@@ -117,10 +117,7 @@ class PreferenceRound:
     def candidates(self, selector: QuerySelector, k: int) -> TensorDictBase:
         """Candidate pairs ``[N]`` with what ``selector`` reads."""
         n = selector.num_candidates(k)
-        segments = self.store.sample_segments(2 * n, self.segment_length)
-        candidates = TensorDict(
-            segments=segments.reshape(n, 2, self.segment_length), batch_size=[n]
-        )
+        candidates = self.store.sample_pairs(n, self.segment_length)
         if selector.reads_probs:
             candidates[selector.probs_key] = member_preference_probs(self.ensemble, candidates)
         if selector.reads_features:
