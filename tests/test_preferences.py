@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -15,6 +17,7 @@ import torch
 from tensordict import MemoryMappedTensor, TensorDict
 
 from torchrl_pref import PreferenceBuffer
+from torchrl_pref.integrity import IntegrityError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -83,7 +86,7 @@ def test_bad_input(tmp_path):
         buffer.extend(make_pairs(2, 2).exclude("seq"))
     with pytest.raises(ValueError, match="capacity 5, not 7"):
         PreferenceBuffer(tmp_path, capacity=7)
-    with pytest.raises(ValueError, match="pass capacity"):
+    with pytest.raises(ValueError, match="pass an integer capacity"):
         PreferenceBuffer(tmp_path / "missing")
     with pytest.raises(RuntimeError, match="empty"):
         PreferenceBuffer(tmp_path / "new", capacity=3).sample(1)
@@ -113,40 +116,197 @@ def test_a_refused_append_to_a_full_buffer_evicts_nothing(tmp_path, spoil, error
 
 WRITER = textwrap.dedent(
     """
-    import sys, torch
+    import os, sys, torch
     sys.path.insert(0, {repo!r})
     from tests.test_preferences import make_pairs
     from torchrl_pref import PreferenceBuffer
     buffer = PreferenceBuffer({path!r}, capacity=40)
     seq = len(buffer) and int(buffer[-1:]["seq"][0]) + 1
+    log = os.open({log!r}, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
     print("ready", flush=True)
     while True:
         buffer.extend(make_pairs(seq, 3))
         seq += 3
+        os.write(log, f"{{seq}}\\n".encode())  # committed up to seq
     """
 )
 
 
-@pytest.mark.parametrize("delay", [0.05, 0.2, 0.5])
-def test_sigkill_never_loses_or_corrupts_a_committed_label(tmp_path, delay):
-    path = str(tmp_path / "prefs")
-    committed_before = 0
-    for _ in range(3):  # kill the writer three times, each time mid-stream
+def test_sigkill_at_random_moments_leaves_exactly_the_committed_pairs(tmp_path):
+    """Ten kills at random moments of a writer appending in a loop (each run resumes the last)."""
+    path, log = str(tmp_path / "prefs"), tmp_path / "committed.log"
+    delays = random.Random(0)
+    reported = 0
+    for _ in range(10):
         proc = subprocess.Popen(
-            [sys.executable, "-c", WRITER.format(repo=str(REPO), path=path)],
+            [sys.executable, "-c", WRITER.format(repo=str(REPO), path=path, log=str(log))],
             stdout=subprocess.PIPE,
             env={**os.environ, "PYTHONPATH": str(REPO)},
         )
         assert proc.stdout.readline().strip() == b"ready"
-        time.sleep(delay)
+        time.sleep(delays.uniform(0.0, 0.4))
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-        buffer = PreferenceBuffer(path)
-        pairs = buffer[:]
-        seq = pairs["seq"]
-        assert len(buffer) <= 40
-        assert torch.equal(seq, torch.arange(int(seq[0]), int(seq[0]) + len(seq)))  # no gap
+        lines = log.read_text().split()
+        reported = int(lines[-1]) if lines else reported
+        buffer = PreferenceBuffer(path)  # verifies every checksum
+        pairs = buffer[:] if len(buffer) else None
+        end = 0 if pairs is None else int(pairs["seq"][-1]) + 1
+        # the last append either committed (and died before logging it) or left no trace
+        assert end in (reported, reported + 3)
+        if pairs is not None:
+            assert torch.equal(pairs["seq"], torch.arange(max(0, end - 40), end))
+            assert_intact(pairs)
+    assert reported > 3
+
+
+CONCURRENT_WRITER = textwrap.dedent(
+    """
+    import sys, time
+    from pathlib import Path
+    sys.path.insert(0, {repo!r})
+    from tests.test_preferences import make_pairs
+    from torchrl_pref import PreferenceBuffer
+    go = Path({go!r})
+    while not go.exists():
+        time.sleep(0.005)
+    buffer = PreferenceBuffer({path!r}, capacity=500, sync=True)  # both create the directory
+    for seq in range({first}, {first} + 100):
+        buffer.extend(make_pairs(seq, 1))
+    """
+)
+
+
+def test_two_processes_appending_to_one_buffer_lose_and_mix_nothing(tmp_path):
+    """Measured before the lock: 200 appends from two writers left 101 pairs, some with one
+    writer's label and the other's pixels; on an empty directory one writer crashed."""
+    path, go = str(tmp_path / "prefs"), tmp_path / "go"
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-c",
+                CONCURRENT_WRITER.format(repo=str(REPO), path=path, go=str(go), first=first),
+            ],
+            stderr=subprocess.PIPE,
+        )
+        for first in (0, 1000)
+    ]
+    time.sleep(2.0)  # both are importing: release them together
+    go.touch()
+    for proc in procs:
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, err.decode()
+    pairs = PreferenceBuffer(path)[:]
+    assert sorted(pairs["seq"].tolist()) == [*range(100), *range(1000, 1100)]
+    assert_intact(pairs)
+
+
+def test_a_reader_sees_appends_made_through_another_handle(tmp_path):
+    reader = PreferenceBuffer(tmp_path, capacity=6)
+    writer = PreferenceBuffer(tmp_path)
+    writer.extend(make_pairs(0, 4))
+    assert len(reader) == 4 and reader[:]["seq"].tolist() == [0, 1, 2, 3]
+    reader.extend(make_pairs(4, 4))  # appends after the other handle's pairs, evicting
+    assert writer[:]["seq"].tolist() == [2, 3, 4, 5, 6, 7]
+    assert_intact(writer.sample(16))
+
+
+def test_a_second_writer_waits_for_the_lock_then_times_out_naming_it(tmp_path):
+    import fcntl
+
+    buffer = PreferenceBuffer(tmp_path, capacity=4, lock_timeout=0.2)
+    with open(tmp_path / "lock") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)  # another process in the middle of an append
+        with pytest.raises(TimeoutError, match="lock stayed locked"):
+            buffer.extend(make_pairs(0, 1))
+    buffer.extend(make_pairs(0, 1))
+    assert len(buffer) == 1
+
+
+def committed(tmp_path) -> PreferenceBuffer:
+    buffer = PreferenceBuffer(tmp_path, capacity=8)
+    buffer.extend(make_pairs(0, 5))
+    return buffer
+
+
+def test_a_truncated_data_file_is_named_not_read_as_zeros(tmp_path):
+    committed(tmp_path)
+    label = tmp_path / "data" / "label.memmap"
+    os.truncate(label, 8)
+    with pytest.raises(IntegrityError, match=r"label\.memmap has 8 bytes"):
+        PreferenceBuffer(tmp_path)
+    assert label.stat().st_size == 8  # opening did not grow it back with zeros
+
+
+@pytest.mark.parametrize("leaf", ["label.memmap", "segments/pixels.memmap", "seq.memmap"])
+def test_overwritten_data_is_caught_by_the_pair_checksums(tmp_path, leaf):
+    committed(tmp_path)
+    path = tmp_path / "data" / leaf
+    raw = bytearray(path.read_bytes())
+    slot_bytes = len(raw) // json.loads((tmp_path / "meta.json").read_text())["slots"]
+    raw[3 * slot_bytes] ^= 0xFF  # one byte of the pair at position 3
+    path.write_bytes(bytes(raw))
+    with pytest.raises(IntegrityError, match=r"position 3 .*CRC-32 mismatch"):
+        PreferenceBuffer(tmp_path)
+    unverified = PreferenceBuffer(tmp_path, verify=False)  # opt-out reads it back as it is
+    with pytest.raises(IntegrityError, match="position 3"):
+        unverified.verify()
+
+
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        ("", "not a preference buffer's metadata"),
+        ("{garbage", "not a preference buffer's metadata"),
+        ('{"capacity": 8, "start": 4, "end": 2}', "impossible counters"),
+        ('{"capacity": 2, "start": 0, "end": 5, "data": "x"}', "impossible counters"),
+        ('{"capacity": "8", "start": 0, "end": 5}', "impossible counters"),
+        ('["capacity"]', "not a preference buffer's metadata"),
+    ],
+)
+def test_a_damaged_meta_json_is_named(tmp_path, content, match):
+    committed(tmp_path)
+    (tmp_path / "meta.json").write_text(content)
+    with pytest.raises(IntegrityError, match=rf"meta\.json .*{match}|{match}"):
+        PreferenceBuffer(tmp_path)
+
+
+def test_damaged_tensordict_metadata_or_checksums_are_named(tmp_path):
+    committed(tmp_path)
+    (tmp_path / "checksums").write_bytes(b"\0" * 7)
+    with pytest.raises(IntegrityError, match="checksums has 7 bytes"):
+        PreferenceBuffer(tmp_path)
+    (tmp_path / "checksums").write_bytes(b"\0" * 4 * 16)  # right size, wrong sums: later
+    meta = tmp_path / "data" / "meta.json"
+    garbage = b"{" * meta.stat().st_size  # same size: only the parse can tell
+    meta.write_bytes(garbage)
+    with pytest.raises(IntegrityError, match="cannot be read as the buffer's data files"):
+        PreferenceBuffer(tmp_path)
+    meta.write_text("{}")
+    with pytest.raises(IntegrityError, match=r"data/meta\.json has 2 bytes"):
+        PreferenceBuffer(tmp_path)
+
+
+def test_a_buffer_written_before_checksums_gets_them_once(tmp_path):
+    PreferenceBuffer(tmp_path, capacity=8, spare=1).extend(make_pairs(0, 5))  # 0.1.0's layout
+    (tmp_path / "checksums").unlink()
+    with pytest.raises(IntegrityError, match="checksums is missing"):
+        PreferenceBuffer(tmp_path)
+    meta = json.loads((tmp_path / "meta.json").read_text())
+    old = {k: meta[k] for k in ("capacity", "start", "end")}  # what 0.1.0 wrote
+    (tmp_path / "meta.json").write_text(json.dumps(old))
+    with pytest.warns(UserWarning, match="no checksums"):
+        PreferenceBuffer(tmp_path)
+    assert len(PreferenceBuffer(tmp_path)) == 5  # verified against the recorded sums
+
+
+@pytest.mark.parametrize("spare", [1, 2, 3, 8])
+def test_appends_wrap_and_evict_with_any_number_of_spare_slots(tmp_path, spare):
+    buffer = PreferenceBuffer(tmp_path, capacity=4, spare=spare)
+    for start in range(0, 30, 3):  # appends of 3: larger than some spares, smaller than others
+        buffer.extend(make_pairs(start, 3))
+        pairs = PreferenceBuffer(tmp_path)[:]
+        assert pairs["seq"].tolist() == list(range(max(0, start + 3 - 4), start + 3))
         assert_intact(pairs)
-        assert int(seq[-1]) + 1 >= committed_before  # nothing committed was lost
-        committed_before = int(seq[-1]) + 1
-    assert committed_before > 3
+    assert json.loads((tmp_path / "meta.json").read_text())["slots"] == 4 + spare

@@ -1,18 +1,29 @@
-"""PreferenceBuffer: labelled pairs on disk, appended atomically, never lost."""
+"""PreferenceBuffer: labelled pairs on disk, appended atomically, locked, verified."""
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import shutil
+import time
+import uuid
+import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorStorage
 
+from torchrl_pref.integrity import IntegrityError, pair_checksums
+
 _META = "meta.json"
 _DATA = "data"
+_CHECKSUMS = "checksums"
+_LOCK = "lock"
 
 
 def _fsync(path: Path) -> None:
@@ -24,6 +35,10 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
+def _is_count(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 class PreferenceBuffer:
     """A bounded FIFO of labelled pairs, persisted to a directory as memory-mapped files.
 
@@ -31,15 +46,28 @@ class PreferenceBuffer:
     other entry, e.g. segment ids or the annotator) is written into one slot of
     memory-mapped files (TorchRL ``TensorStorage`` over a memmap tensordict), so
     the buffer never needs to fit in RAM: Sweep-Into's 10,000 pairs of 2 x 50
-    frames of 84x84x3 are ~21 GB. The slots form a ring of ``capacity + 1``; the
-    live pairs are ``[start, end)`` of a sequence counter kept in ``meta.json``.
+    frames of 84x84x3 are ~21 GB. The slots form a ring of ``capacity + spare``;
+    the live pairs are ``[start, end)`` of a sequence counter kept in ``meta.json``.
 
-    An append writes the pairs into slots outside the live window (the spare
-    slot and those about to be evicted), syncs the data files, then replaces
-    ``meta.json`` atomically (write, fsync, rename). A crash at any moment leaves
-    either the old or the new ``meta.json``: every label already committed is
-    intact, a half-written append is simply not there. When full, the oldest
-    pairs are evicted first.
+    **Crash safety.** An append writes the pairs into slots outside the live
+    window (the spare slots) with a CRC-32 of each pair, syncs the data files,
+    then replaces ``meta.json`` atomically (write, fsync, rename), which also
+    evicts the oldest pairs when full. A crash at any moment leaves either the
+    old or the new ``meta.json``: the buffer holds exactly the pairs committed
+    before, or those and the new ones. (An append of more than ``spare`` pairs
+    to a full buffer has to evict before it writes: a crash during it loses the
+    pairs it was evicting, never any other.)
+
+    **Several processes.** Writers take an exclusive ``flock`` on ``lock`` for
+    the length of an append; every read takes a shared one and first reloads
+    ``meta.json``. Any number of processes (or objects in one process) may
+    append to and read one directory: appends are serialised, each sees the
+    others', and a reader only ever sees committed pairs.
+
+    **Verification.** Opening a buffer checks ``meta.json``, the size of every
+    data file and (``verify=True``) the checksum of every live pair, and names
+    the file at fault: a truncated or overwritten file is never read as zeros or
+    as labels.
 
     Reopen a buffer by constructing it on the same directory.
 
@@ -49,6 +77,17 @@ class PreferenceBuffer:
         sync: fsync data and metadata on every append (power-loss safe). Without
             it an append still survives the process being killed, as the page
             cache outlives the process.
+        verify: check every live pair's checksum when opening (reads the whole
+            buffer once: about a second per GB). Sizes and ``meta.json`` are
+            always checked.
+        lock_timeout: seconds to wait for another process's append before
+            raising ``TimeoutError``.
+        spare: slots beyond ``capacity``: appends of up to ``spare`` pairs are
+            atomic even when the buffer is full. Defaults to ``min(capacity,
+            1024)``; read back when reopening.
+
+    Raises:
+        IntegrityError: when a file of the buffer is not what was committed.
 
     Examples:
         >>> import tempfile, torch
@@ -67,43 +106,141 @@ class PreferenceBuffer:
     """
 
     def __init__(
-        self, directory: str | os.PathLike, capacity: int | None = None, sync: bool = True
+        self,
+        directory: str | os.PathLike,
+        capacity: int | None = None,
+        sync: bool = True,
+        verify: bool = True,
+        lock_timeout: float = 60.0,
+        spare: int | None = None,
     ):
         self.directory = Path(directory)
         self.sync = sync
-        meta_path = self.directory / _META
+        self.lock_timeout = lock_timeout
         self._storage: TensorStorage | None = None
-        if meta_path.exists():
-            meta = json.loads(meta_path.read_text())
-            if capacity is not None and capacity != meta["capacity"]:
+        self._data_id: str | None = None
+        self._files: dict[str, int] = {}  # data file -> size, as allocated
+        self._start = self._end = 0
+        if not (self.directory / _META).exists():
+            if not _is_count(capacity) or capacity < 1:
                 raise ValueError(
-                    f"{self.directory} holds a buffer of capacity {meta['capacity']}, "
-                    f"not {capacity}."
+                    f"no buffer in {self.directory}: pass an integer capacity >= 1 to create one "
+                    f"(got capacity={capacity!r})."
                 )
-            self.capacity = int(meta["capacity"])
-            self._start, self._end = int(meta["start"]), int(meta["end"])
-            if self._end > 0:  # data files exist once a first append committed
-                data = TensorDict.load_memmap(self.directory / _DATA)
-                self._storage = TensorStorage(data, max_size=self.capacity + 1)
-        else:
-            if capacity is None or capacity < 1:
-                raise ValueError(
-                    f"no buffer in {self.directory}: pass capacity >= 1 to create one."
-                )
+            if spare is not None and (not _is_count(spare) or spare < 1):
+                raise ValueError(f"spare must be an integer >= 1, got {spare!r}.")
             self.directory.mkdir(parents=True, exist_ok=True)
-            self.capacity = int(capacity)
-            self._start = self._end = 0
-            self._commit()
+        with self._locked(exclusive=True):
+            if (self.directory / _META).exists():  # possibly created meanwhile by another writer
+                self._refresh()
+                if capacity is not None and capacity != self.capacity:
+                    raise ValueError(
+                        f"{self.directory} holds a buffer of capacity {self.capacity}, "
+                        f"not {capacity}."
+                    )
+                if self._storage is not None and not (self.directory / _CHECKSUMS).exists():
+                    self._write_missing_checksums()
+                if verify:
+                    self._verify_checksums()
+            else:
+                self.capacity = int(capacity)
+                self.num_slots = self.capacity + (spare or min(self.capacity, 1024))
+                self._commit()
 
-    def __len__(self) -> int:
-        return self._end - self._start
+    # ------------------------------------------------------------------ disk state
 
-    @property
-    def num_slots(self) -> int:
-        return self.capacity + 1
+    @contextlib.contextmanager
+    def _locked(self, exclusive: bool) -> Iterator[None]:
+        path = self.directory / _LOCK
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except PermissionError:  # a read-only copy: readers still lock it
+            fd = os.open(path, os.O_RDONLY)
+        try:
+            mode = fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH
+            deadline = time.monotonic() + self.lock_timeout
+            while True:
+                try:
+                    fcntl.flock(fd, mode | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() > deadline:
+                        raise TimeoutError(
+                            f"{path} stayed locked by another writer for {self.lock_timeout} s."
+                        ) from None
+                    time.sleep(0.01)
+            yield
+        finally:
+            os.close(fd)  # releases the lock
+
+    def _read_meta(self) -> dict:
+        path = self.directory / _META
+        try:
+            meta = json.loads(path.read_text())
+            capacity, start, end = (meta[k] for k in ("capacity", "start", "end"))
+        except (ValueError, KeyError, TypeError) as err:
+            raise IntegrityError(f"{path} is not a preference buffer's metadata ({err}).") from err
+        counts = all(map(_is_count, (capacity, start, end)))
+        if not counts or capacity < 1 or not 0 <= start <= end or end - start > capacity:
+            raise IntegrityError(
+                f"{path} holds impossible counters: capacity={capacity!r}, start={start!r}, "
+                f"end={end!r} (need 0 <= start <= end <= start + capacity)."
+            )
+        # buffers written by 0.1.0: one spare slot, and data files without an id
+        meta.setdefault("data", "unnamed")
+        meta.setdefault("slots", capacity + 1)
+        if not _is_count(meta["slots"]) or meta["slots"] <= capacity:
+            raise IntegrityError(f"{path} holds impossible slots={meta['slots']!r}.")
+        return meta
+
+    def _refresh(self) -> None:
+        """Reload the counters another writer may have moved (call under the lock)."""
+        meta = self._read_meta()
+        self.capacity, self._start, self._end = meta["capacity"], meta["start"], meta["end"]
+        self.num_slots = meta["slots"]
+        if self._end > 0 and meta["data"] != self._data_id:
+            self._files = meta.get("files", {})
+            self._storage = TensorStorage(self._load_data(), max_size=self.num_slots)
+            self._data_id = meta["data"]
+
+    def _check_sizes(self) -> None:
+        # Before anything maps the files: mapping a truncated file grows it with zeros.
+        for name, size in self._files.items():
+            path = self.directory / name
+            if not path.is_file():
+                raise IntegrityError(f"{path} is missing; the buffer's {_META} lists it.")
+            if path.stat().st_size != size:
+                raise IntegrityError(
+                    f"{path} has {path.stat().st_size} bytes, {size} were written."
+                )
+
+    def _load_data(self) -> TensorDictBase:
+        self._check_sizes()
+        directory = self.directory / _DATA
+        try:
+            data = TensorDict.load_memmap(directory)
+        except Exception as err:  # tensordict's own metadata is missing or garbage
+            raise IntegrityError(
+                f"{directory} cannot be read as the buffer's data files ({type(err).__name__}: "
+                f"{err})."
+            ) from err
+        for key, leaf in data.items(True, True):
+            if leaf.shape[:1] != (self.num_slots,) or getattr(leaf, "filename", None) is None:
+                raise IntegrityError(
+                    f"{directory}: {key!r} has shape {tuple(leaf.shape)}, not "
+                    f"[{self.num_slots}, ...] memory-mapped slots."
+                )
+        return data
 
     def _commit(self) -> None:
-        meta = {"capacity": self.capacity, "start": self._start, "end": self._end}
+        meta = {
+            "capacity": self.capacity,
+            "slots": self.num_slots,
+            "start": self._start,
+            "end": self._end,
+        }
+        if self._data_id is not None:
+            meta["data"], meta["files"] = self._data_id, self._files
         tmp = self.directory / (_META + ".tmp")
         with open(tmp, "w") as f:
             json.dump(meta, f)
@@ -119,11 +256,74 @@ class PreferenceBuffer:
         shutil.rmtree(self.directory / _DATA, ignore_errors=True)
         template = pair[0].expand(self.num_slots).clone()
         data = template.memmap_like(prefix=self.directory / _DATA)
+        np.zeros(self.num_slots, dtype="<u4").tofile(self.directory / _CHECKSUMS)
         self._storage = TensorStorage(data, max_size=self.num_slots)
+        self._data_id = uuid.uuid4().hex
+        self._record_files()
+
+    def _record_files(self) -> None:
+        self._files = {
+            path.relative_to(self.directory).as_posix(): path.stat().st_size
+            for path in [*sorted((self.directory / _DATA).rglob("*")), self.directory / _CHECKSUMS]
+            if path.is_file()
+        }
 
     def _sync_data(self) -> None:
         for path in (self.directory / _DATA).rglob("*.memmap"):
             _fsync(path)
+        _fsync(self.directory / _CHECKSUMS)
+
+    def _write_checksums(self, slots: torch.Tensor, sums: list[int]) -> None:
+        fd = os.open(self.directory / _CHECKSUMS, os.O_WRONLY)
+        try:
+            for slot, crc in zip(slots.tolist(), sums, strict=True):
+                os.pwrite(fd, int(crc).to_bytes(4, "little"), 4 * slot)
+        finally:
+            os.close(fd)
+
+    def _write_missing_checksums(self) -> None:
+        # A buffer written before checksums existed: its pairs are trusted once.
+        warnings.warn(
+            f"{self.directory} has no checksums (written by an older version); "
+            "recording them for its current pairs.",
+            stacklevel=3,
+        )
+        np.zeros(self.num_slots, dtype="<u4").tofile(self.directory / _CHECKSUMS)
+        slots = self._slots(torch.arange(self._end - self._start))
+        self._write_checksums(slots, pair_checksums(self._storage.get(slots)))
+        self._record_files()
+        self._commit()
+
+    def _verify_checksums(self) -> None:
+        if self._end - self._start == 0:
+            return
+        stored = np.fromfile(self.directory / _CHECKSUMS, dtype="<u4")
+        slots = self._slots(torch.arange(self._end - self._start))
+        for first in range(0, len(slots), 256):  # bounded memory for large buffers
+            chunk = slots[first : first + 256]
+            sums = pair_checksums(self._storage.get(chunk))
+            for slot, crc in zip(chunk.tolist(), sums, strict=True):
+                if int(stored[slot]) != crc:
+                    position = first + chunk.tolist().index(slot)
+                    raise IntegrityError(
+                        f"{self.directory / _DATA}: the pair at position {position} (slot "
+                        f"{slot}) differs from what was committed (CRC-32 mismatch); a data "
+                        "file was overwritten or damaged."
+                    )
+
+    def verify(self) -> None:
+        """Check every file and every live pair's checksum now (see ``verify=``)."""
+        with self._locked(exclusive=False):
+            self._refresh()
+            self._check_sizes()
+            self._verify_checksums()
+
+    # ------------------------------------------------------------------ appends and reads
+
+    def __len__(self) -> int:
+        with self._locked(exclusive=False):
+            self._refresh()
+            return self._end - self._start
 
     def extend(self, pairs: TensorDictBase) -> torch.Tensor:
         """Append labelled pairs ``[B]`` (``label`` in [0, 1]) in one atomic commit.
@@ -132,6 +332,8 @@ class PreferenceBuffer:
             The pairs' append numbers (0 for the first pair ever appended), which
             a human teacher records to link its answers to the buffer.
         """
+        if not isinstance(pairs, TensorDictBase):
+            raise TypeError(f"pairs must be a TensorDict, got {type(pairs).__name__}.")
         if pairs.batch_dims != 1:
             raise ValueError(f"pairs must have batch [B], got {tuple(pairs.batch_size)}.")
         n = pairs.batch_size[0]
@@ -140,24 +342,27 @@ class PreferenceBuffer:
         if n > self.capacity:
             raise ValueError(f"cannot append {n} pairs to a buffer of capacity {self.capacity}.")
         pairs = pairs.cpu()
-        # Everything is checked before anything changes: a refused append leaves the
-        # buffer, on disk and in memory, as it was.
-        self._validate(pairs)
-        if self._storage is None:
-            self._allocate(pairs)
-        # Evict first so the slots written are never live: a crash mid-write
-        # then only touches pairs that are already gone.
-        new_start = max(self._start, self._end + n - self.capacity)
-        if new_start != self._start:
-            self._start = new_start
+        with self._locked(exclusive=True):
+            self._refresh()
+            # Everything is checked before anything changes: a refused append leaves
+            # the buffer, on disk and in memory, as it was.
+            self._validate(pairs)
+            if self._storage is None:
+                self._allocate(pairs)
+            # Evict first so the slots written are never live: a crash mid-write
+            # then only touches pairs that are already gone.
+            if self._end + n - self._start > self.num_slots:  # not enough spare slots
+                self._start = self._end + n - self.num_slots
+                self._commit()
+            slots = (self._end + torch.arange(n)) % self.num_slots
+            self._storage.set(slots, pairs)
+            self._write_checksums(slots, pair_checksums(pairs))
+            if self.sync:
+                self._sync_data()
+            self._end += n
+            self._start = max(self._start, self._end - self.capacity)
             self._commit()
-        slots = (self._end + torch.arange(n)) % self.num_slots
-        self._storage.set(slots, pairs)
-        if self.sync:
-            self._sync_data()
-        self._end += n
-        self._commit()
-        return torch.arange(self._end - n, self._end)
+            return torch.arange(self._end - n, self._end)
 
     def _validate(self, pairs: TensorDictBase) -> None:
         label = pairs.get("label", None)
@@ -194,9 +399,19 @@ class PreferenceBuffer:
     def _slots(self, positions: torch.Tensor) -> torch.Tensor:
         return (self._start + positions) % self.num_slots
 
+    def _live(self) -> int:
+        self._refresh()
+        if self._end == self._start:
+            raise RuntimeError(f"the preference buffer in {self.directory} is empty.")
+        return self._end - self._start
+
     def __getitem__(self, index) -> TensorDictBase:
-        positions = torch.arange(len(self))[index]
-        return self._storage.get(self._slots(positions)).clone()
+        with self._locked(exclusive=False):
+            self._refresh()
+            positions = torch.arange(self._end - self._start)[index]
+            if self._storage is None:  # nothing ever committed: an empty selection
+                raise RuntimeError(f"the preference buffer in {self.directory} is empty.")
+            return self._storage.get(self._slots(positions)).clone()
 
     def entry(self, key) -> torch.Tensor:
         """One entry of every live pair, oldest first, without reading the others.
@@ -204,27 +419,29 @@ class PreferenceBuffer:
         E.g. ``entry(("segments", "observation"))`` for k-center's labelled centres,
         which would otherwise read every stored frame.
         """
-        if len(self) == 0:
-            raise RuntimeError(f"the preference buffer in {self.directory} is empty.")
-        stored = self._storage.get(slice(None))  # a view of the memory-mapped files
-        if key not in stored.keys(True, True):
-            raise KeyError(
-                f"the buffer stores no {key!r}; it has {sorted(map(str, stored.keys(True, True)))}."
-            )
-        return stored.get(key)[self._slots(torch.arange(len(self)))].clone()
+        with self._locked(exclusive=False):
+            live = self._live()
+            stored = self._storage.get(slice(None))  # a view of the memory-mapped files
+            if key not in stored.keys(True, True):
+                raise KeyError(
+                    f"the buffer stores no {key!r}; it has "
+                    f"{sorted(map(str, stored.keys(True, True)))}."
+                )
+            return stored.get(key)[self._slots(torch.arange(live))].clone()
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> TensorDictBase:
         """``batch_size`` pairs drawn uniformly (with replacement) from the live ones."""
-        if len(self) == 0:
-            raise RuntimeError(f"the preference buffer in {self.directory} is empty.")
-        positions = torch.randint(len(self), (batch_size,), generator=generator)
-        return self._storage.get(self._slots(positions)).clone()
+        with self._locked(exclusive=False):
+            positions = torch.randint(self._live(), (batch_size,), generator=generator)
+            return self._storage.get(self._slots(positions)).clone()
 
     def state(self) -> dict[str, int]:
         """Counters for logging and checkpoints."""
-        return {
-            "size": len(self),
-            "start": self._start,
-            "end": self._end,
-            "capacity": self.capacity,
-        }
+        with self._locked(exclusive=False):
+            self._refresh()
+            return {
+                "size": self._end - self._start,
+                "start": self._start,
+                "end": self._end,
+                "capacity": self.capacity,
+            }

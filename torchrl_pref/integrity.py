@@ -1,0 +1,102 @@
+"""Integrity of what runs leave on disk: checksums, manifests and the error they raise.
+
+A checkpoint directory gets a ``manifest.json`` (every file's size and SHA-256)
+as the last thing written; :func:`verify_manifest` checks it before anything is
+read back, so a truncated or overwritten file is named instead of resumed from.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import zlib
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+
+MANIFEST = "manifest.json"
+
+
+class IntegrityError(RuntimeError):
+    """A file on disk is not what was written: truncated, overwritten or missing."""
+
+
+def tensor_bytes(tensor: torch.Tensor) -> memoryview:
+    """The raw bytes of a tensor (any dtype, bfloat16 and bool included), without a copy
+    when it is contiguous."""
+    flat = tensor.detach().cpu().contiguous().reshape(-1)
+    return memoryview(flat.view(torch.uint8).numpy())
+
+
+def pair_checksums(pairs: TensorDictBase) -> list[int]:
+    """CRC-32 of each element of a batch ``[B]``, over its leaves in sorted key order."""
+    keys = sorted(pairs.keys(True, True), key=str)
+    leaves = [pairs.get(key) for key in keys]
+    sums = []
+    for i in range(pairs.batch_size[0]):
+        crc = 0
+        for leaf in leaves:
+            crc = zlib.crc32(tensor_bytes(leaf[i]), crc)
+        sums.append(crc)
+    return sums
+
+
+def file_digest(path: Path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def write_manifest(directory: str | os.PathLike) -> Path:
+    """Record the size and SHA-256 of every file under ``directory`` in ``manifest.json``.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> run = Path(tempfile.mkdtemp())
+        >>> _ = (run / "state.pt").write_bytes(b"weights")
+        >>> _ = write_manifest(run)
+        >>> verify_manifest(run)
+        >>> _ = (run / "state.pt").write_bytes(b"weigh")  # truncated
+        >>> verify_manifest(run)
+        Traceback (most recent call last):
+        ...
+        torchrl_pref.integrity.IntegrityError: ...state.pt has 5 bytes, 7 were written.
+    """
+    directory = Path(directory)
+    files = {}
+    for path in sorted(directory.rglob("*")):
+        if path.is_file() and path.name != MANIFEST:
+            files[path.relative_to(directory).as_posix()] = {
+                "size": path.stat().st_size,
+                "sha256": file_digest(path),
+            }
+    manifest = directory / MANIFEST
+    manifest.write_text(json.dumps({"files": files}, indent=1))
+    return manifest
+
+
+def verify_manifest(directory: str | os.PathLike) -> None:
+    """Check every file ``manifest.json`` lists: present, same size, same SHA-256.
+
+    Raises:
+        IntegrityError: naming the first file that differs (or the manifest itself).
+    """
+    directory = Path(directory)
+    manifest = directory / MANIFEST
+    try:
+        files = json.loads(manifest.read_text())["files"]
+        entries = [(name, int(e["size"]), str(e["sha256"])) for name, e in files.items()]
+    except FileNotFoundError as err:
+        raise IntegrityError(f"{manifest} is missing: the checkpoint was never finished.") from err
+    except (ValueError, KeyError, TypeError, AttributeError) as err:
+        raise IntegrityError(f"{manifest} is not a valid manifest ({err}).") from err
+    for name, size, digest in entries:
+        path = directory / name
+        if not path.is_file():
+            raise IntegrityError(f"{path} is missing; the manifest lists it.")
+        if path.stat().st_size != size:
+            raise IntegrityError(f"{path} has {path.stat().st_size} bytes, {size} were written.")
+        if file_digest(path) != digest:
+            raise IntegrityError(f"{path} differs from what was written (SHA-256 mismatch).")
