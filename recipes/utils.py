@@ -6,6 +6,7 @@ import os
 import pickle
 import random
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,7 @@ from torchrl_pref import (
 )
 from torchrl_pref.envs import EPISODE_LENGTHS, make_env
 from torchrl_pref.exploration import HeldRandomPolicy
+from torchrl_pref.integrity import MANIFEST, IntegrityError, verify_manifest, write_manifest
 
 # ----------------------------------------------------------------------------- envs
 
@@ -532,11 +534,13 @@ def set_rng_state(state: dict) -> None:
 
 
 def save_checkpoint(run_dir: Path, state: dict, rb, store) -> None:
-    """Write ``run_dir/checkpoint`` atomically: a crash leaves the previous one whole.
+    """Write ``run_dir/checkpoint`` atomically, keeping the previous one as ``checkpoint.old``.
 
     ``state`` holds the modules' and optimisers' state dicts, counters and RNG
-    states; the replay buffer and the trajectory store are dumped beside it. The
-    preference buffer is not copied: every label is committed to disk when asked.
+    states; the replay buffer and the trajectory store are dumped beside it, and
+    a manifest of every file's size and SHA-256 is written last. A crash leaves
+    the previous checkpoints whole. The preference buffer is not copied: every
+    label is committed to disk when asked.
     """
     tmp, final, old = run_dir / "checkpoint.tmp", run_dir / "checkpoint", run_dir / "checkpoint.old"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -544,11 +548,11 @@ def save_checkpoint(run_dir: Path, state: dict, rb, store) -> None:
     torch.save(state, tmp / "state.pt")
     rb.dumps(tmp / "replay_buffer")
     store.dumps(tmp / "trajectories")
+    write_manifest(tmp)
     if final.exists():
         shutil.rmtree(old, ignore_errors=True)
         os.replace(final, old)
     os.replace(tmp, final)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 #: The checkpoint directories of a run, newest first.
@@ -556,19 +560,42 @@ CHECKPOINTS = ("checkpoint", "checkpoint.old")
 
 
 def load_checkpoint(run_dir: Path, rb, store) -> dict:
-    """The latest whole checkpoint of ``run_dir`` (falls back to the previous one)."""
+    """The newest checkpoint of ``run_dir`` whose files verify; says so when it falls back.
+
+    Raises:
+        IntegrityError: when no checkpoint verifies (each one's fault is listed).
+        RuntimeError: when ``state.pt`` holds more than tensors and plain containers.
+    """
+    faults = []
     for name in CHECKPOINTS:
         path = run_dir / name
-        if (path / "state.pt").exists():
-            rb.loads(path / "replay_buffer")
-            store.loads(path / "trajectories")
-            # tensors and plain containers only: a crafted pickle cannot run code here
-            try:
-                return torch.load(path / "state.pt", weights_only=True)
-            except pickle.UnpicklingError as err:
-                raise RuntimeError(
-                    f"refused to resume from {path / 'state.pt'}: it holds objects other than "
-                    "tensors and plain containers, which torch.load(weights_only=True) will "
-                    "not unpickle (a checkpoint this recipe wrote never does)."
-                ) from err
+        if not path.is_dir():
+            continue
+        try:
+            if (path / MANIFEST).exists() or not (path / "state.pt").exists():
+                verify_manifest(path)
+            else:  # written before checkpoints had manifests
+                warnings.warn(f"{path} has no manifest: resuming from it unverified.", stacklevel=2)
+        except IntegrityError as err:
+            faults.append(str(err))
+            warnings.warn(f"not resuming from {path}: {err}", stacklevel=2)
+            continue
+        if faults:
+            print(
+                f"resuming from the previous checkpoint, {path}, as the newest failed: {faults[0]}"
+            )
+        # tensors and plain containers only: a crafted pickle cannot run code here
+        try:
+            state = torch.load(path / "state.pt", weights_only=True)
+        except pickle.UnpicklingError as err:
+            raise RuntimeError(
+                f"refused to resume from {path / 'state.pt'}: it holds objects other than "
+                "tensors and plain containers, which torch.load(weights_only=True) will "
+                "not unpickle (a checkpoint this recipe wrote never does)."
+            ) from err
+        rb.loads(path / "replay_buffer")
+        store.loads(path / "trajectories")
+        return state
+    if faults:
+        raise IntegrityError(f"no checkpoint of {run_dir} verifies: " + "; ".join(faults))
     raise FileNotFoundError(f"no checkpoint to resume from in {run_dir}.")
