@@ -1,15 +1,18 @@
 """The label database and the labelling page's API (Starlette's test client)."""
 
+import base64
+import hashlib
 import json
 import sqlite3
 
+import httpx2
 import pytest
 import torch
 from starlette.testclient import TestClient
 from tensordict import TensorDict
 
 from torchrl_pref.labelling import AnswerError, LabelDB, LabelServer, QueryArchive, make_app
-from torchrl_pref.labelling.server import MAX_BODY_BYTES
+from torchrl_pref.labelling.server import MAX_BODY_BYTES, SESSION_COOKIE
 
 
 def publish_round(db, archive, n=3, steps=4, round_index=None):
@@ -23,7 +26,7 @@ def publish_round(db, archive, n=3, steps=4, round_index=None):
 def setup(tmp_path):
     db = LabelDB(tmp_path / "labels.sqlite")
     archive = QueryArchive(tmp_path / "queries")
-    yield db, archive, TestClient(make_app(db, archive))
+    yield db, archive, TestClient(make_app(db, archive), base_url="http://localhost")
     db.close()
 
 
@@ -106,17 +109,18 @@ def test_bad_answers_get_a_clear_error(setup, body, status, words):
 def test_malformed_and_oversized_bodies(setup):
     db, archive, client = setup
     publish_round(db, archive, n=1)
-    bad = client.post("/api/answer", content=b"{not json", headers={"content-type": "text/plain"})
+    as_json = {"content-type": "application/json"}
+    bad = client.post("/api/answer", content=b"{not json", headers=as_json)
     assert bad.status_code == 400 and "not JSON" in bad.json()["error"]
-    big = client.post("/api/answer", content=b"x" * (MAX_BODY_BYTES + 1))
+    big = client.post("/api/answer", content=b"x" * (MAX_BODY_BYTES + 1), headers=as_json)
     assert big.status_code == 413
-    assert client.post("/api/answer", content=b"[1, 2]").status_code == 400
+    assert client.post("/api/answer", content=b"[1, 2]", headers=as_json).status_code == 400
 
 
 def test_token_is_required_when_set(tmp_path):
     db, archive = LabelDB(tmp_path / "l.sqlite"), QueryArchive(tmp_path / "q")
     queries, _ = publish_round(db, archive, n=1)
-    client = TestClient(make_app(db, archive, token="s3cret"))
+    client = TestClient(make_app(db, archive, token="s3cret"), base_url="http://localhost")
     for path in ("/", "/api/next?annotator=ada", f"/clips/{queries[0].id}"):
         refused = client.get(path)
         assert refused.status_code == 403 and "token" in refused.json()["error"]
@@ -132,8 +136,143 @@ def test_token_is_required_when_set(tmp_path):
 
 def test_binding_beyond_localhost_needs_a_token(tmp_path):
     db, archive = LabelDB(tmp_path / "l.sqlite"), QueryArchive(tmp_path / "q")
-    with pytest.raises(ValueError, match="token"):
-        LabelServer(db, archive, host="0.0.0.0", port=0)
+    with pytest.raises(ValueError, match="needs a token"):
+        LabelServer(db, archive, host="0.0.0.0", port=0, token="")
+
+
+def test_the_server_draws_a_token_by_default_and_its_url_carries_it(tmp_path):
+    db, archive = LabelDB(tmp_path / "l.sqlite"), QueryArchive(tmp_path / "q")
+    server = LabelServer(db, archive, port=0).start()
+    try:
+        assert server.token and len(server.token) >= 16
+        assert server.url.endswith(f"/?token={server.token}")
+        base = server.url.split("/?")[0]
+        with httpx2.Client() as client:
+            assert client.get(base + "/api/export").status_code == 403  # without the token
+            assert client.get(server.url).status_code == 200
+            rebound = client.get(server.url, headers={"Host": f"evil.example:{server.port}"})
+            assert rebound.status_code == 403 and "evil.example" in rebound.json()["error"]
+    finally:
+        server.stop()
+    open_server = LabelServer(db, archive, port=0, token="")
+    assert open_server.token is None and open_server.url.endswith("/")
+    open_server._socket.close()
+
+
+def test_a_foreign_host_header_cannot_read_the_answers(setup):
+    """Measured before: a foreign Host (DNS rebinding) read /api/export."""
+    db, archive, client = setup
+    publish_round(db, archive, n=1)
+    for host in ("evil.example", "evil.example:8765", "127.0.0.1.evil.example", "[::2]:80"):
+        refused = client.get("/api/export", headers={"Host": host})
+        assert refused.status_code == 403 and "Host" in refused.json()["error"]
+    for host in ("localhost:8765", "127.0.0.1", "[::1]:8765"):
+        assert client.get("/api/export", headers={"Host": host}).status_code == 200
+
+
+@pytest.mark.parametrize(
+    "headers, status, words",
+    [
+        ({"Origin": "http://evil.example"}, 403, "Origin"),
+        ({"Origin": "null"}, 403, "Origin"),
+        ({"Sec-Fetch-Site": "cross-site"}, 403, "Sec-Fetch-Site"),
+        ({"Content-Type": "text/plain"}, 415, "application/json"),
+        ({"Content-Type": "application/x-www-form-urlencoded"}, 415, "application/json"),
+        ({"Content-Type": "multipart/form-data; boundary=x"}, 415, "application/json"),
+    ],
+)
+def test_cross_site_and_non_json_posts_are_refused(setup, headers, status, words):
+    """Measured before: a text/plain POST with Origin http://evil.example saved an answer."""
+    db, archive, client = setup
+    queries, _ = publish_round(db, archive, n=1)
+    body = json.dumps({"query_id": queries[0].id, "choice": "left", "annotator": "ada"})
+    sent = {"Content-Type": "application/json", **headers}
+    reply = client.post("/api/answer", content=body, headers=sent)
+    assert reply.status_code == status and words in reply.json()["error"]
+    assert db.round_labels(0) == {0: []}
+    same = {"Content-Type": "application/json", "Origin": "http://localhost"}
+    assert client.post("/api/answer", content=body, headers=same).status_code == 200
+
+
+def test_undo_only_takes_back_this_browser_s_answers(setup):
+    db, archive, _ = setup
+    queries, _ = publish_round(db, archive, n=2)
+    app = make_app(db, archive)
+    ada, intruder = (TestClient(app, base_url="http://localhost") for _ in range(2))
+    assert answer(ada, queries[0].id, "left").status_code == 200
+    stolen = intruder.post("/api/undo", json={"annotator": "ada"})  # same name, other browser
+    assert stolen.status_code == 409 and "in this browser session" in stolen.json()["error"]
+    assert db.round_labels(0)[0] == [0.0]
+    assert ada.post("/api/undo", json={"annotator": "ada"}).json()["undone"] == queries[0].id
+    cookie = ada.cookies.get(SESSION_COOKIE)
+    assert cookie and cookie not in db.export("csv") + db.export("jsonl")  # kept hashed
+
+
+def test_made_up_names_and_sessions_cannot_hold_every_query(setup):
+    """Measured before: 66 /api/next calls with made-up names blocked a labeller for 300 s."""
+    db, archive, client = setup
+    queries, _ = publish_round(db, archive, n=3)
+    for i in range(66):  # one browser, many names: it holds one lease at a time
+        assert client.get("/api/next", params={"annotator": f"bot{i}"}).status_code == 200
+    for i in range(66):  # new cookie-less sessions that never answer hold nothing firmly
+        fresh = TestClient(make_app(db, archive), base_url="http://localhost")
+        fresh.get("/api/next", params={"annotator": f"ghost{i}"})
+    real = TestClient(make_app(db, archive), base_url="http://localhost")
+    seen = set()
+    for _ in range(3):
+        query = real.get("/api/next", params={"annotator": "ada"}).json()["query"]
+        assert query is not None
+        seen.add(query["id"])
+        assert answer(real, query["id"], "right").status_code == 200
+    assert seen == {q.id for q in queries}
+
+
+def test_a_labeller_who_answered_keeps_the_query_they_are_shown(setup):
+    db, archive, _ = setup
+    publish_round(db, archive, n=2)
+    app = make_app(db, archive)
+    ada, bob = (TestClient(app, base_url="http://localhost") for _ in range(2))
+    first = ada.get("/api/next", params={"annotator": "ada"}).json()["query"]
+    assert answer(ada, first["id"]).status_code == 200
+    shown = ada.get("/api/next", params={"annotator": "ada"}).json()["query"]
+    assert bob.get("/api/next", params={"annotator": "bob"}).json()["query"] is None
+    assert answer(ada, shown["id"]).status_code == 200
+
+
+@pytest.mark.parametrize("query_id", [2**63, 10**30, -1, -(2**70)])
+def test_huge_or_negative_ids_are_4xx_not_500(setup, query_id):
+    """Measured before: OverflowError, a 500."""
+    db, archive, client = setup
+    publish_round(db, archive, n=1)
+    reply = answer(client, query_id)
+    assert reply.status_code == 404 and "unknown query" in reply.json()["error"]
+    assert client.get(f"/clips/{abs(query_id)}").status_code == 404
+
+
+def test_deeply_nested_json_is_a_400(setup):
+    """Measured before: RecursionError, a 500."""
+    _, _, client = setup
+    body = b"[" * 2000 + b"]" * 2000
+    reply = client.post("/api/answer", content=body, headers={"Content-Type": "application/json"})
+    assert reply.status_code == 400 and "nested" in reply.json()["error"]
+
+
+def test_every_reply_carries_nosniff_and_a_restrictive_csp(setup):
+    db, archive, client = setup
+    publish_round(db, archive, n=1)
+    page = client.get("/")
+    for reply in (page, client.get("/api/next?annotator=ada"), client.get("/clips/999")):
+        assert reply.headers["X-Content-Type-Options"] == "nosniff"
+        assert reply.headers["X-Frame-Options"] == "DENY"
+        assert reply.headers["Referrer-Policy"] == "no-referrer"
+    csp = dict(
+        part.strip().split(" ", 1) for part in page.headers["Content-Security-Policy"].split(";")
+    )
+    assert csp["default-src"] == "'none'" and csp["frame-ancestors"] == "'none'"
+    assert "unsafe-inline" not in page.headers["Content-Security-Policy"]
+    script = page.text.split("<script>")[1].split("</script>")[0]
+    digest = base64.b64encode(hashlib.sha256(script.encode()).digest()).decode()
+    assert csp["script-src"] == f"'sha256-{digest}'"  # the page's own script, nothing else
 
 
 def test_clips_are_found_by_query_id_only(setup):

@@ -76,7 +76,8 @@ def test_a_person_labels_the_recipe_s_queries_in_chromium(tmp_path):
             assert line, "the recipe ended without printing the labelling page's URL"
         url = line.split()[-1]
         browser = chromium()
-        browser.get(url + "?annotator=tester")
+        assert "?token=" in url  # drawn by default, printed in the URL
+        browser.get(url + "&annotator=tester")
         video = browser.find_element(By.ID, "clip")
         keys = [Keys.ARROW_RIGHT, "a", Keys.ARROW_UP]  # right, left, equal
         for i, key in enumerate(keys):

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.parse
 
 import httpx2
 import pytest
@@ -28,10 +29,17 @@ def make_pairs(n=3, steps=4):
     return TensorDict(segments=segments, batch_size=[n])
 
 
+def page_client(url: str) -> httpx2.Client:
+    """A client of the page's API at the printed URL (its token passed on as the page does)."""
+    parts = urllib.parse.urlsplit(url)
+    token = urllib.parse.parse_qs(parts.query).get("token", [""])[0]
+    headers = {"X-Label-Token": token} if token else {}
+    return httpx2.Client(base_url=f"{parts.scheme}://{parts.netloc}", headers=headers, timeout=10)
+
+
 def answer_over_http(url, choices, annotator="ada"):
     """A labeller: waits for each query, answers it through the page's API."""
-    base = url.rstrip("/")
-    with httpx2.Client(base_url=base, timeout=10) as client:
+    with page_client(url) as client:
         for choice in choices:
             while (
                 q := client.get("/api/next", params={"annotator": annotator}).json()["query"]
@@ -140,7 +148,7 @@ def test_killing_the_page_server_between_answers_loses_nothing(tmp_path):
         server.send_signal(signal.SIGKILL)  # no shutdown, no flush
         server.wait()
         server, url = start_page(tmp_path / "human", port)
-        with httpx2.Client(base_url=url.rstrip("/")) as client:
+        with page_client(url) as client:
             pending = client.get("/api/next", params={"annotator": "bob"}).json()
         assert pending["query"]["position"] == 1  # the unanswered ones are still shown
         answer_over_http(url, ["left", "equal"], annotator="bob")

@@ -27,7 +27,11 @@ def main(argv: list[str] | None = None) -> int:
     serve.add_argument("root", type=Path, help="the human teacher's directory of a run")
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8765)
-    serve.add_argument("--token", default=None, help="required when --host is not local")
+    serve.add_argument(
+        "--token",
+        default=None,
+        help="default: a random one, in the printed URL; '' for none (localhost only)",
+    )
     export = commands.add_parser("export", help="write every answer as CSV or JSON lines")
     export.add_argument("root", type=Path)
     export.add_argument("--format", choices=("csv", "jsonl"), default="csv")

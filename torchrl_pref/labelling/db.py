@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import sqlite3
@@ -36,14 +37,16 @@ CREATE TABLE IF NOT EXISTS answers (
     choice TEXT NOT NULL CHECK (choice IN ('left', 'right', 'equal', 'skip')),
     shown_at REAL,
     answered_at REAL NOT NULL,
-    undone_at REAL
+    undone_at REAL,
+    session TEXT NOT NULL DEFAULT ''
 );
 CREATE INDEX IF NOT EXISTS answers_by_query ON answers (query_id);
 CREATE TABLE IF NOT EXISTS leases (
     query_id INTEGER NOT NULL REFERENCES queries (id),
     annotator TEXT NOT NULL,
+    session TEXT NOT NULL DEFAULT '',
     expires REAL NOT NULL,
-    PRIMARY KEY (query_id, annotator)
+    PRIMARY KEY (query_id, annotator, session)
 );
 CREATE TABLE IF NOT EXISTS info (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 """
@@ -55,6 +58,15 @@ class AnswerError(ValueError):
     def __init__(self, message: str, status: int = 409) -> None:
         super().__init__(message)
         self.status = status
+
+
+#: Largest id SQLite stores (a signed 64-bit integer).
+MAX_ID = 2**63 - 1
+
+
+def session_key(session: str | None) -> str:
+    """What the database keeps of a browser session: a hash, never the cookie itself."""
+    return hashlib.sha256(session.encode()).hexdigest()[:32] if session else ""
 
 
 @dataclass(frozen=True)
@@ -90,6 +102,12 @@ class LabelDB:
     A query is offered to one labeller at a time (a lease of ``lease_s`` seconds)
     until it holds ``answers_needed`` answers from different labellers.
 
+    The page's calls carry a ``session`` (one per browser, issued by the server):
+    a session holds at most one lease, can only undo its own answers, and its
+    lease only keeps a query from others once the session has answered something
+    (so made-up names or sessions that never answer cannot block a labeller).
+    Calls without a session (Python, the CLI) lease and undo by annotator name.
+
     Args:
         path: the SQLite file (created with its tables if missing).
         lease_s: how long a shown query is kept for the labeller it was shown to.
@@ -117,7 +135,22 @@ class LabelDB:
         self._conn.execute("PRAGMA synchronous=FULL")
         self._conn.execute("PRAGMA busy_timeout=10000")
         self._conn.execute("PRAGMA foreign_keys=ON")
+        self._migrate()
         self._conn.executescript(_SCHEMA)
+
+    def _migrate(self) -> None:
+        """Databases written before sessions: add the column, recreate the (transient) leases."""
+        tables = {row[0] for row in self._conn.execute("SELECT name FROM sqlite_master")}
+        if "answers" in tables:
+            columns = {row[1] for row in self._conn.execute("PRAGMA table_info(answers)")}
+            if "session" not in columns:
+                self._conn.execute(
+                    "ALTER TABLE answers ADD COLUMN session TEXT NOT NULL DEFAULT ''"
+                )
+        if "leases" in tables:
+            columns = {row[1] for row in self._conn.execute("PRAGMA table_info(leases)")}
+            if "session" not in columns:
+                self._conn.execute("DROP TABLE leases")
 
     def close(self) -> None:
         self._conn.close()
@@ -171,6 +204,8 @@ class LabelDB:
         self._write("UPDATE queries SET closed = 1 WHERE round = ?", (round_index,))
 
     def query(self, query_id: int) -> Query | None:
+        if not 0 <= query_id <= MAX_ID:
+            return None
         rows = self._read(
             "SELECT id, round, position, length FROM queries WHERE id = ?", (query_id,)
         )
@@ -178,37 +213,62 @@ class LabelDB:
 
     # ------------------------------------------------------------------- answering
 
-    _OPEN_FOR = """
-        SELECT q.id, q.round, q.position, q.length FROM queries q
-        WHERE q.closed = 0
-          AND NOT EXISTS (SELECT 1 FROM answers a WHERE a.query_id = q.id
-                          AND a.annotator = :who AND a.undone_at IS NULL)
-          AND (SELECT COUNT(*) FROM answers a WHERE a.query_id = q.id AND a.undone_at IS NULL)
-            + (SELECT COUNT(*) FROM leases l WHERE l.query_id = q.id
-               AND l.annotator != :who AND l.expires > :now)
-            < q.answers_needed
-    """
+    # A lease is the requester's own, or another's that holds the query: unexpired and
+    # from a caller without sessions or a session that has answered something.
+    _MINE = (
+        "(CASE WHEN :session = '' THEN l.session = '' AND l.annotator = :who "
+        "ELSE l.session = :session END)"
+    )
+    _HOLDS = (
+        "l.expires > :now AND NOT " + _MINE + " AND (l.session = '' OR EXISTS "
+        "(SELECT 1 FROM answers s WHERE s.session = l.session))"
+    )
+    _OPEN_FOR = (
+        "SELECT q.id, q.round, q.position, q.length FROM queries q WHERE q.closed = 0 "
+        "AND NOT EXISTS (SELECT 1 FROM answers a WHERE a.query_id = q.id "
+        "AND a.annotator = :who AND a.undone_at IS NULL) "
+        "AND (SELECT COUNT(*) FROM answers a WHERE a.query_id = q.id AND a.undone_at IS NULL) "
+        "+ (SELECT COUNT(*) FROM leases l WHERE l.query_id = q.id AND " + _HOLDS + ") "
+        "< q.answers_needed "
+        # one already leased to this labeller first (a reload shows the same query; then
+        # one leased to their name in another browser), then one nobody else is looking at
+        "ORDER BY (SELECT COUNT(*) FROM leases l WHERE l.query_id = q.id AND l.expires > :now "
+        "AND " + _MINE + ") DESC, (SELECT COUNT(*) FROM leases l WHERE l.query_id = q.id "
+        "AND l.expires > :now AND l.annotator = :who) DESC, (SELECT COUNT(*) FROM leases l "
+        "WHERE l.query_id = q.id AND l.expires > :now) ASC, q.id LIMIT 1"
+    )
 
-    def next_query(self, annotator: str) -> Query | None:
-        """The query to show ``annotator`` next (leased to them), or None."""
-        now = time.time()
+    def next_query(self, annotator: str, session: str | None = None) -> Query | None:
+        """The query to show ``annotator`` next (leased to them), or None.
+
+        Args:
+            annotator: the labeller's name.
+            session: the browser session asking (see the class); it then holds
+                this lease and no other.
+        """
+        now, key = time.time(), session_key(session)
         with self._lock:
             row = self._conn.execute(
-                # one already leased to this labeller first (a reload shows the same query)
-                self._OPEN_FOR + " ORDER BY (SELECT COUNT(*) FROM leases l WHERE l.query_id = q.id"
-                " AND l.annotator = :who AND l.expires > :now) DESC, q.id LIMIT 1",
-                {"who": annotator, "now": now},
+                self._OPEN_FOR, {"who": annotator, "now": now, "session": key}
             ).fetchone()
             if row is None:
                 return None
+            if key:
+                self._conn.execute("DELETE FROM leases WHERE session = ?", (key,))
             self._conn.execute(
-                "INSERT OR REPLACE INTO leases (query_id, annotator, expires) VALUES (?, ?, ?)",
-                (row[0], annotator, now + self.lease_s),
+                "INSERT OR REPLACE INTO leases (query_id, annotator, session, expires) "
+                "VALUES (?, ?, ?, ?)",
+                (row[0], annotator, key, now + self.lease_s),
             )
         return Query(*row)
 
     def answer(
-        self, query_id: int, annotator: str, choice: str, shown_at: float | None = None
+        self,
+        query_id: int,
+        annotator: str,
+        choice: str,
+        shown_at: float | None = None,
+        session: str | None = None,
     ) -> int:
         """Commit an answer; returns its id once it is on disk.
 
@@ -221,7 +281,9 @@ class LabelDB:
             raise AnswerError(f"choice must be one of {sorted(CHOICES)}, got {choice!r}.", 400)
         if not annotator or len(annotator) > 64:
             raise AnswerError("annotator must be a name of 1 to 64 characters.", 400)
-        now = time.time()
+        if not 0 <= query_id <= MAX_ID:
+            raise AnswerError(f"unknown query {query_id}.", 404)
+        now, key = time.time(), session_key(session)
         with self._lock:
             self._conn.execute("BEGIN IMMEDIATE")
             try:
@@ -242,12 +304,13 @@ class LabelDB:
                 if active >= row[1]:
                     raise AnswerError(f"query {query_id} already has all its answers.")
                 cursor = self._conn.execute(
-                    "INSERT INTO answers (query_id, annotator, choice, shown_at, answered_at) "
-                    "VALUES (?, ?, ?, ?, ?)",
-                    (query_id, annotator, choice, shown_at, now),
+                    "INSERT INTO answers (query_id, annotator, choice, shown_at, answered_at, "
+                    "session) VALUES (?, ?, ?, ?, ?, ?)",
+                    (query_id, annotator, choice, shown_at, now, key),
                 )
                 self._conn.execute(
-                    "DELETE FROM leases WHERE query_id = ? AND annotator = ?", (query_id, annotator)
+                    "DELETE FROM leases WHERE query_id = ? AND annotator = ? AND session = ?",
+                    (query_id, annotator, key),
                 )
                 self._conn.execute("COMMIT")
             except BaseException:
@@ -255,24 +318,33 @@ class LabelDB:
                 raise
         return cursor.lastrowid
 
-    def undo(self, annotator: str) -> int:
-        """Take back ``annotator``'s last answer to a query still open; returns the query id."""
-        now = time.time()
+    def undo(self, annotator: str, session: str | None = None) -> int:
+        """Take back ``annotator``'s last answer to a query still open; returns the query id.
+
+        With a ``session``, only an answer given in that session can be taken back.
+        """
+        now, key = time.time(), session_key(session)
         with self._lock:
             self._conn.execute("BEGIN IMMEDIATE")
             try:
                 row = self._conn.execute(
                     "SELECT a.id, a.query_id FROM answers a JOIN queries q ON q.id = a.query_id "
                     "WHERE a.annotator = ? AND a.undone_at IS NULL AND q.closed = 0 "
-                    "ORDER BY a.id DESC LIMIT 1",
-                    (annotator,),
+                    "AND (? = '' OR a.session = ?) ORDER BY a.id DESC LIMIT 1",
+                    (annotator, key, key),
                 ).fetchone()
                 if row is None:
-                    raise AnswerError(f"{annotator!r} has no answer to an open query to undo.")
+                    where = " in this browser session" if key else ""
+                    raise AnswerError(
+                        f"{annotator!r} has no answer to an open query to undo{where}."
+                    )
                 self._conn.execute("UPDATE answers SET undone_at = ? WHERE id = ?", (now, row[0]))
+                if key:
+                    self._conn.execute("DELETE FROM leases WHERE session = ?", (key,))
                 self._conn.execute(
-                    "INSERT OR REPLACE INTO leases (query_id, annotator, expires) VALUES (?, ?, ?)",
-                    (row[1], annotator, now + self.lease_s),
+                    "INSERT OR REPLACE INTO leases (query_id, annotator, session, expires) "
+                    "VALUES (?, ?, ?, ?)",
+                    (row[1], annotator, key, now + self.lease_s),
                 )
                 self._conn.execute("COMMIT")
             except BaseException:

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import hmac
 import json
+import re
+import secrets
 import socket
 import threading
 import time
+from collections.abc import Sequence
 from importlib import resources
 
 from starlette.applications import Starlette
@@ -17,33 +22,112 @@ from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Respon
 from starlette.routing import Route
 
 from torchrl_pref.labelling.clips import QueryArchive
-from torchrl_pref.labelling.db import AnswerError, LabelDB
+from torchrl_pref.labelling.db import MAX_ID, AnswerError, LabelDB
 
 #: Largest request body accepted (an answer is ~100 bytes).
 MAX_BODY_BYTES = 4096
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+#: The cookie naming a browser's labelling session (see :class:`LabelDB`).
+SESSION_COOKIE = "label_session"
+_SESSION_FORMAT = re.compile(r"[A-Za-z0-9_-]{20,64}")
+_SAFE_METHODS = ("GET", "HEAD", "OPTIONS")
 
 
 def _error(message: str, status: int) -> JSONResponse:
     return JSONResponse({"error": message}, status_code=status)
 
 
+def _host_name(host_header: str) -> str:
+    """``localhost`` of ``localhost:8765``, ``::1`` of ``[::1]:8765``."""
+    if host_header.startswith("["):
+        return host_header[1 : host_header.find("]")]
+    return host_header.rsplit(":", 1)[0] if host_header.count(":") == 1 else host_header
+
+
+def _inline_hashes(page: str, tag: str) -> list[str]:
+    blocks = re.findall(rf"<{tag}>(.*?)</{tag}>", page, flags=re.S)
+    return [
+        "'sha256-" + base64.b64encode(hashlib.sha256(b.encode()).digest()).decode() + "'"
+        for b in blocks
+    ]
+
+
+def content_security_policy(page: str) -> str:
+    """The page's CSP: its own inline script and style (by hash), media and API, nothing else."""
+    return (
+        "default-src 'none'; "
+        f"script-src {' '.join(_inline_hashes(page, 'script'))}; "
+        f"style-src {' '.join(_inline_hashes(page, 'style'))}; "
+        "media-src 'self'; connect-src 'self'; img-src 'self'; "
+        "base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
+    )
+
+
 class _Guard(BaseHTTPMiddleware):
-    """Bounds request sizes and, when a token is set, refuses requests without it."""
+    """What every request passes before the app sees it, and the headers every answer gets.
 
-    def __init__(self, app, token: str | None) -> None:
+    * a body of at most ``MAX_BODY_BYTES``;
+    * the token, when set;
+    * a ``Host`` among ``allowed_hosts`` (DNS rebinding: a foreign site resolving
+      its name to 127.0.0.1 sends its own name);
+    * for state-changing methods: no foreign ``Origin`` or cross-site
+      ``Sec-Fetch-Site``, and a JSON content type (which a cross-site form or
+      ``text/plain`` fetch cannot send without a CORS preflight, never granted);
+    * a session cookie, issued when missing (HttpOnly, SameSite=Strict).
+    """
+
+    def __init__(self, app, token: str | None, allowed_hosts, csp: str) -> None:
         super().__init__(app)
-        self.token = token
+        self.token, self.csp = token, csp
+        self.allowed_hosts = None if allowed_hosts is None else set(allowed_hosts)
 
-    async def dispatch(self, request: Request, call_next) -> Response:
+    def _refusal(self, request: Request) -> Response | None:
         length = request.headers.get("content-length")
         if length is not None and (not length.isdigit() or int(length) > MAX_BODY_BYTES):
             return _error(f"request body over {MAX_BODY_BYTES} bytes.", 413)
+        if self.allowed_hosts is not None:
+            host = _host_name(request.headers.get("host", ""))
+            if host not in self.allowed_hosts:
+                return _error(
+                    f"Host {host!r} is not one this page is served as "
+                    f"({', '.join(sorted(self.allowed_hosts))}).",
+                    403,
+                )
         if self.token is not None:
             given = request.headers.get("x-label-token") or request.query_params.get("token", "")
             if not hmac.compare_digest(given.encode(), self.token.encode()):
                 return _error("missing or wrong token (add ?token=... to the URL).", 403)
-        return await call_next(request)
+        if request.method not in _SAFE_METHODS:
+            origin = request.headers.get("origin")
+            own = {f"{scheme}://{request.headers.get('host', '')}" for scheme in ("http", "https")}
+            if origin is not None and origin not in own:
+                return _error(f"cross-site request from Origin {origin!r} refused.", 403)
+            if request.headers.get("sec-fetch-site", "same-origin") not in ("same-origin", "none"):
+                return _error("cross-site request refused (Sec-Fetch-Site).", 403)
+            media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+            if media != "application/json":
+                return _error(f"Content-Type must be application/json, got {media!r}.", 415)
+        return None
+
+    async def dispatch(self, request: Request, call_next) -> Response:
+        response = self._refusal(request)
+        if response is None:
+            session = request.cookies.get(SESSION_COOKIE, "")
+            issued = not _SESSION_FORMAT.fullmatch(session)
+            if issued:
+                session = secrets.token_urlsafe(24)
+            request.state.session = session
+            response = await call_next(request)
+            if issued:
+                response.set_cookie(
+                    SESSION_COOKIE, session, httponly=True, samesite="strict", path="/"
+                )
+        response.headers["X-Content-Type-Options"] = "nosniff"
+        response.headers["Content-Security-Policy"] = self.csp
+        response.headers["X-Frame-Options"] = "DENY"
+        response.headers["Referrer-Policy"] = "no-referrer"  # the URL may carry the token
+        response.headers["Cache-Control"] = "no-store"
+        return response
 
 
 async def _json_body(request: Request) -> dict:
@@ -56,9 +140,19 @@ async def _json_body(request: Request) -> dict:
         data = json.loads(body or b"{}")
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise AnswerError(f"the body is not JSON: {err}.", 400) from err
+    except RecursionError as err:
+        raise AnswerError("the body is nested too deeply.", 400) from err
     if not isinstance(data, dict):
         raise AnswerError("the body must be a JSON object.", 400)
     return data
+
+
+def _query_id(value) -> int:
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise AnswerError("query_id must be an integer.", 400)
+    if not 0 <= value <= MAX_ID:
+        raise AnswerError(f"unknown query {value}.", 404)
+    return value
 
 
 def _annotator(value) -> str:
@@ -67,7 +161,12 @@ def _annotator(value) -> str:
     return value.strip()
 
 
-def make_app(db: LabelDB, archive: QueryArchive, token: str | None = None) -> Starlette:
+def make_app(
+    db: LabelDB,
+    archive: QueryArchive,
+    token: str | None = None,
+    allowed_hosts: Sequence[str] | None = LOCAL_HOSTS,
+) -> Starlette:
     """The labelling app: ``/`` (the page), ``/api/*`` (JSON), ``/clips/{id}`` (mp4).
 
     Args:
@@ -75,13 +174,16 @@ def make_app(db: LabelDB, archive: QueryArchive, token: str | None = None) -> St
         archive: the queries' frames and clips.
         token: when set, every request must carry it (``?token=`` or the
             ``X-Label-Token`` header).
+        allowed_hosts: the names the page may be asked for in ``Host``
+            (localhost by default); None accepts any (behind a token).
 
     Examples:
         >>> import tempfile
         >>> from starlette.testclient import TestClient
         >>> root = tempfile.mkdtemp()
         >>> app = make_app(LabelDB(root + "/labels.sqlite"), QueryArchive(root))
-        >>> TestClient(app).get("/api/next", params={"annotator": "ada"}).json()["query"] is None
+        >>> client = TestClient(app, base_url="http://localhost")
+        >>> client.get("/api/next", params={"annotator": "ada"}).json()["query"] is None
         True
     """
     page = resources.files("torchrl_pref.labelling").joinpath("page.html").read_text()
@@ -97,7 +199,8 @@ def make_app(db: LabelDB, archive: QueryArchive, token: str | None = None) -> St
         }
 
     async def next_query(request: Request) -> Response:
-        query = db.next_query(_annotator(request.query_params.get("annotator")))
+        who = _annotator(request.query_params.get("annotator"))
+        query = db.next_query(who, session=request.state.session)
         body = state()
         body["query"] = None
         if query is not None:
@@ -106,21 +209,20 @@ def make_app(db: LabelDB, archive: QueryArchive, token: str | None = None) -> St
 
     async def answer(request: Request) -> Response:
         data = await _json_body(request)
-        query_id = data.get("query_id")
-        if not isinstance(query_id, int) or isinstance(query_id, bool):
-            raise AnswerError("query_id must be an integer.", 400)
+        query_id = _query_id(data.get("query_id"))
         shown_at = data.get("shown_at")
         if shown_at is not None and not isinstance(shown_at, int | float):
             raise AnswerError("shown_at must be a number (seconds since the epoch).", 400)
         choice = data.get("choice")
         if not isinstance(choice, str):
             raise AnswerError("choice must be a string.", 400)
-        answer_id = db.answer(query_id, _annotator(data.get("annotator")), choice, shown_at)
+        who = _annotator(data.get("annotator"))
+        answer_id = db.answer(query_id, who, choice, shown_at, session=request.state.session)
         return JSONResponse({"saved": True, "answer_id": answer_id, **state()})
 
     async def undo(request: Request) -> Response:
         data = await _json_body(request)
-        query_id = db.undo(_annotator(data.get("annotator")))
+        query_id = db.undo(_annotator(data.get("annotator")), session=request.state.session)
         return JSONResponse({"undone": query_id, **state()})
 
     async def clip(request: Request) -> Response:
@@ -149,7 +251,11 @@ def make_app(db: LabelDB, archive: QueryArchive, token: str | None = None) -> St
             Route("/api/export", export),
             Route("/clips/{query_id:int}", clip),
         ],
-        middleware=[Middleware(_Guard, token=token)],
+        middleware=[
+            Middleware(
+                _Guard, token=token, allowed_hosts=allowed_hosts, csp=content_security_policy(page)
+            )
+        ],
         exception_handlers={AnswerError: refused},
     )
 
@@ -162,7 +268,11 @@ class LabelServer:
         archive: the queries' frames and clips.
         host: address to bind; anything but localhost requires a ``token``.
         port: port to bind; 0 picks a free one (see ``url``).
-        token: the token every request must carry (see :func:`make_app`).
+        token: the token every request must carry (see :func:`make_app`). None
+            (the default) draws one, as Jupyter does; ``url`` carries it. ``""``
+            serves without a token, on localhost only.
+        allowed_hosts: the ``Host`` names accepted; defaults to localhost's when
+            bound to localhost, to any name (the token guards it) otherwise.
 
     Examples:
         >>> import tempfile, urllib.request
@@ -180,15 +290,20 @@ class LabelServer:
         host: str = "127.0.0.1",
         port: int = 8765,
         token: str | None = None,
+        allowed_hosts: Sequence[str] | None = None,
     ) -> None:
-        if host not in LOCAL_HOSTS and not token:
+        local = host in LOCAL_HOSTS
+        if token == "" and not local:
             raise ValueError(
                 f"binding the labelling page to host={host!r} exposes it beyond this machine: "
-                "set a token (teacher.token=... or --token)."
+                "it needs a token (leave teacher.token / --token unset to draw one)."
             )
+        token = secrets.token_urlsafe(16) if token is None else token or None
+        if allowed_hosts is None and local:
+            allowed_hosts = LOCAL_HOSTS
         import uvicorn
 
-        self.app = make_app(db, archive, token=token)
+        self.app = make_app(db, archive, token=token, allowed_hosts=allowed_hosts)
         self.host, self.token = host, token
         self._socket = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
         self._socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)

@@ -31,7 +31,8 @@ class HumanTeacher(Teacher):
         answers_per_query: people who answer each query.
         host: address the page is served on (see ``LabelServer``).
         port: its port; 0 picks a free one (``url`` tells which).
-        token: required by every request when set (needed beyond localhost).
+        token: the token every request must carry; None draws one (printed in
+            ``url``), "" serves without one on localhost only (see ``LabelServer``).
         serve: False serves nothing: answers come from a page served by another
             process (``python -m torchrl_pref.labelling serve``).
         poll_s: how often the database is read while waiting.
