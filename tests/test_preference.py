@@ -257,6 +257,19 @@ class TestPreferenceLoss:
         [
             (lambda td: td.exclude("label"), KeyError, "label"),
             (lambda td: td.set("label", torch.tensor([0.0, 2.0, 0.5])), ValueError, r"\[0, 1\]"),
+            (
+                lambda td: td.set("label", torch.tensor([0.0, float("nan"), 0.5])),
+                ValueError,
+                r"finite .*pairs at \[\[1\]\]",
+            ),
+            (lambda td: td.set("label", torch.rand(3, 2)), ValueError, "'label' must have shape"),
+            (lambda td: td[:0], ValueError, "no steps or no pairs"),
+            (lambda td: td.set("segments", td["segments"][:, :, :0]), ValueError, "no steps"),
+            (
+                lambda td: td.set("segments", torch.stack([td["segments"]] * 3, 1)[:, :, 0]),
+                ValueError,
+                r"\[\*B, 2, T\]",
+            ),
             (lambda td: td.exclude("segments"), KeyError, "segments"),
             (lambda td: td.exclude(("segments", "action")), KeyError, "action"),
         ],

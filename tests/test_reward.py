@@ -100,6 +100,30 @@ class TestRewardEnsemble:
             RewardEnsemble((3, 48, 48), encoder="resnet")
         with pytest.raises(ValueError, match="precision"):
             RewardEnsemble((3, 48, 48), precision="float16")
+        with pytest.raises(ValueError, match="action_dim must be >= 0"):
+            RewardEnsemble((3, 48, 48), action_dim=-1)
+        with pytest.raises(ValueError, match="num_members must be >= 1"):
+            RewardEnsemble((3, 48, 48), num_members=0)
+        with pytest.raises(ValueError, match=r"\(C, H, W\) of sizes >= 1"):
+            RewardEnsemble((3, 0, 48))
+
+    @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+    def test_non_finite_float_frames_are_refused(self, bad):
+        ens = RewardEnsemble((3, 48, 48), num_members=1, precision="float32")
+        x = frames(2).float() / 255
+        x[1, 0, 5, 5] = bad
+        with pytest.raises(ValueError, match="non-finite"):
+            ens(x)
+
+    @pytest.mark.parametrize("dtype", [torch.float64, torch.float16, torch.bfloat16])
+    def test_float_frames_of_any_precision_are_computed_in_float32(self, dtype):
+        ens = RewardEnsemble((3, 48, 48), num_members=1, precision="float32")
+        x = frames(2).float() / 255
+        expected = ens(x)
+        got = ens(x.to(dtype))
+        assert got.dtype == torch.float32
+        tolerance = 1e-5 if dtype == torch.float64 else 5e-2
+        assert torch.allclose(got, expected, atol=tolerance)
 
     @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
     def test_cuda(self):

@@ -185,8 +185,10 @@ class RewardEnsemble(nn.Module):
             flat = flat.contiguous(memory_format=torch.channels_last)
         if flat.dtype == torch.uint8:
             dtype = torch.bfloat16 if self.precision == "bfloat16" else torch.float32
-            flat = flat.to(dtype).mul_(1.0 / 255.0)
-        return flat
+            return flat.to(dtype).mul_(1.0 / 255.0)
+        if not torch.isfinite(flat).all():
+            raise ValueError("frames hold non-finite values (NaN or inf): refused, not rewarded.")
+        return flat.to(torch.float32)  # float64, float16 or bfloat16: the weights' dtype
 
     def _autocast(self, device: torch.device):
         if self.precision == "bfloat16":
@@ -202,7 +204,8 @@ class RewardEnsemble(nn.Module):
         """Per-member rewards ``[*B, E]`` (or ``[*B, len(members)]``).
 
         Args:
-            frames: ``[*B, C, H, W]`` uint8 or float.
+            frames: ``[*B, C, H, W]`` uint8 (scaled by 1/255) or float (finite, computed
+                in float32).
             action: ``[*B, A]``, required when ``action_dim > 0``.
             members: evaluate only these members (default: all).
         """

@@ -256,8 +256,13 @@ class PreferenceLoss(LossModule):
                 f"'{keys.label}' must have shape {tuple(batch)}, got {tuple(label.shape)}."
             )
         label = label.float()
-        if ((label < 0) | (label > 1)).any() or not torch.isfinite(label).all():
-            raise ValueError(f"'{keys.label}' must lie in [0, 1] (P[segment 1 preferred]).")
+        bad = ~torch.isfinite(label) | (label < 0) | (label > 1)
+        if bad.any():
+            positions = bad.nonzero().tolist()
+            raise ValueError(
+                f"'{keys.label}' must be finite and lie in [0, 1] (P[segment 1 preferred]); "
+                f"pairs at {positions[:8]} have {label[bad][:8].tolist()}."
+            )
         return segments, label, each
 
     def _reduce(self, values: torch.Tensor) -> torch.Tensor:
