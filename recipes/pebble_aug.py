@@ -199,7 +199,9 @@ def main(cfg: DictConfig) -> None:
     run_dir.mkdir(parents=True, exist_ok=True)
 
     # ---------------------------------------------------------------- build
-    train_env, eval_env = make_environment(cfg), make_environment(cfg, seed_offset=1000)
+    train_env = make_environment(cfg)
+    # a state policy reads no frame: its evaluation renders none
+    eval_env = make_environment(cfg, seed_offset=1000, pixels=cfg.policy.obs == "pixels")
     policy, actor, qvalue, encoder = make_sac_agent(cfg, train_env)
     entropy_encoder = make_entropy_encoder(cfg, train_env)
     entropy_key = ("next", "observation") if encoder is None else ("next", "entropy_features")

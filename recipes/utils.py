@@ -42,13 +42,15 @@ from torchrl_pref.integrity import MANIFEST, IntegrityError, verify_manifest, wr
 # ----------------------------------------------------------------------------- envs
 
 
-def make_environment(cfg: DictConfig, seed_offset: int = 0):
+def make_environment(cfg: DictConfig, seed_offset: int = 0, pixels: bool = True):
     """A training (or, with another seed offset, evaluation) env of the configured domain.
 
     ``RewardSum`` keeps each episode's true return (``episode_reward``); a reset that
     no ``done`` preceded (the switch from seed actions to the policy) starts it anew.
+    ``pixels=False`` renders nothing (an evaluation env of a state policy).
     """
     env = make_env(
+        pixels=pixels,
         cfg.env.domain,
         seed=cfg.seed + seed_offset,
         size=cfg.env.size,

@@ -70,15 +70,15 @@ def seed_everything(seed: int) -> None:
     np.random.seed(seed)  # noqa: NPY002  (gymnasium and dm_control draw from it)
 
 
-def _mountaincar(seed: int, size: int) -> EnvBase:
+def _mountaincar(seed: int, size: int, pixels: bool = True) -> EnvBase:
     from torchrl.envs import GymEnv
 
-    env = GymEnv("MountainCarContinuous-v0", from_pixels=True, pixels_only=False)
+    env = GymEnv("MountainCarContinuous-v0", from_pixels=pixels, pixels_only=False)
     env.set_seed(seed)
     return env
 
 
-def _quadruped_walk(seed: int, size: int, fast_render: bool) -> EnvBase:
+def _quadruped_walk(seed: int, size: int, fast_render: bool, pixels: bool = True) -> EnvBase:
     from dm_control import suite
     from torchrl.envs import DMControlWrapper
 
@@ -102,7 +102,7 @@ def _quadruped_walk(seed: int, size: int, fast_render: bool) -> EnvBase:
     # DMControlEnv renders a fixed 240x320: the wrapper takes the render size.
     return FreeingDMControlWrapper(
         base,
-        from_pixels=True,
+        from_pixels=pixels,
         pixels_only=False,
         render_kwargs={"height": size, "width": size},
         camera_id=2,  # the tracking view; 0 is far away, 1 too close
@@ -173,7 +173,7 @@ def _metaworld_fixes(env, size: int, camera: str = "corner", info_keys=("success
     return MetaWorldFixes(env)
 
 
-def _sweep_into(seed: int, size: int, fast_render: bool) -> EnvBase:
+def _sweep_into(seed: int, size: int, fast_render: bool, pixels: bool = True) -> EnvBase:
     import gymnasium as gym
     import metaworld  # noqa: F401  (registers Meta-World/MT1)
     from torchrl.envs import GymWrapper
@@ -195,7 +195,7 @@ def _sweep_into(seed: int, size: int, fast_render: bool) -> EnvBase:
     wrapped.observation_space = gym.spaces.Box(
         -np.inf, np.inf, raw.observation_space.shape, np.float64
     )
-    env = GymWrapper(wrapped, from_pixels=True, pixels_only=False)
+    env = GymWrapper(wrapped, from_pixels=pixels, pixels_only=False)
     reader = default_info_dict_reader(
         ["success"], spec={"success": Unbounded((1,), dtype=torch.float32)}
     )
@@ -212,6 +212,7 @@ def make_env(
     frame_stack: int = 1,
     fast_render: bool = True,
     device: str | torch.device = "cpu",
+    pixels: bool = True,
 ) -> TransformedEnv:
     """One of the paper's domains on pixels, with the state, as a TorchRL env.
 
@@ -225,6 +226,8 @@ def make_env(
         frame_stack: frames stacked along channels (``C = frame_stack * channels``).
         fast_render: MuJoCo shadows and anti-aliasing off (the two MuJoCo domains).
         device: device of the output tensordicts.
+        pixels: False renders nothing (``observation`` only): an evaluation env of
+            a state policy, whose frames nobody reads.
 
     Examples:
         >>> env = make_env("mountaincar", seed=0)
@@ -243,15 +246,20 @@ def make_env(
     seed_everything(seed)
     transforms = []
     if domain == "mountaincar":
-        base = _mountaincar(seed, size)
+        base = _mountaincar(seed, size, pixels)
     elif domain == "quadruped_walk":
-        base = _quadruped_walk(seed, size, fast_render)
+        base = _quadruped_walk(seed, size, fast_render, pixels)
         state_keys = [k for k in base.observation_spec if k != "pixels"]
         transforms.append(CatTensors(in_keys=state_keys, out_key="observation"))
     else:
-        base = _sweep_into(seed, size, fast_render)
+        base = _sweep_into(seed, size, fast_render, pixels)
+    if pixels:
+        transforms.append(
+            PrepareFrames(size=size, grayscale=grayscale, flip=domain == "sweep_into")
+        )
+    elif frame_stack > 1:
+        raise ValueError("frame_stack stacks frames: it needs pixels=True.")
     transforms += [
-        PrepareFrames(size=size, grayscale=grayscale, flip=domain == "sweep_into"),
         DoubleToFloat(),
         InitTracker(),
         StepCounter(),  # the wrapped envs enforce their own time limits
