@@ -103,9 +103,19 @@ class RunState:
             setattr(self, name, value)
 
 
-def heldout_scores(cfg, store, ensemble) -> dict[str, float]:
-    """``reward/heldout_*``: ``torchrl_pref.reward_scores`` on fresh pairs of the store."""
-    pairs = store.sample_pairs(cfg.reward.heldout_pairs, cfg.pebble.segment)
+def heldout_scores(cfg, store, ensemble, round_index: int) -> dict[str, float]:
+    """``reward/heldout_*``: ``torchrl_pref.reward_scores`` on pairs of held-out episodes.
+
+    The episodes never gave a query (``reward.heldout_every``); the pairs come from their
+    own generator, so scoring leaves the run's random streams alone.
+    """
+    split = "heldout" if cfg.reward.heldout_every else "all"
+    generator = torch.Generator().manual_seed(cfg.seed * 1000 + round_index)
+    try:
+        pairs = store.sample_pairs(cfg.reward.heldout_pairs, cfg.pebble.segment, generator, split)
+    except ValueError as err:  # no held-out episode long enough yet
+        print(f"no held-out reward scores this round: {err}")
+        return {}
     scores = reward_scores(ensemble, pairs)
     return {f"reward/heldout_{k}": v for k, v in scores.items() if not math.isnan(v)}
 
@@ -314,7 +324,7 @@ def main(cfg: DictConfig) -> None:
                 state.reward_train_s += result.metrics.get("time/reward_train", 0.0)
                 save_query_clips(cfg, result.queries, round_.rounds - 1, logger)
                 if len(buffer):
-                    state.reward_heldout = heldout_scores(cfg, store, ensemble)
+                    state.reward_heldout = heldout_scores(cfg, store, ensemble, round_.rounds)
                     metrics.update(state.reward_heldout)
                     seconds, state.reward_stats = relabel(
                         rb, store, ensemble, pixels_key="pixels", normalise=cfg.reward.normalise

@@ -123,6 +123,12 @@ def validate_config(cfg: DictConfig) -> None:
         raise ValueError(
             f"reward.stop_accuracy must be > 0 or null, got {cfg.reward.stop_accuracy!r}."
         )
+    every = cfg.reward.heldout_every
+    if not isinstance(every, int) or isinstance(every, bool) or every < 0 or every == 1:
+        raise ValueError(
+            f"reward.heldout_every must be 0 (no held-out episodes) or an integer >= 2, "
+            f"got {every!r}."
+        )
     reward_frame(cfg)
 
 
@@ -426,7 +432,12 @@ def make_preference_round(
 
 
 def make_trajectory_store(cfg: DictConfig) -> TrajectoryStore:
-    return TrajectoryStore(capacity=cfg.replay_buffer.size)
+    """Episodes for queries; every ``reward.heldout_every``-th is set aside for the scores."""
+    return TrajectoryStore(
+        capacity=cfg.replay_buffer.size,
+        holdout_every=cfg.reward.heldout_every,
+        holdout_offset=cfg.seed,
+    )
 
 
 def make_preference_buffer(cfg: DictConfig) -> PreferenceBuffer:

@@ -110,6 +110,7 @@ def tiny_cfg(**changes):
         ("reward.lr", 0.0, r"reward\.lr"),
         ("env.domain", "pong", r"env\.domain"),
         ("reward.frame", "during", r"reward\.frame"),
+        ("reward.heldout_every", 1, r"reward\.heldout_every must be 0"),
     ],
 )
 def test_bad_config_values_are_refused_naming_the_key(key, value, match):

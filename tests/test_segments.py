@@ -134,3 +134,26 @@ def test_dumps_loads_roundtrip(tmp_path):
     assert torch.equal(restored.sample_segments(50, length=15, generator=gen)["t"], a["t"])
     with pytest.raises(ValueError, match="capacity 100, not 50"):
         TrajectoryStore(capacity=50).loads(tmp_path / "store")
+
+
+def test_held_out_episodes_never_give_query_segments():
+    store = TrajectoryStore(capacity=10_000, holdout_every=5, holdout_offset=2)
+    store.extend(episodes([40] * 20))
+    held = {e for e in range(20) if store.is_heldout(e)}
+    assert held == {3, 8, 13, 18}  # (e + 2) % 5 == 0: one episode in five
+    gen = torch.Generator().manual_seed(0)
+    train = store.sample_pairs(500, 10, gen)["segments", "episode"].unique().tolist()
+    heldout = store.sample_pairs(200, 10, gen, split="heldout")["segments", "episode"]
+    assert set(train) == set(range(20)) - held  # queries: every other episode, none held out
+    assert set(heldout.unique().tolist()) == held
+    both = store.sample_segments(2000, 10, gen, split="all")["episode"].unique().tolist()
+    assert set(both) == set(range(20))
+    with pytest.raises(ValueError, match="split"):
+        store.sample_segments(1, 10, split="test")
+    with pytest.raises(ValueError, match="held-out episode holds a segment of length 50"):
+        store.sample_segments(1, 50, split="heldout")
+    with pytest.raises(ValueError, match="holdout_every"):
+        TrajectoryStore(capacity=10, holdout_every=1)
+    plain = TrajectoryStore(capacity=1000)
+    plain.extend(episodes([20] * 3))
+    assert not any(plain.is_heldout(e) for e in range(3))

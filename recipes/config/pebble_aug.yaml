@@ -70,7 +70,8 @@ reward:
   stop_accuracy: 0.97        # B-Pref stops a round's training past this training accuracy
   sampling: permutation      # each member its own order per epoch (B-Pref) | bootstrap
   batch_pairs: 128
-  heldout_pairs: 256         # fresh pairs scored against the true reward after each round
+  heldout_pairs: 256         # pairs scored against the true reward after each round...
+  heldout_every: 5           # ...drawn from every 5th episode, never a query (0: any episode)
 
 
 eval:

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, Storage
+
+Split = Literal["train", "heldout", "all"]
+SPLITS = ("train", "heldout", "all")
 
 
 @dataclass
@@ -44,6 +48,12 @@ class TrajectoryStore:
     than ``length`` stored steps are skipped. ``SliceSampler`` draws uniform starts,
     so it is not used here.
 
+    **Held-out episodes.** With ``holdout_every=k``, every ``k``-th episode
+    (episode ids ``e`` with ``(e + holdout_offset) % k == 0``, a rule seeded by
+    the offset) is set aside: segments for queries (``split="train"``, the
+    default) never come from it, and ``split="heldout"`` draws only from such
+    episodes, so a learned reward is scored on episodes that never became queries.
+
     Args:
         capacity: steps kept; the oldest are overwritten first.
         storage: ``"memory"`` (default), ``"memmap"``, or a TorchRL ``Storage``.
@@ -51,6 +61,8 @@ class TrajectoryStore:
         init_key: flag marking an episode's first step.
         done_key: flag marking an episode's last step.
         device: where the memory storage lives.
+        holdout_every: set every ``k``-th episode aside (0: none).
+        holdout_offset: which residue is held out (e.g. the run's seed).
 
     Examples:
         >>> import torch
@@ -74,9 +86,16 @@ class TrajectoryStore:
         init_key: NestedKey = "is_init",
         done_key: NestedKey = ("next", "done"),
         device: str | torch.device = "cpu",
+        holdout_every: int = 0,
+        holdout_offset: int = 0,
     ) -> None:
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}.")
+        if holdout_every < 0 or holdout_every == 1:
+            raise ValueError(
+                f"holdout_every must be 0 (none) or >= 2 (one episode in k), got {holdout_every}."
+            )
+        self.holdout_every, self.holdout_offset = holdout_every, holdout_offset
         if isinstance(storage, Storage):
             self.storage = storage
         elif storage == "memory":
@@ -195,10 +214,21 @@ class TrajectoryStore:
         self._stream_done = meta["stream_done"]
         self._next_episode = meta["next_episode"]
 
-    def _valid_episodes(self, length: int) -> tuple[list[torch.Tensor], torch.Tensor]:
+    def is_heldout(self, episode: int) -> bool:
+        """Whether episode id ``episode`` is set aside (see the class)."""
+        k = self.holdout_every
+        return k > 0 and (episode + self.holdout_offset) % k == 0
+
+    def _valid_episodes(
+        self, length: int, split: Split = "train"
+    ) -> tuple[list[torch.Tensor], torch.Tensor]:
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}.")
         oldest = self._oldest_valid()
         valid = []
-        for episode in self._episodes.values():
+        for episode_id, episode in self._episodes.items():
+            if split != "all" and self.is_heldout(episode_id) != (split == "heldout"):
+                continue
             indices = episode.indices()
             indices = indices[indices >= oldest]
             if indices.numel() >= length:
@@ -207,17 +237,30 @@ class TrajectoryStore:
         return valid, lengths
 
     def sample_segments(
-        self, num_segments: int, length: int, generator: torch.Generator | None = None
+        self,
+        num_segments: int,
+        length: int,
+        generator: torch.Generator | None = None,
+        split: Split = "train",
     ) -> TensorDictBase:
-        """``num_segments`` segments ``[num_segments, length]`` of consecutive steps."""
+        """``num_segments`` segments ``[num_segments, length]`` of consecutive steps.
+
+        Args:
+            num_segments: how many.
+            length: steps per segment.
+            generator: the draw's random generator.
+            split: ``"train"`` (episodes not held out: query candidates),
+                ``"heldout"`` (only held-out episodes) or ``"all"``.
+        """
         if length < 1:
             raise ValueError(f"length must be >= 1, got {length}.")
-        valid, lengths = self._valid_episodes(length)
+        valid, lengths = self._valid_episodes(length, split)
         if not valid:
             longest = max((e.indices().numel() for e in self._episodes.values()), default=0)
+            where = {"train": "", "heldout": " held-out", "all": ""}[split]
             raise ValueError(
-                f"no stored episode holds a segment of length {length} (longest stored: "
-                f"{longest} steps); collect more or shorten the segments."
+                f"no stored{where} episode holds a segment of length {length} (longest "
+                f"stored: {longest} steps); collect more or shorten the segments."
             )
         ends = lengths.cumsum(0)
         picks = torch.randint(int(ends[-1]), (num_segments,), generator=generator)
@@ -235,11 +278,16 @@ class TrajectoryStore:
         return segments.reshape(num_segments, length)
 
     def sample_pairs(
-        self, num_pairs: int, length: int, generator: torch.Generator | None = None
+        self,
+        num_pairs: int,
+        length: int,
+        generator: torch.Generator | None = None,
+        split: Split = "train",
     ) -> TensorDictBase:
         """``num_pairs`` query pairs ``[num_pairs]``, ``segments`` ``[num_pairs, 2, length]``.
 
-        Both segments of every pair are drawn as by :meth:`sample_segments`.
+        Both segments of every pair are drawn as by :meth:`sample_segments`, from
+        the same ``split``.
 
         Examples:
             >>> import torch
@@ -249,5 +297,5 @@ class TrajectoryStore:
             >>> store.sample_pairs(3, length=10)["segments"].batch_size
             torch.Size([3, 2, 10])
         """
-        segments = self.sample_segments(2 * num_pairs, length, generator=generator)
+        segments = self.sample_segments(2 * num_pairs, length, generator=generator, split=split)
         return TensorDict(segments=segments.reshape(num_pairs, 2, length), batch_size=[num_pairs])
