@@ -157,3 +157,22 @@ def test_state_dict_roundtrip():
     copy.load_state_dict(teacher.state_dict())
     assert copy.counts == teacher.counts and copy.thresholds == teacher.thresholds
     assert torch.equal(copy.label(random_pairs(50))[0], teacher.label(random_pairs(50))[0])
+
+
+def test_the_goal_preset_decides_only_by_reaching_the_flag():
+    """MountainCar, 50-step segments: fuel (0.1 a^2 a step) never decides, the flag does."""
+    gen = torch.Generator().manual_seed(0)
+    actions = torch.rand(400, 2, 50, generator=gen) * 2 - 1
+    fuel = -0.1 * actions**2  # the worst segment costs 5.0
+    reached = torch.zeros(400, 2, 50)
+    reached[:100, 1, -1] = 100.0  # segment 1 reaches the flag in the first 100 pairs
+    reached[100:200, 0, 10] = 100.0  # segment 0 in the next 100
+    teacher = SimulatedTeacher.from_preset("goal", seed=0)
+    labels, mask = teacher.label(pairs_from_rewards(fuel + reached))
+    assert mask.all()
+    assert (labels[:100] == 1).all() and (labels[100:200] == 0).all()
+    assert (labels[200:] == 0.5).all()  # fuel alone: equal
+    oracle, _ = SimulatedTeacher.from_preset("oracle").label(pairs_from_rewards(fuel + reached))
+    assert (oracle[200:] != 0.5).all()  # B-Pref's oracle decides on fuel
+    assert SimulatedTeacher.from_preset("goal", equal_threshold=None).equal_threshold == 5.0
+    assert SimulatedTeacher.from_preset("goal", equal_threshold=1.0).equal_threshold == 1.0

@@ -35,8 +35,7 @@ reward:
   epochs: 5
   batch_pairs: 32
 teacher:
-  preset: oracle
-  equal_threshold: 5.0       # = 0.1 x segment: fuel use alone never decides a pair
+  preset: goal               # sees the flag, not the fuel (teacher.preset=oracle: B-Pref's)
 eval:
   interval: 2000
   episodes: 2

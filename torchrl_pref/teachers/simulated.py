@@ -11,7 +11,13 @@ from tensordict.utils import NestedKey
 
 from torchrl_pref.teachers.base import FeedbackCounts, Teacher
 
-#: B-Pref's teacher presets (Lee et al., 2021).
+#: Teacher presets: B-Pref's six (Lee et al., 2021), and ``goal``.
+#:
+#: ``goal`` is the teacher a person watching MountainCar's clips is: it sees whether the
+#: car reaches the flag, not the fuel. Returns closer than 5.0 are "equal", and 5.0 is
+#: the largest fuel cost of a 50-step segment (0.1 a^2 per step, |a| <= 1), so only
+#: reaching the flag (+100) decides a pair. It is MountainCar's (50-step segments);
+#: ``oracle`` decides every pair, fuel included.
 PRESETS: dict[str, dict[str, float]] = {
     "oracle": {},
     "mistake": {"eps_mistake": 0.1},
@@ -19,6 +25,7 @@ PRESETS: dict[str, dict[str, float]] = {
     "skip": {"eps_skip": 0.1},
     "myopic": {"gamma": 0.9},
     "equal": {"eps_equal": 0.1},
+    "goal": {"equal_threshold": 5.0},
 }
 
 
@@ -110,10 +117,13 @@ class SimulatedTeacher(Teacher):
 
     @classmethod
     def from_preset(cls, name: str, **kwargs) -> SimulatedTeacher:
-        """One of B-Pref's teachers: oracle, mistake, noisy, skip, myopic, equal."""
+        """A teacher of :data:`PRESETS`: B-Pref's oracle, mistake, noisy, skip, myopic,
+        equal, or ``goal`` (MountainCar: only reaching the flag decides). ``kwargs``
+        set what the preset leaves free; ``None`` values keep the preset's."""
         if name not in PRESETS:
             raise ValueError(f"Unknown teacher preset {name!r}; expected one of {list(PRESETS)}.")
-        return cls(**{**PRESETS[name], **kwargs})
+        given = {k: v for k, v in kwargs.items() if v is not None}
+        return cls(**{**PRESETS[name], **given})
 
     @property
     def deterministic(self) -> bool:
