@@ -45,6 +45,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from utils import (
     CHECKPOINTS,
+    TERMINATES_AT_GOAL,
+    cpu_model,
+    describe_run,
     episode_length,
     evaluate,
     load_checkpoint,
@@ -171,6 +174,18 @@ def sac_update(loss, optimizer, target_updater, batch, encoder=None) -> dict:
     return {"train/loss_qvalue": losses[1].item(), "train/alpha": loss.log_alpha.exp().item()}
 
 
+def finished(run_dir: Path, cfg: DictConfig) -> bool:
+    """Whether ``run_dir`` holds a finished run of ``cfg``'s length (its summary says so)."""
+    path = run_dir / "summary.yaml"
+    if not path.exists():
+        return False
+    summary = OmegaConf.load(path)
+    return (
+        summary.get("final_eval_return") is not None
+        and summary.frames >= cfg.collector.total_frames
+    )
+
+
 def record_evaluation(run_dir: Path, frames: int, kind: str, evaluation: dict) -> None:
     """Append an evaluation to ``run_dir/evaluations.csv``, whatever the logger backend.
 
@@ -200,6 +215,11 @@ class StopRequest:
 @hydra.main(config_path="config", config_name="pebble_aug", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     validate_config(cfg)  # before anything is collected, labelled or written
+    if cfg.skip_finished and not cfg.resume and finished(Path(cfg.run_dir), cfg):
+        print(f"{cfg.run_dir} already finished {cfg.collector.total_frames} frames: skipped")
+        return
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)  # parallel jobs must not oversubscribe the cores
     seed_everything(cfg.seed)
     if cfg.resume:
         cfg.run_dir = str(cfg.resume)
@@ -210,6 +230,7 @@ def main(cfg: DictConfig) -> None:
 
     # ---------------------------------------------------------------- build
     train_env = make_environment(cfg)
+    goal = cfg.env.domain in TERMINATES_AT_GOAL
     # a state policy reads no frame: its evaluation renders none
     eval_env = make_environment(cfg, seed_offset=1000, pixels=cfg.policy.obs == "pixels")
     policy, actor, qvalue, encoder = make_sac_agent(cfg, train_env)
@@ -301,7 +322,7 @@ def main(cfg: DictConfig) -> None:
 
         # ------------------------------- end of unsupervised pre-training: its eval
         if frames >= pretrain_end and frames - n < pretrain_end:
-            evaluation = evaluate(eval_env, policy, cfg.eval.episodes)
+            evaluation = evaluate(eval_env, policy, cfg.eval.episodes, goal)
             state.eval_after_pretraining = evaluation["eval/return"]
             record_evaluation(run_dir, frames, "after_pretraining", evaluation)
             metrics.update({f"{k}_after_pretraining": v for k, v in evaluation.items()})
@@ -356,7 +377,7 @@ def main(cfg: DictConfig) -> None:
                     metrics.update(sac_update(loss, optimizer, target_updater, batch, encoder))
 
         if frames >= state.next_eval:
-            evaluation = evaluate(eval_env, policy, cfg.eval.episodes)
+            evaluation = evaluate(eval_env, policy, cfg.eval.episodes, goal)
             record_evaluation(run_dir, frames, "periodic", evaluation)
             state.best_eval = max(state.best_eval or -math.inf, evaluation["eval/return"])
             metrics.update(evaluation)
@@ -377,7 +398,7 @@ def main(cfg: DictConfig) -> None:
     teacher.close()
     final = None
     if not stop.requested:
-        final = evaluate(eval_env, policy, cfg.eval.episodes)
+        final = evaluate(eval_env, policy, cfg.eval.final_episodes, goal)
         record_evaluation(run_dir, state.frames, "final", final)
         log_metrics(logger, {f"{k}_final": v for k, v in final.items()}, state.frames)
         checkpoint()
@@ -387,6 +408,8 @@ def main(cfg: DictConfig) -> None:
     summary = {
         "frames": state.frames,
         "final_eval_return": None if final is None else final["eval/return"],
+        "final_eval_success": None if final is None else final.get("eval/success"),
+        "final_eval_episodes": cfg.eval.final_episodes,
         "eval_return_after_pretraining": state.eval_after_pretraining,
         "best_eval_return": state.best_eval,
         **{k.replace("reward/", "reward_"): v for k, v in state.reward_heldout.items()},
@@ -396,10 +419,12 @@ def main(cfg: DictConfig) -> None:
         "reward_train_s": round(state.reward_train_s, 1),
         "feedback_s": round(times.get("feedback", 0.0), 1),
         "sac_s": round(times.get("sac", 0.0), 1),
+        "cpu": cpu_model(),
         "run_dir": str(run_dir.resolve()),
     }
     (run_dir / "summary.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(summary)))
     print("summary:", summary)
+    print(describe_run(summary, cfg))
 
 
 def attach_policy_frames(cfg, batch, store, frame, encoder):

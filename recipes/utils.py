@@ -50,7 +50,6 @@ def make_environment(cfg: DictConfig, seed_offset: int = 0, pixels: bool = True)
     ``pixels=False`` renders nothing (an evaluation env of a state policy).
     """
     env = make_env(
-        pixels=pixels,
         cfg.env.domain,
         seed=cfg.seed + seed_offset,
         size=cfg.env.size,
@@ -58,6 +57,7 @@ def make_environment(cfg: DictConfig, seed_offset: int = 0, pixels: bool = True)
         frame_stack=cfg.env.frame_stack,
         fast_render=cfg.env.fast_render,
         device=cfg.device,  # outputs on the learner's device; rendering stays on the CPU
+        pixels=pixels,
     )
     return env.append_transform(RewardSum())
 
@@ -88,6 +88,7 @@ def validate_config(cfg: DictConfig) -> None:
         "reward.heldout_pairs": 1,
         "eval.interval": 1,
         "eval.episodes": 1,
+        "eval.final_episodes": 1,
         "checkpoint.interval": 1,
         "optim.reset_updates": 0,
     }
@@ -122,6 +123,13 @@ def validate_config(cfg: DictConfig) -> None:
     if cfg.reward.stop_accuracy is not None and not cfg.reward.stop_accuracy > 0:
         raise ValueError(
             f"reward.stop_accuracy must be > 0 or null, got {cfg.reward.stop_accuracy!r}."
+        )
+    threads = cfg.threads
+    if threads is not None and (
+        not isinstance(threads, int) or isinstance(threads, bool) or threads < 1
+    ):
+        raise ValueError(
+            f"threads must be null (torch's default) or an integer >= 1, got {threads!r}."
         )
     every = cfg.reward.heldout_every
     if not isinstance(every, int) or isinstance(every, bool) or every < 0 or every == 1:
@@ -494,9 +502,18 @@ def log_metrics(logger, metrics: dict[str, float], step: int) -> None:
         logger.log_scalar(name, float(value), step=step)
 
 
+#: Domains whose episodes terminate only at the goal (MountainCar's flag): there, a
+#: terminated episode is a success.
+TERMINATES_AT_GOAL = ("mountaincar",)
+
+
 @torch.no_grad()
-def evaluate(env, actor, episodes: int) -> dict[str, float]:
-    """Mean true return (and success rate) of the deterministic policy."""
+def evaluate(env, actor, episodes: int, terminates_at_goal: bool = False) -> dict[str, float]:
+    """Mean true return and success rate of the deterministic policy over ``episodes``.
+
+    Success is the env's ``success`` flag (Meta-World) or, with ``terminates_at_goal``,
+    termination before the time limit (MountainCar's flag).
+    """
     returns, successes = [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
@@ -504,10 +521,61 @@ def evaluate(env, actor, episodes: int) -> dict[str, float]:
             returns.append(rollout["next", "reward"].sum().item())
             if ("next", "success") in rollout.keys(True):
                 successes.append(float(rollout["next", "success"].max() > 0))
+            elif terminates_at_goal:
+                successes.append(float(rollout["next", "terminated"].any()))
     out = {"eval/return": sum(returns) / len(returns)}
     if successes:
         out["eval/success"] = sum(successes) / len(successes)
     return out
+
+
+def cpu_model() -> str:
+    """``lscpu``'s model name, written beside every timing and result."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or platform.machine()
+
+
+def describe_run(summary: dict, cfg: DictConfig) -> str:
+    """What a run reached, in plain words, beside what to compare it with."""
+    final, after = summary["final_eval_return"], summary["eval_return_after_pretraining"]
+    minutes = summary["wall_s"] / 60
+    lines = [f"Finished {summary['frames']} frames in {minutes:.1f} min on {summary['cpu']}."]
+    if final is not None:
+        success = summary.get("final_eval_success")
+        reached = "" if success is None else f", reaching the goal in {success:.0%} of them"
+        teacher = cfg.teacher.get("preset", cfg.teacher.kind)
+        reward = (
+            f"the reward learned from {summary['labels']} labels (teacher '{teacher}')"
+            if cfg.reward.learned
+            else "the true reward"
+        )
+        lines.append(
+            f"The final policy, trained on {reward}, scored {final:.1f} on average over "
+            f"{cfg.eval.final_episodes} evaluation episodes{reached}."
+        )
+    if after is not None:
+        lines.append(f"Right after unsupervised pre-training it scored {after:.1f}.")
+    accuracy = summary.get("reward_heldout_accuracy")
+    if accuracy is not None:
+        goal = summary.get("reward_heldout_goal_accuracy")
+        goal_text = "" if goal is None else f" and {goal:.0%} of those where one reaches the goal"
+        lines.append(
+            f"On episodes that never gave a query, the learned reward orders {accuracy:.0%} of "
+            f"the pairs as the true return does{goal_text}."
+        )
+    lines.append(
+        "Compare with docs/results.md (SAC on the true reward, PEBBLE without augmentation, "
+        "10 seeds each)."
+    )
+    lines.append(f"Files: {summary['run_dir']} (summary.yaml, evaluations.csv, queries/, logs/).")
+    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------- checkpoints

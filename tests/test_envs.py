@@ -84,14 +84,14 @@ def test_bad_options():
 def test_an_env_without_pixels_renders_nothing_and_is_seeded(domain):
     """The evaluation env of a state policy: no frames (8x the steps/s), same seeding rules."""
     first, second = make_env(domain, seed=3, pixels=False), make_env(domain, seed=3, pixels=False)
-    assert "pixels" not in first.observation_spec.keys()
+    assert "pixels" not in first.observation_spec
     actions = torch.rand(20, *first.action_spec.shape) * 2 - 1
     a, b = first.reset(), second.reset()
     for action in actions:
         a = first.step(a.set("action", action))["next"]
         b = second.step(b.set("action", action))["next"]
         assert torch.equal(a["observation"], b["observation"])
-        assert "pixels" not in a.keys()
+        assert "pixels" not in a
     check_env_specs(first)
     with pytest.raises(ValueError, match="frame_stack"):
         make_env(domain, pixels=False, frame_stack=2)

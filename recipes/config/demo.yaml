@@ -39,5 +39,6 @@ teacher:
 eval:
   interval: 2000
   episodes: 2
+  final_episodes: 10
 logger:
   exp_name: demo

@@ -8,6 +8,8 @@ seed: 0
 device: cpu
 run_dir: runs/${logger.exp_name}/seed${seed}
 resume: null                 # a run directory to continue from its last checkpoint
+skip_finished: false         # true: a run_dir whose summary says it finished is not redone
+threads: null                # torch threads (null: torch's default); 1 per job when jobs run in parallel
 
 checkpoint:
   interval: 5000             # frames; also written on SIGINT/SIGTERM and at the end
@@ -76,7 +78,8 @@ reward:
 
 eval:
   interval: 5000
-  episodes: 2
+  episodes: 2                # per periodic evaluation (and the one after pre-training)
+  final_episodes: 10         # the final evaluation, the number a run is judged by
 
 logger:
   backend: csv               # csv | wandb | tensorboard | none
