@@ -11,7 +11,7 @@ export PYOPENGL_PLATFORM ?= egl
 export SDL_VIDEODRIVER ?= dummy
 export WANDB_MODE ?= offline
 
-.PHONY: install demo picture test docs study curves lint format bench bench-reward check-core clean
+.PHONY: install demo picture test docs study demo-study curves lint format bench bench-reward check-core clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -40,8 +40,20 @@ docs: install
 study: install
 	$(BIN)/python recipes/reward_recovery.py
 
+# The demo's comparison (docs/results.md): Hydra multirun, two jobs at a time; finished
+# runs are skipped, so the same command resumes. Then collect and plot (rliable).
+SEEDS10 := 0,1,2,3,4,5,6,7,8,9
+SEEDS5 := 0,1,2,3,4
+STUDY := $(BIN)/python recipes/pebble_aug.py --config-name demo_study -m
+demo-study: install
+	$(STUDY) arm=aug_moving,pebble seed=$(SEEDS10)
+	$(STUDY) arm=aug_static,sac_true seed=$(SEEDS5)
+	$(STUDY) arm=aug_moving,pebble teacher.preset=oracle seed=$(SEEDS5)
+	$(BIN)/python recipes/learning_curves.py runs/demo_study
+
+# The figures and tables again from the committed CSVs (docs/data/demo_*.csv).
 curves: install
-	$(BIN)/python recipes/learning_curves.py --config-name demo --seeds 3
+	$(BIN)/python recipes/learning_curves.py
 
 lint: install
 	$(BIN)/ruff check .

@@ -1,40 +1,78 @@
-"""Learning curves: PEBBLE vs PEBBLE + augmentation vs SAC on the true reward, over seeds.
+"""Aggregate a sweep of recipe runs: one CSV row per run, rliable's IQM curves and intervals.
 
-Runs ``recipes/pebble_aug.py`` for every arm and seed (skipping runs already finished),
-then plots the true-reward eval return against env steps: mean and 95% CI over seeds,
-with the eval right after unsupervised pre-training marked, since pre-training alone can
-solve MountainCar. Reads each run's ``evaluations.csv``, which the recipe writes whatever
-the logger backend (csv, wandb offline, tensorboard)::
+The runs come from Hydra multirun (``recipes/config/demo_study.yaml``, two jobs at a time
+through the joblib launcher; a finished run is skipped)::
 
-    python recipes/learning_curves.py --config-name demo --seeds 3          # CPU, ~1 h
-    python recipes/learning_curves.py --config-name mountaincar --seeds 5 device=cuda
-    python recipes/learning_curves.py --plot-only --out runs/curves/demo     # replot
+    python recipes/pebble_aug.py --config-name demo_study -m arm=aug_moving,pebble seed=0,1,2
+    python recipes/learning_curves.py runs/demo_study     # collect the runs into docs/data, plot
+    python recipes/learning_curves.py                     # plot again from docs/data's CSVs
+
+Every run directory ``<runs>/<arm>_<teacher>/seed<S>`` holds the recipe's
+``summary.yaml`` and ``evaluations.csv``. Seeds >= ``--max-seed`` (default 100: the tuning
+seeds) are left out; every other finished run is reported, whatever it gave. Aggregates
+follow Agarwal et al. (2021) with ``rliable``: the interquartile mean (IQM) with stratified
+bootstrap 95% intervals, the probability of improvement of one arm over another, and
+performance profiles (the fraction of runs above each score).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import math
 import re
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
-HERE = Path(__file__).resolve().parent
-#: arm name -> the overrides that make it
-ARMS = {
-    "PEBBLE + augmentation": ["reward.augment=true"],
-    "PEBBLE": ["reward.augment=false"],
-    "SAC, true reward (ceiling)": ["reward.learned=false"],
-}
+#: The columns of the one-row-per-run CSV.
+RUN_COLUMNS = (
+    "arm",
+    "teacher",
+    "seed",
+    "final_eval_return",
+    "final_eval_success",
+    "eval_return_after_pretraining",
+    "heldout_accuracy",
+    "heldout_flag_accuracy",
+    "labels",
+    "wall_s",
+    "cpu",
+)
+_RUN_DIR = re.compile(r"(?P<arm>[a-z0-9]+(?:_[a-z0-9]+)*?)_(?P<teacher>[a-z]+)$")
 
 
-def slug(arm: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "_", arm.lower()).strip("_")
+def read_runs(root: Path, max_seed: int = 100) -> list[dict]:
+    """One dict per finished run under ``root`` (a ``summary.yaml`` with a final eval)."""
+    runs = []
+    for summary_path in sorted(root.glob("*/seed*/summary.yaml")):
+        run_dir = summary_path.parent
+        seed = int(run_dir.name.removeprefix("seed"))
+        match = _RUN_DIR.match(run_dir.parent.name)
+        if seed >= max_seed or match is None:
+            continue
+        summary = yaml.safe_load(summary_path.read_text())
+        if summary.get("final_eval_return") is None:
+            continue  # stopped before its final evaluation
+        arm, teacher = match["arm"], match["teacher"]
+        runs.append(
+            {
+                "arm": arm,
+                "teacher": "none" if arm == "sac_true" else teacher,
+                "seed": seed,
+                "final_eval_return": summary["final_eval_return"],
+                "final_eval_success": summary.get("final_eval_success"),
+                "eval_return_after_pretraining": summary.get("eval_return_after_pretraining"),
+                "heldout_accuracy": summary.get("reward_heldout_accuracy"),
+                "heldout_flag_accuracy": summary.get("reward_heldout_goal_accuracy"),
+                "labels": summary.get("labels"),
+                "wall_s": summary.get("wall_s"),
+                "cpu": summary.get("cpu", ""),
+                "evaluations": read_evaluations(run_dir),
+            }
+        )
+    return runs
 
 
 def read_evaluations(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
@@ -46,68 +84,173 @@ def read_evaluations(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
     return out
 
 
-def mean_ci(values: np.ndarray) -> tuple[float, float]:
-    from scipy import stats
+def write_evaluations(path: Path, runs: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["arm", "teacher", "seed", "frames", "kind", "return"])
+        for run in runs:
+            for kind, points in run["evaluations"].items():
+                for frames, value in points:
+                    writer.writerow([run["arm"], run["teacher"], run["seed"], frames, kind, value])
 
-    if values.size < 2:
-        return float(values.mean()), math.nan
-    half = stats.t.ppf(0.975, values.size - 1) * values.std(ddof=1) / math.sqrt(values.size)
-    return float(values.mean()), float(half)
+
+def read_collected(data: Path, prefix: str) -> list[dict]:
+    """The runs as :func:`read_runs` gives them, from the CSVs a collection wrote."""
+    runs, by_key = [], {}
+    with open(data / f"{prefix}_runs.csv") as f:
+        for row in csv.DictReader(f):
+            run = {k: _number(v) for k, v in row.items()}
+            run["evaluations"] = {}
+            runs.append(run)
+            by_key[(run["arm"], run["teacher"], run["seed"])] = run
+    with open(data / f"{prefix}_evaluations.csv") as f:
+        for row in csv.DictReader(f):
+            run = by_key[(row["arm"], row["teacher"], int(row["seed"]))]
+            run["evaluations"].setdefault(row["kind"], []).append(
+                (int(row["frames"]), float(row["return"]))
+            )
+    return runs
 
 
-def curves(out: Path) -> list[dict]:
-    """One row per arm and eval step: mean, CI half-width, number of seeds, seed values."""
+def _number(text: str):
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return None if text == "" else text
+
+
+def group_name(run: dict) -> str:
+    return run["arm"] if run["teacher"] == "none" else f"{run['arm']}/{run['teacher']}"
+
+
+def iqm_interval(scores: dict[str, np.ndarray], reps: int, seed: int = 0) -> dict[str, tuple]:
+    """``name -> (IQM, low, high)`` of each ``[runs]`` score array (stratified bootstrap)."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    matrices = {name: values.reshape(-1, 1) for name, values in scores.items()}
+    np.random.seed(seed)  # noqa: NPY002  (rliable draws from numpy's global RNG)
+    point, interval = rly.get_interval_estimates(
+        matrices,
+        lambda x: np.array([metrics.aggregate_iqm(x)]),
+        reps=reps,
+        random_state=np.random.RandomState(seed),
+    )
+    return {
+        n: (float(point[n][0]), float(interval[n][0, 0]), float(interval[n][1, 0])) for n in scores
+    }
+
+
+def improvement(
+    x: np.ndarray, y: np.ndarray, reps: int, seed: int = 0
+) -> tuple[float, float, float]:
+    """P(a run of X scores above a run of Y), with its stratified bootstrap 95% interval."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    np.random.seed(seed)  # noqa: NPY002
+    point, interval = rly.get_interval_estimates(
+        {"x,y": [x.reshape(-1, 1), y.reshape(-1, 1)]},
+        metrics.probability_of_improvement,
+        reps=reps,
+        random_state=np.random.RandomState(seed),
+    )
+    low, high = np.asarray(interval["x,y"]).reshape(-1)
+    return float(np.asarray(point["x,y"]).reshape(-1)[0]), float(low), float(high)
+
+
+def curve_rows(groups: dict[str, list[dict]], reps: int) -> list[dict]:
+    """IQM and 95% interval of the periodic evals per group and step (seeds sharing a step)."""
     rows = []
-    for arm in ARMS:
-        runs = sorted((out / slug(arm)).glob("seed*/evaluations.csv"))
-        evaluations = [read_evaluations(r.parent) for r in runs]
-        if not evaluations:
-            continue
-        by_frame: dict[tuple[str, int], list[float]] = {}
-        for run in evaluations:
-            for kind in ("after_pretraining", "periodic", "final"):
-                for frames, value in run.get(kind, []):
-                    by_frame.setdefault((kind, frames), []).append(value)
-        for (kind, frames), values in sorted(by_frame.items(), key=lambda kv: kv[0][1]):
-            mean, half = mean_ci(np.array(values))
+    for name, runs in groups.items():
+        frames = sorted({f for r in runs for f, _ in r["evaluations"].get("periodic", [])})
+        for step in frames:
+            values = [v for r in runs for f, v in r["evaluations"].get("periodic", []) if f == step]
+            if len(values) < len(runs):
+                continue  # a step not every run reached
+            iqm, low, high = iqm_interval({name: np.array(values)}, reps)[name]
             rows.append(
                 {
-                    "arm": arm,
-                    "kind": kind,
-                    "frames": frames,
-                    "mean": mean,
-                    "ci95": half,
-                    "seeds": len(values),
-                    "values": " ".join(f"{v:.2f}" for v in values),
+                    "group": name,
+                    "frames": step,
+                    "iqm": iqm,
+                    "low": low,
+                    "high": high,
+                    "runs": len(values),
                 }
             )
     return rows
 
 
-def plot(rows: list[dict], path: Path, title: str) -> None:
+def aggregate_rows(groups: dict[str, list[dict]], reps: int) -> list[dict]:
+    rows = []
+    for name, runs in groups.items():
+        finals = np.array([r["final_eval_return"] for r in runs])
+        iqm, low, high = iqm_interval({name: finals}, reps)[name]
+        after = [r["eval_return_after_pretraining"] for r in runs]
+        reached = sum(1 for r in runs if r["final_eval_return"] >= 80)
+        rows.append(
+            {
+                "group": name,
+                "runs": len(runs),
+                "seeds": " ".join(str(r["seed"]) for r in runs),
+                "final_iqm": iqm,
+                "final_low": low,
+                "final_high": high,
+                "final_mean": float(finals.mean()),
+                "final_median": float(np.median(finals)),
+                "runs_at_80_or_more": reached,
+                "after_pretraining_mean": float(
+                    np.mean([a for a in after if a is not None] or [np.nan])
+                ),
+                "median_wall_s": float(np.median([r["wall_s"] for r in runs])),
+            }
+        )
+    return rows
+
+
+def plot_curves(curves: list[dict], groups: dict[str, list[dict]], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 5))
-    for i, arm in enumerate(ARMS):
-        line = [r for r in rows if r["arm"] == arm and r["kind"] in ("periodic", "final")]
+    for i, name in enumerate(groups):
+        line = [r for r in curves if r["group"] == name]
         if not line:
             continue
         x = np.array([r["frames"] for r in line])
-        y = np.array([r["mean"] for r in line])
-        ci = np.nan_to_num(np.array([r["ci95"] for r in line]))
         color = f"C{i}"
-        ax.plot(x, y, marker="o", color=color, label=f"{arm} (n={line[-1]['seeds']})")
-        ax.fill_between(x, y - ci, y + ci, color=color, alpha=0.2)
-        for r in rows:
-            if r["arm"] == arm and r["kind"] == "after_pretraining":
-                ax.scatter([r["frames"]], [r["mean"]], marker="x", s=90, color=color, zorder=5)
-    ax.scatter([], [], marker="x", color="k", label="eval right after pre-training")
+        ax.plot(
+            x,
+            [r["iqm"] for r in line],
+            marker="o",
+            color=color,
+            label=f"{name} (n={line[-1]['runs']})",
+        )
+        ax.fill_between(
+            x, [r["low"] for r in line], [r["high"] for r in line], color=color, alpha=0.2
+        )
+        after = [
+            (r["evaluations"]["after_pretraining"][0])
+            for r in groups[name]
+            if r["evaluations"].get("after_pretraining")
+        ]
+        if after:
+            ax.scatter(
+                [np.median([f for f, _ in after])],
+                [np.median([v for _, v in after])],
+                marker="x",
+                s=90,
+                color=color,
+                zorder=5,
+            )
+    ax.scatter([], [], marker="x", color="k", label="median eval right after pre-training")
     ax.set_xlabel("env steps")
-    ax.set_ylabel("eval return (true reward)")
-    ax.set_title(title)
+    ax.set_ylabel("eval return (true reward), IQM and 95% bootstrap interval")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -115,39 +258,106 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config-name", default="demo")
-    parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--out", type=Path, default=None, help="default runs/curves/<config>")
-    parser.add_argument("--plot-only", action="store_true")
-    parser.add_argument("overrides", nargs="*", help="recipe overrides, e.g. device=cuda")
-    args = parser.parse_args(argv)
-    out = args.out or Path("runs") / "curves" / args.config_name
-    out.mkdir(parents=True, exist_ok=True)
-    if not args.plot_only:
-        for arm, arm_overrides in ARMS.items():
-            for seed in range(args.seeds):
-                run_dir = out / slug(arm) / f"seed{seed}"
-                if (run_dir / "summary.yaml").exists():
-                    continue
-                cmd = [sys.executable, str(HERE / "pebble_aug.py"), "--config-name"]
-                cmd += [args.config_name, *arm_overrides, f"seed={seed}", f"run_dir={run_dir}"]
-                cmd += [f"hydra.run.dir={run_dir}/hydra", "logger.backend=csv", *args.overrides]
-                tic = time.perf_counter()
-                print(f"{arm}, seed {seed}: {' '.join(cmd[2:])}", flush=True)
-                subprocess.run(cmd, check=True, stderr=subprocess.DEVNULL)
-                print(f"  done in {time.perf_counter() - tic:.0f} s", flush=True)
-    rows = curves(out)
-    if not rows:
-        print(f"no evaluations.csv under {out}", file=sys.stderr)
-        return 1
-    with open(out / "curves.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+def plot_profiles(groups: dict[str, list[dict]], path: Path, reps: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from rliable import library as rly
+    from rliable import plot_utils
+
+    scores = {
+        n: np.array([r["final_eval_return"] for r in runs]).reshape(-1, 1)
+        for n, runs in groups.items()
+    }
+    taus = np.linspace(-100, 100, 81)
+    np.random.seed(0)  # noqa: NPY002
+    profiles, intervals = rly.create_performance_profile(scores, taus, reps=reps)
+    fig, ax = plt.subplots(figsize=(8, 5))
+    plot_utils.plot_performance_profiles(
+        profiles,
+        taus,
+        performance_profile_cis=intervals,
+        colors={n: f"C{i}" for i, n in enumerate(groups)},
+        xlabel="final eval return (tau)",
+        ax=ax,
+    )
+    ax.legend(list(groups), fontsize=8, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_csv(path: Path, rows: list[dict], columns=None) -> None:
+    columns = list(columns or rows[0])
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
-    plot(rows, out / "curves.png", f"{args.config_name}: eval return, mean and 95% CI")
-    print(f"wrote {out / 'curves.csv'} and {out / 'curves.png'}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "runs",
+        type=Path,
+        nargs="?",
+        default=None,
+        help="a sweep to collect (default: none, plot from the CSVs under --data)",
+    )
+    parser.add_argument("--data", type=Path, default=Path("docs/data"), help="where the CSVs go")
+    parser.add_argument("--img", type=Path, default=Path("docs/img"), help="where the figures go")
+    parser.add_argument("--prefix", default="demo")
+    parser.add_argument("--max-seed", type=int, default=100, help="seeds from here on tune")
+    parser.add_argument("--reps", type=int, default=20_000, help="bootstrap resamples")
+    parser.add_argument(
+        "--compare", nargs=2, default=["aug_moving/goal", "pebble/goal"], metavar=("X", "Y")
+    )
+    args = parser.parse_args(argv)
+    if args.runs is not None:
+        runs = read_runs(args.runs, args.max_seed)
+        if not runs:
+            print(f"no finished run under {args.runs}", file=sys.stderr)
+            return 1
+        args.data.mkdir(parents=True, exist_ok=True)
+        write_csv(args.data / f"{args.prefix}_runs.csv", runs, RUN_COLUMNS)
+        write_evaluations(args.data / f"{args.prefix}_evaluations.csv", runs)
+    elif (args.data / f"{args.prefix}_runs.csv").exists():
+        runs = read_collected(args.data, args.prefix)
+    else:
+        print(
+            f"no {args.prefix}_runs.csv under {args.data}: collect a sweep first", file=sys.stderr
+        )
+        return 1
+    groups: dict[str, list[dict]] = {}
+    for run in sorted(runs, key=lambda r: (group_name(r), r["seed"])):
+        groups.setdefault(group_name(run), []).append(run)
+    args.img.mkdir(parents=True, exist_ok=True)
+    curves = curve_rows(groups, args.reps)
+    write_csv(args.data / f"{args.prefix}_curves.csv", curves)
+    aggregates = aggregate_rows(groups, args.reps)
+    x, y = args.compare
+    if x in groups and y in groups:
+        p, low, high = improvement(
+            np.array([r["final_eval_return"] for r in groups[x]]),
+            np.array([r["final_eval_return"] for r in groups[y]]),
+            args.reps,
+        )
+        for row in aggregates:
+            row["p_improvement_over_" + y.replace("/", "_")] = (
+                "" if row["group"] != x else f"{p:.3f} [{low:.3f}, {high:.3f}]"
+            )
+        print(f"P({x} > {y}) = {p:.3f}, 95% interval [{low:.3f}, {high:.3f}]")
+    write_csv(args.data / f"{args.prefix}_aggregates.csv", aggregates)
+    plot_curves(curves, groups, args.img / f"{args.prefix}_curves.png")
+    plot_profiles(groups, args.img / f"{args.prefix}_profile.png", min(args.reps, 2000))
+    for row in aggregates:
+        print(
+            f"{row['group']:>18}: n={row['runs']}, final IQM {row['final_iqm']:.1f} "
+            f"[{row['final_low']:.1f}, {row['final_high']:.1f}], "
+            f">= 80 in {row['runs_at_80_or_more']}"
+        )
+    print(f"wrote {args.prefix}_*.csv under {args.data} and its figures under {args.img}")
     return 0
 
 

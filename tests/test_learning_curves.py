@@ -1,4 +1,4 @@
-"""recipes/learning_curves.py: curves over seeds from the recipe's evaluations.csv files."""
+"""recipes/learning_curves.py: a sweep's runs aggregated with rliable."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+import yaml
 from scipy import stats
 
 from .test_recipe import REPO
@@ -20,39 +21,98 @@ def curves_module():
     return learning_curves
 
 
-def write_run(run_dir, rows):
+def write_run(root, group, seed, final, periodic, finished=True):
+    run_dir = root / group / f"seed{seed}"
     run_dir.mkdir(parents=True)
     with open(run_dir / "evaluations.csv", "w") as f:
         f.write("frames,kind,return,success\n")
-        for frames, kind, value in rows:
-            f.write(f"{frames},{kind},{value},\n")
+        f.write(f"6000,after_pretraining,{-seed},\n")
+        for frames, value in periodic:
+            f.write(f"{frames},periodic,{value},\n")
+        if finished:
+            f.write(f"20000,final,{final},\n")
+    summary = {
+        "frames": 20000,
+        "final_eval_return": final if finished else None,
+        "final_eval_success": float(final > 80),
+        "eval_return_after_pretraining": -seed,
+        "reward_heldout_accuracy": 0.8,
+        "reward_heldout_goal_accuracy": 1.0,
+        "labels": 200,
+        "wall_s": 300.0 + seed,
+        "cpu": "Test CPU",
+    }
+    (run_dir / "summary.yaml").write_text(yaml.safe_dump(summary))
 
 
-def test_curves_are_mean_and_t_interval_over_seeds(tmp_path, curves_module):
-    arm = curves_module.slug("PEBBLE")
-    finals = [90.0, -5.0, 60.0]
-    for seed, final in enumerate(finals):
-        write_run(
-            tmp_path / arm / f"seed{seed}",
-            [
-                (100, "after_pretraining", -1.0 * seed),
-                (200, "periodic", 10.0 + seed),
-                (300, "final", final),
-            ],
-        )
-    assert curves_module.main(["--plot-only", "--out", str(tmp_path)]) == 0
-    with open(tmp_path / "curves.csv") as f:
+AUG = [93.0, 91.0, -40.0, 88.0, 95.0, 90.0]
+PEBBLE = [-50.0, 85.0, -30.0, -90.0, 80.0, 10.0]
+
+
+@pytest.fixture
+def sweep(tmp_path):
+    for seed, final in enumerate(AUG):
+        write_run(tmp_path, "aug_moving_goal", seed, final, [(2000, seed), (4000, final)])
+    for seed, final in enumerate(PEBBLE):
+        write_run(tmp_path, "pebble_goal", seed, final, [(2000, -seed), (4000, final)])
+    write_run(tmp_path, "pebble_goal", 100, 1000.0, [(2000, 0.0)])  # a tuning seed
+    write_run(tmp_path, "pebble_goal", 7, 0.0, [(2000, 0.0)], finished=False)  # stopped
+    write_run(tmp_path, "sac_true_goal", 0, 92.0, [(2000, 50.0)])
+    return tmp_path
+
+
+def test_every_finished_reported_run_is_a_row_and_tuning_seeds_are_left_out(sweep, curves_module):
+    data, img = sweep / "data", sweep / "img"
+    assert (
+        curves_module.main([str(sweep), "--data", str(data), "--img", str(img), "--reps", "2000"])
+        == 0
+    )
+    with open(data / "demo_runs.csv") as f:
         rows = list(csv.DictReader(f))
-    final = next(r for r in rows if r["kind"] == "final")
-    half = stats.t.ppf(0.975, 2) * np.std(finals, ddof=1) / np.sqrt(3)
-    assert float(final["mean"]) == pytest.approx(np.mean(finals))
-    assert float(final["ci95"]) == pytest.approx(half)
-    assert final["seeds"] == "3" and final["values"] == "90.00 -5.00 60.00"  # every seed kept
-    pre = next(r for r in rows if r["kind"] == "after_pretraining")
-    assert float(pre["mean"]) == pytest.approx(-1.0) and pre["frames"] == "100"
-    assert (tmp_path / "curves.png").stat().st_size > 10_000
+    assert len(rows) == len(AUG) + len(PEBBLE) + 1  # not seed 100, not the stopped seed 7
+    assert tuple(rows[0]) == curves_module.RUN_COLUMNS
+    assert {(r["arm"], r["teacher"]) for r in rows} == {
+        ("aug_moving", "goal"),
+        ("pebble", "goal"),
+        ("sac_true", "none"),
+    }
+    assert all(r["cpu"] == "Test CPU" for r in rows)
+    assert (img / "demo_curves.png").stat().st_size > 10_000
+    assert (img / "demo_profile.png").stat().st_size > 10_000
+    aggregates = (data / "demo_aggregates.csv").read_text()
+    (data / "demo_aggregates.csv").unlink()
+    (img / "demo_curves.png").unlink()
+    # again from the collected CSVs alone (the sweep's directories are not committed)
+    assert curves_module.main(["--data", str(data), "--img", str(img), "--reps", "2000"]) == 0
+    assert (data / "demo_aggregates.csv").read_text() == aggregates
+    assert (img / "demo_curves.png").exists()
 
 
-def test_plot_only_without_runs_fails_clearly(tmp_path, curves_module, capsys):
-    assert curves_module.main(["--plot-only", "--out", str(tmp_path)]) == 1
-    assert "no evaluations.csv" in capsys.readouterr().err
+def test_aggregates_are_rliable_iqm_with_intervals(sweep, curves_module):
+    data = sweep / "data"
+    curves_module.main(
+        [str(sweep), "--data", str(data), "--img", str(sweep / "img"), "--reps", "5000"]
+    )
+    with open(data / "demo_aggregates.csv") as f:
+        aggregates = {r["group"]: r for r in csv.DictReader(f)}
+    aug = aggregates["aug_moving/goal"]
+    assert float(aug["final_iqm"]) == pytest.approx(stats.trim_mean(AUG, 0.25))
+    assert float(aug["final_low"]) <= float(aug["final_iqm"]) <= float(aug["final_high"])
+    assert aug["runs"] == "6" and aug["runs_at_80_or_more"] == "5"
+    # P(X > Y) over all pairs of runs, ties counting half
+    wins = np.mean([[float(x > y) + 0.5 * float(x == y) for y in PEBBLE] for x in AUG])
+    p, interval = aug["p_improvement_over_pebble_goal"].split(" ", 1)
+    assert float(p) == pytest.approx(wins, abs=1e-3)
+    low, high = (float(v) for v in interval.strip("[]").split(","))
+    assert low - 1e-3 <= wins <= high + 1e-3
+    with open(data / "demo_curves.csv") as f:
+        curve = [r for r in csv.DictReader(f) if r["group"] == "pebble/goal"]
+    assert [int(r["frames"]) for r in curve] == [2000, 4000]
+    assert float(curve[1]["iqm"]) == pytest.approx(stats.trim_mean(PEBBLE, 0.25))
+
+
+def test_no_runs_fails_clearly(tmp_path, curves_module, capsys):
+    assert curves_module.main([str(tmp_path)]) == 1
+    assert "no finished run" in capsys.readouterr().err
+    assert curves_module.main(["--data", str(tmp_path / "none")]) == 1
+    assert "collect a sweep first" in capsys.readouterr().err

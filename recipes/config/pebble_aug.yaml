@@ -5,6 +5,7 @@ defaults:
   - _self_
 
 seed: 0
+arm_name: custom             # a name for the configuration, set by recipes/config/arm/*
 device: cpu
 run_dir: runs/${logger.exp_name}/seed${seed}
 resume: null                 # a run directory to continue from its last checkpoint
