@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from torchrl_pref.aggregate import iqm_interval, probability_of_improvement
+
 #: The columns of the one-row-per-run CSV.
 RUN_COLUMNS = (
     "arm",
@@ -125,42 +127,6 @@ def group_name(run: dict) -> str:
     return run["arm"] if run["teacher"] == "none" else f"{run['arm']}/{run['teacher']}"
 
 
-def iqm_interval(scores: dict[str, np.ndarray], reps: int, seed: int = 0) -> dict[str, tuple]:
-    """``name -> (IQM, low, high)`` of each ``[runs]`` score array (stratified bootstrap)."""
-    from rliable import library as rly
-    from rliable import metrics
-
-    matrices = {name: values.reshape(-1, 1) for name, values in scores.items()}
-    np.random.seed(seed)  # noqa: NPY002  (rliable draws from numpy's global RNG)
-    point, interval = rly.get_interval_estimates(
-        matrices,
-        lambda x: np.array([metrics.aggregate_iqm(x)]),
-        reps=reps,
-        random_state=np.random.RandomState(seed),
-    )
-    return {
-        n: (float(point[n][0]), float(interval[n][0, 0]), float(interval[n][1, 0])) for n in scores
-    }
-
-
-def improvement(
-    x: np.ndarray, y: np.ndarray, reps: int, seed: int = 0
-) -> tuple[float, float, float]:
-    """P(a run of X scores above a run of Y), with its stratified bootstrap 95% interval."""
-    from rliable import library as rly
-    from rliable import metrics
-
-    np.random.seed(seed)  # noqa: NPY002
-    point, interval = rly.get_interval_estimates(
-        {"x,y": [x.reshape(-1, 1), y.reshape(-1, 1)]},
-        metrics.probability_of_improvement,
-        reps=reps,
-        random_state=np.random.RandomState(seed),
-    )
-    low, high = np.asarray(interval["x,y"]).reshape(-1)
-    return float(np.asarray(point["x,y"]).reshape(-1)[0]), float(low), float(high)
-
-
 def curve_rows(groups: dict[str, list[dict]], reps: int) -> list[dict]:
     """IQM and 95% interval of the periodic evals per group and step (seeds sharing a step)."""
     rows = []
@@ -170,7 +136,7 @@ def curve_rows(groups: dict[str, list[dict]], reps: int) -> list[dict]:
             values = [v for r in runs for f, v in r["evaluations"].get("periodic", []) if f == step]
             if len(values) < len(runs):
                 continue  # a step not every run reached
-            iqm, low, high = iqm_interval({name: np.array(values)}, reps)[name]
+            iqm, low, high = iqm_interval(values, reps)
             rows.append(
                 {
                     "group": name,
@@ -188,7 +154,7 @@ def aggregate_rows(groups: dict[str, list[dict]], reps: int) -> list[dict]:
     rows = []
     for name, runs in groups.items():
         finals = np.array([r["final_eval_return"] for r in runs])
-        iqm, low, high = iqm_interval({name: finals}, reps)[name]
+        iqm, low, high = iqm_interval(finals, reps)
         after = [r["eval_return_after_pretraining"] for r in runs]
         reached = sum(1 for r in runs if r["final_eval_return"] >= 80)
         rows.append(
@@ -338,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
     aggregates = aggregate_rows(groups, args.reps)
     x, y = args.compare
     if x in groups and y in groups:
-        p, low, high = improvement(
+        p, low, high = probability_of_improvement(
             np.array([r["final_eval_return"] for r in groups[x]]),
             np.array([r["final_eval_return"] for r in groups[y]]),
             args.reps,

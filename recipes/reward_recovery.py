@@ -55,6 +55,7 @@ from torchrl_pref import (
     reward_scores,
     step_scores,
 )
+from torchrl_pref.aggregate import iqm_interval
 from torchrl_pref.envs import make_env, seed_everything
 from torchrl_pref.exploration import HeldRandomPolicy
 
@@ -232,17 +233,6 @@ def evaluate(cfg, ensemble, heldout_pairs, heldout_episodes, generator) -> dict[
 # ----------------------------------------------------------------------- reports
 
 
-def confidence_interval(values: np.ndarray) -> tuple[float, float]:
-    """Mean and the half-width of its 95% Student-t interval."""
-    from scipy import stats
-
-    values = values[~np.isnan(values)]
-    if values.size < 2:
-        return (float(values.mean()) if values.size else math.nan), math.nan
-    half = stats.t.ppf(0.975, values.size - 1) * values.std(ddof=1) / math.sqrt(values.size)
-    return float(values.mean()), float(half)
-
-
 def summarise(rows: list[dict], out_dir: Path) -> list[dict]:
     import csv
 
@@ -256,8 +246,8 @@ def summarise(rows: list[dict], out_dir: Path) -> list[dict]:
                 continue
             entry = {"variant": variant, "budget": budget, "seeds": len(group)}
             for metric in metrics:
-                mean, half = confidence_interval(np.array([g[metric] for g in group], float))
-                entry[metric], entry[f"{metric}_ci95"] = mean, half
+                iqm, low, high = iqm_interval([g[metric] for g in group], reps=5_000)
+                entry[metric], entry[f"{metric}_low"], entry[f"{metric}_high"] = iqm, low, high
             summary.append(entry)
     with open(out_dir / "summary.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(summary[0]))
@@ -288,14 +278,15 @@ def plot(summary: list[dict], out_dir: Path, domain: str) -> None:
                 continue
             x = [s["budget"] for s in group]
             y = np.array([s[metric] for s in group])
-            ci = np.nan_to_num(np.array([s[f"{metric}_ci95"] for s in group]))
-            ax.errorbar(x, y, yerr=ci, marker="o", capsize=3, label=variant)
+            low = np.nan_to_num(y - np.array([s[f"{metric}_low"] for s in group]))
+            high = np.nan_to_num(np.array([s[f"{metric}_high"] for s in group]) - y)
+            ax.errorbar(x, y, yerr=[low, high], marker="o", capsize=3, label=variant)
         ax.set_xscale("log")
         ax.set_xlabel("labels")
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
     axes.flat[0].legend(title="augmentation")
-    fig.suptitle(f"Reward recovery on {domain} (mean and 95% CI over seeds)")
+    fig.suptitle(f"Reward recovery on {domain} (IQM and 95% bootstrap interval over seeds)")
     fig.tight_layout()
     fig.savefig(out_dir / "reward_recovery.png", dpi=110)
     plt.close(fig)

@@ -1,0 +1,35 @@
+"""torchrl_pref.aggregate: rliable's IQM, intervals and probability of improvement."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from torchrl_pref.aggregate import iqm_interval, probability_of_improvement
+
+
+def test_iqm_is_the_mean_of_the_middle_half_with_a_reproducible_interval():
+    scores = np.array([93.0, 91.0, -40.0, 88.0, 95.0, 90.0, -85.0, 87.0, 92.0, 70.0])
+    iqm, low, high = iqm_interval(scores, reps=2000)
+    assert iqm == pytest.approx(stats.trim_mean(scores, 0.25))
+    assert low < iqm < high and low >= scores.min() and high <= scores.max()
+    assert iqm_interval(scores, reps=2000) == (iqm, low, high)  # seeded: the same interval
+    assert iqm_interval(scores, reps=2000, seed=1) != (iqm, low, high)
+
+
+def test_nan_scores_are_left_out_and_no_scores_give_nan():
+    with_nan = iqm_interval([1.0, 2.0, float("nan"), 3.0, 4.0], reps=500)
+    assert with_nan == iqm_interval([1.0, 2.0, 3.0, 4.0], reps=500)
+    assert all(math.isnan(v) for v in iqm_interval([float("nan")], reps=10))
+
+
+def test_probability_of_improvement_counts_pairs_and_ties_half():
+    x, y = [5.0, 5.0, 1.0, 9.0], [5.0, 2.0, 3.0]
+    wins = np.mean([[float(a > b) + 0.5 * float(a == b) for b in y] for a in x])
+    p, low, high = probability_of_improvement(x, y, reps=2000)
+    assert p == pytest.approx(wins)
+    assert 0.0 <= low <= p <= high <= 1.0
+    assert probability_of_improvement(y, x, reps=100)[0] == pytest.approx(1 - wins)
