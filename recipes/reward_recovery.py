@@ -18,10 +18,12 @@ drawn pairs with the simulated teacher, train the ensemble and measure on held-o
   the static background (pixels constant over an episode, which the true reward
   ignores) is perturbed, in units of the predicted reward's std (lower is better).
 
-Every run is a row of ``results.csv``; ``summary.csv`` holds mean and 95% confidence
-intervals over seeds, and ``*.png`` the plots::
+Every run is a row of ``results.csv``; ``summary.csv`` holds the IQM over seeds and its
+95% stratified bootstrap interval (rliable, ``torchrl_pref.aggregate``), and ``*.png`` the
+plots; ``from_results=<results.csv>`` rebuilds both from a results file alone::
 
     python recipes/reward_recovery.py                      # CPU size, MountainCar
+    python recipes/reward_recovery.py from_results=docs/data/reward_recovery_mountaincar.csv
     python recipes/reward_recovery.py domain=quadruped_walk device=cuda budgets=[100,500,1000]
 """
 
@@ -292,12 +294,26 @@ def plot(summary: list[dict], out_dir: Path, domain: str) -> None:
     plt.close(fig)
 
 
+def _number(key: str, text: str) -> float | int:
+    return int(float(text)) if key in ("budget", "seed", "epochs") else float(text)
+
+
 @hydra.main(config_path="config", config_name="reward_recovery", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     import csv
 
     out_dir = Path(hydra.utils.to_absolute_path(cfg.out_dir))
     out_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.from_results:  # the summary and plot again from a results.csv, nothing trained
+        with open(hydra.utils.to_absolute_path(cfg.from_results)) as f:
+            rows = [
+                {k: v if k in ("domain", "variant") else _number(k, v) for k, v in row.items()}
+                for row in csv.DictReader(f)
+            ]
+        summary = summarise(rows, out_dir)
+        plot(summary, out_dir, rows[0]["domain"])
+        print(f"wrote {out_dir / 'summary.csv'} and {out_dir / 'reward_recovery.png'}")
+        return
     (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
     seed_everything(cfg.data_seed)
     start = time.perf_counter()

@@ -12,6 +12,7 @@ cache_dir: runs/reward_recovery/cache
 heldout_fraction: 0.25     # of the episodes, never used for training queries
 heldout_pairs: 300
 out_dir: runs/reward_recovery/${domain}
+from_results: null         # a results.csv: rebuild summary.csv and the plot from it, train nothing
 
 seeds: 5
 budgets: [50, 200]
