@@ -17,7 +17,8 @@ def test_iqm_is_the_mean_of_the_middle_half_with_a_reproducible_interval():
     assert iqm == pytest.approx(stats.trim_mean(scores, 0.25))
     assert low < iqm < high and low >= scores.min() and high <= scores.max()
     assert iqm_interval(scores, reps=2000) == (iqm, low, high)  # seeded: the same interval
-    assert iqm_interval(scores, reps=2000, seed=1) != (iqm, low, high)
+    continuous = np.random.default_rng(0).normal(size=50)
+    assert iqm_interval(continuous, reps=2000, seed=1) != iqm_interval(continuous, reps=2000)
 
 
 def test_nan_scores_are_left_out_and_no_scores_give_nan():
