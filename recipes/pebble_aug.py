@@ -348,7 +348,12 @@ def main(cfg: DictConfig) -> None:
                     state.reward_heldout = heldout_scores(cfg, store, ensemble, round_.rounds)
                     metrics.update(state.reward_heldout)
                     seconds, state.reward_stats = relabel(
-                        rb, store, ensemble, pixels_key="pixels", normalise=cfg.reward.normalise
+                        rb,
+                        store,
+                        ensemble,
+                        pixels_key="pixels",
+                        normalise=cfg.reward.normalise,
+                        nonpositive=cfg.reward.nonpositive,
                     )
                     metrics["time/relabel"] = seconds
                 state.last_round = frames

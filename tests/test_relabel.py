@@ -64,6 +64,18 @@ def test_normalised_relabel_returns_the_stats_new_steps_share(wrapped):
     assert torch.allclose(fresh, (ensemble_rewards(ensemble, data[:5]) - stats[0]) / stats[1])
 
 
+@pytest.mark.parametrize("normalise", [False, True])
+def test_nonpositive_relabel_makes_every_step_cost_and_keeps_the_ranking(wrapped, normalise):
+    rb, store, ensemble, _ = wrapped
+    raw = ensemble_rewards(ensemble, store.storage, index=torch.arange(100))
+    _, (offset, scale) = relabel(rb, store, ensemble, normalise=normalise, nonpositive=True)
+    written = rb[:]["next", "reward"].squeeze(-1)
+    assert offset == pytest.approx(raw.max().item())
+    assert scale == (pytest.approx(raw.std().item(), rel=1e-4) if normalise else 1.0)
+    assert written.max().item() == pytest.approx(0.0, abs=1e-6) and (written <= 1e-6).all()
+    assert torch.equal(written.argsort(), raw.argsort())  # a shift (and scale): same order
+
+
 def test_a_store_ahead_of_the_buffer_is_refused(wrapped):
     rb, store, ensemble, data = wrapped
     store.extend(data[:3])

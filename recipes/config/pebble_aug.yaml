@@ -62,6 +62,7 @@ reward:
   learned: true              # false: SAC on the true reward (the ceiling; no feedback)
   augment: true              # false: the PEBBLE baseline through the same code path
   normalise: false           # standardise the learned reward over the buffer at each relabel
+  nonpositive: false         # shift it so the buffer's largest is 0 (episodes that end at the goal)
   sigmas: [1.0, 2.0]
   region: moving
   lambda_inv: 0.6

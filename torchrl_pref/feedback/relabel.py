@@ -21,6 +21,7 @@ def relabel(
     pixels_key: NestedKey = "pixels",
     action_key: NestedKey = "action",
     normalise: bool = False,
+    nonpositive: bool = False,
     chunk: int = 4096,
 ) -> tuple[float, tuple[float, float] | None]:
     """Rewrite every stored transition's reward with the ensemble's; correct once wrapped.
@@ -34,9 +35,19 @@ def relabel(
     model trained on segment sums can rank segments right with per-step differences
     of a few hundredths, which SAC's entropy bonus drowns.
 
+    With ``nonpositive`` they are shifted so that the buffer's largest is 0: every
+    step costs, the best the least. Where episodes terminate at the goal
+    (MountainCar's flag), a learned reward that is positive near the goal makes
+    staying alive there worth more than arriving: the policy hovers below the flag
+    (measured: tuning runs reached the flag, then turned to pushing for 999 steps
+    without arriving). A preference-learned reward is only defined up to such a
+    shift, so it costs the ranking nothing.
+
     Returns:
-        The seconds taken and the ``(mean, std)`` used (None without ``normalise``),
-        which new transitions then share until the next relabelling.
+        The seconds taken and the ``(offset, scale)`` applied as ``(r - offset) /
+        scale`` (``offset`` the mean, or the largest reward with ``nonpositive``;
+        ``scale`` the std with ``normalise``, else 1), None with neither option;
+        new transitions then share it until the next relabelling.
 
     Examples:
         >>> import torch
@@ -63,9 +74,11 @@ def relabel(
         ensemble, store.storage, pixels_key, action_key, torch.arange(len(store)), chunk
     )
     stats = None
-    if normalise and rewards.numel():
-        stats = (rewards.mean().item(), rewards.std().clamp_min(1e-6).item())
-        rewards = (rewards - stats[0]) / stats[1]
+    if (normalise or nonpositive) and rewards.numel():
+        offset = rewards.max().item() if nonpositive else rewards.mean().item()
+        scale = rewards.std().clamp_min(1e-6).item() if normalise else 1.0
+        stats = (offset, scale)
+        rewards = (rewards - offset) / scale
     # Storage slots [0, len) are exactly the live transitions, wrapped or not. They are
     # written through the storage's view: Storage.set on slots already written counts
     # them as new ones in torchrl 0.15 (len grows; tests/test_relabel.py keeps a strict

@@ -43,7 +43,8 @@ def ensemble_rewards(
         chunk: frames per forward (bounds the memory).
         reduce: ``"mean"``: the ensemble's reward ``[*S]``; ``"none"``: per member
             ``[*S, E]``.
-        stats: ``(mean, std)`` to standardise the ensemble's mean with.
+        stats: ``(offset, scale)`` applied to the ensemble's mean as ``(r - offset) /
+            scale`` (what :func:`torchrl_pref.relabel` returns).
 
     Returns:
         float32 rewards on the CPU.
@@ -64,7 +65,7 @@ def ensemble_rewards(
     if reduce not in ("mean", "none"):
         raise ValueError(f"Unknown reduce={reduce!r}; expected 'mean' or 'none'.")
     if stats is not None and reduce != "mean":
-        raise ValueError("stats standardise the ensemble's mean: use them with reduce='mean'.")
+        raise ValueError("stats rescale the ensemble's mean: use them with reduce='mean'.")
     device = next(ensemble.parameters()).device
     if isinstance(source, Storage):
         index = torch.arange(len(source)) if index is None else torch.as_tensor(index)
