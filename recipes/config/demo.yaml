@@ -1,5 +1,5 @@
 # The CPU demo: PEBBLE + augmentation on MountainCar from a pixel reward model, a state
-# policy, 200 simulated labels; 5.6-6.4 minutes on 2 CPU cores (3 seeds, docs/recipe.md).
+# policy, 200 simulated labels; 3.5-4.3 minutes a run, two at a time, on 2 CPU cores.
 #   python recipes/pebble_aug.py --config-name demo [teacher=human] [reward.augment=false]
 defaults:
   - pebble_aug
@@ -32,6 +32,7 @@ pebble:
 reward:
   use_action: false          # r(s): a person sees the car, not the fuel
   normalise: true
+  nonpositive: true          # every step costs: arriving at the flag beats hovering below it
   epochs: 5
   batch_pairs: 32
 teacher:
