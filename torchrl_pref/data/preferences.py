@@ -173,6 +173,13 @@ class PreferenceBuffer:
         finally:
             os.close(fd)  # releases the lock
 
+    @contextlib.contextmanager
+    def _current(self, exclusive: bool = False) -> Iterator[None]:
+        """Under the lock, with the counters another writer may have moved reloaded."""
+        with self._locked(exclusive):
+            self._refresh()
+            yield
+
     def _read_meta(self) -> dict:
         path = self.directory / _META
         try:
@@ -313,16 +320,14 @@ class PreferenceBuffer:
 
     def verify(self) -> None:
         """Check every file and every live pair's checksum now (see ``verify=``)."""
-        with self._locked(exclusive=False):
-            self._refresh()
+        with self._current():
             self._check_sizes()
             self._verify_checksums()
 
     # ------------------------------------------------------------------ appends and reads
 
     def __len__(self) -> int:
-        with self._locked(exclusive=False):
-            self._refresh()
+        with self._current():
             return self._end - self._start
 
     def extend(self, pairs: TensorDictBase) -> torch.Tensor:
@@ -342,8 +347,7 @@ class PreferenceBuffer:
         if n > self.capacity:
             raise ValueError(f"cannot append {n} pairs to a buffer of capacity {self.capacity}.")
         pairs = pairs.cpu()
-        with self._locked(exclusive=True):
-            self._refresh()
+        with self._current(exclusive=True):
             # Everything is checked before anything changes: a refused append leaves
             # the buffer, on disk and in memory, as it was.
             self._validate(pairs)
@@ -400,14 +404,12 @@ class PreferenceBuffer:
         return (self._start + positions) % self.num_slots
 
     def _live(self) -> int:
-        self._refresh()
         if self._end == self._start:
             raise RuntimeError(f"the preference buffer in {self.directory} is empty.")
         return self._end - self._start
 
     def __getitem__(self, index) -> TensorDictBase:
-        with self._locked(exclusive=False):
-            self._refresh()
+        with self._current():
             positions = torch.arange(self._end - self._start)[index]
             if self._storage is None:  # nothing ever committed: an empty selection
                 raise RuntimeError(f"the preference buffer in {self.directory} is empty.")
@@ -419,7 +421,7 @@ class PreferenceBuffer:
         E.g. ``entry(("segments", "observation"))`` for k-center's labelled centres,
         which would otherwise read every stored frame.
         """
-        with self._locked(exclusive=False):
+        with self._current():
             live = self._live()
             stored = self._storage.get(slice(None))  # a view of the memory-mapped files
             if key not in stored.keys(True, True):
@@ -431,14 +433,13 @@ class PreferenceBuffer:
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> TensorDictBase:
         """``batch_size`` pairs drawn uniformly (with replacement) from the live ones."""
-        with self._locked(exclusive=False):
+        with self._current():
             positions = torch.randint(self._live(), (batch_size,), generator=generator)
             return self._storage.get(self._slots(positions)).clone()
 
     def state(self) -> dict[str, int]:
         """Counters for logging and checkpoints."""
-        with self._locked(exclusive=False):
-            self._refresh()
+        with self._current():
             return {
                 "size": self._end - self._start,
                 "start": self._start,
