@@ -44,14 +44,13 @@ from torchrl._utils import timeit
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from utils import (
-    CHECKPOINTS,
     TERMINATES_AT_GOAL,
     cpu_model,
     describe_run,
     episode_length,
     evaluate,
-    load_checkpoint,
     log_metrics,
+    make_checkpoints,
     make_collector,
     make_entropy_encoder,
     make_environment,
@@ -69,7 +68,6 @@ from utils import (
     reset_critic,
     reward_frame,
     rng_state,
-    save_checkpoint,
     segment_steps,
     set_rng_state,
     transitions,
@@ -223,7 +221,7 @@ def main(cfg: DictConfig) -> None:
     seed_everything(cfg.seed)
     if cfg.resume:
         cfg.run_dir = str(cfg.resume)
-        if not any((Path(cfg.resume) / name / "state.pt").exists() for name in CHECKPOINTS):
+        if not make_checkpoints(cfg, Path(cfg.resume)).exists():
             raise FileNotFoundError(f"resume={cfg.resume}: no checkpoint to resume from there.")
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -260,8 +258,9 @@ def main(cfg: DictConfig) -> None:
     }
     if encoder is not None:
         stateful["encoder"] = encoder
+    checkpoints = make_checkpoints(cfg, run_dir)
     if cfg.resume:
-        saved = load_checkpoint(run_dir, rb, store)
+        saved = checkpoints.load(rb, store)
         for name, item in stateful.items():
             item.load_state_dict(saved[name])
         set_rng_state(saved["rng"])
@@ -271,7 +270,7 @@ def main(cfg: DictConfig) -> None:
 
     def checkpoint() -> None:
         saved = {name: item.state_dict() for name, item in stateful.items()}
-        save_checkpoint(run_dir, {**saved, "rng": rng_state()}, rb, store)
+        checkpoints.save({**saved, "rng": rng_state()}, rb, store)
 
     seed_end = cfg.collector.init_random_frames
     pretrain_end = seed_end + cfg.pebble.unsupervised_frames

@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 import os
-import pickle
 import random
-import shutil
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -35,9 +32,9 @@ from torchrl_pref import (
     TrajectoryStore,
     make_selector,
 )
+from torchrl_pref.checkpoints import RunCheckpoints
 from torchrl_pref.envs import EPISODE_LENGTHS, make_env
 from torchrl_pref.exploration import HeldRandomPolicy
-from torchrl_pref.integrity import MANIFEST, IntegrityError, verify_manifest, write_manifest
 
 # ----------------------------------------------------------------------------- envs
 
@@ -614,69 +611,8 @@ def set_rng_state(state: dict) -> None:
     random.setstate((python["version"], tuple(python["internal"]), python["gauss"]))
 
 
-def save_checkpoint(run_dir: Path, state: dict, rb, store) -> None:
-    """Write ``run_dir/checkpoint`` atomically, keeping the previous one as ``checkpoint.old``.
-
-    ``state`` holds the modules' and optimisers' state dicts, counters and RNG
-    states; the replay buffer and the trajectory store are dumped beside it, and
-    a manifest of every file's size and SHA-256 is written last. A crash leaves
-    the previous checkpoints whole. The preference buffer is not copied: every
-    label is committed to disk when asked.
-    """
-    tmp, final, old = run_dir / "checkpoint.tmp", run_dir / "checkpoint", run_dir / "checkpoint.old"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    torch.save(state, tmp / "state.pt")
-    rb.dumps(tmp / "replay_buffer")
-    store.dumps(tmp / "trajectories")
-    write_manifest(tmp)
-    if final.exists():
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(final, old)
-    os.replace(tmp, final)
-
-
-#: The checkpoint directories of a run, newest first.
-CHECKPOINTS = ("checkpoint", "checkpoint.old")
-
-
-def load_checkpoint(run_dir: Path, rb, store) -> dict:
-    """The newest checkpoint of ``run_dir`` whose files verify; says so when it falls back.
-
-    Raises:
-        IntegrityError: when no checkpoint verifies (each one's fault is listed).
-        RuntimeError: when ``state.pt`` holds more than tensors and plain containers.
-    """
-    faults = []
-    for name in CHECKPOINTS:
-        path = run_dir / name
-        if not path.is_dir():
-            continue
-        try:
-            if (path / MANIFEST).exists() or not (path / "state.pt").exists():
-                verify_manifest(path)
-            else:  # written before checkpoints had manifests
-                warnings.warn(f"{path} has no manifest: resuming from it unverified.", stacklevel=2)
-        except IntegrityError as err:
-            faults.append(str(err))
-            warnings.warn(f"not resuming from {path}: {err}", stacklevel=2)
-            continue
-        if faults:
-            print(
-                f"resuming from the previous checkpoint, {path}, as the newest failed: {faults[0]}"
-            )
-        # tensors and plain containers only: a crafted pickle cannot run code here
-        try:
-            state = torch.load(path / "state.pt", weights_only=True)
-        except pickle.UnpicklingError as err:
-            raise RuntimeError(
-                f"refused to resume from {path / 'state.pt'}: it holds objects other than "
-                "tensors and plain containers, which torch.load(weights_only=True) will "
-                "not unpickle (a checkpoint this recipe wrote never does)."
-            ) from err
-        rb.loads(path / "replay_buffer")
-        store.loads(path / "trajectories")
-        return state
-    if faults:
-        raise IntegrityError(f"no checkpoint of {run_dir} verifies: " + "; ".join(faults))
-    raise FileNotFoundError(f"no checkpoint to resume from in {run_dir}.")
+def make_checkpoints(cfg: DictConfig, run_dir: Path) -> RunCheckpoints:
+    """The run's checkpoints; the replay buffer's reward is relabelled in place."""
+    return RunCheckpoints(
+        run_dir, cfg.replay_buffer.size, replay_buffer_mutable=[("next", "reward")]
+    )

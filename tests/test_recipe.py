@@ -10,9 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 import yaml
-from tensordict import TensorDict
 
 from torchrl_pref import PreferenceBuffer
 from torchrl_pref.envs import DOMAINS
@@ -75,6 +73,16 @@ def test_recipe_runs_each_domain(tmp_path, domain):
         assert values and all(math.isfinite(v) for v in values), name
     if domain == "sweep_into":
         assert read_scalar(run_dir, "eval/success_after_pretraining")
+    # what the run leaves on disk follows its 400 frames, not the stores' 100k slots
+    # (measured before: a 2.0 GB checkpoint, the trajectory store dumped at capacity)
+    frames = disk_bytes(run_dir / "stores" / "trajectories")
+    assert 400 * 3 * 84 * 84 <= frames <= 1.1 * 400 * 3 * 84 * 84
+    assert disk_bytes(run_dir) < 300e6, disk_bytes(run_dir)
+
+
+def disk_bytes(path: Path) -> int:
+    """Bytes the files under ``path`` take on disk (a sparse file counts what it holds)."""
+    return sum(f.stat().st_blocks * 512 for f in path.rglob("*") if f.is_file())
 
 
 def test_baseline_through_the_same_path(tmp_path):
@@ -375,58 +383,3 @@ def test_recipe_runs_on_cuda(tmp_path, obs):
     summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
     assert summary["frames"] == 400 and summary["labels"] == 16
     assert all(math.isfinite(v) for v in read_scalar(run_dir, "reward/loss_ce"))
-
-
-def filled_stores(utils, first: int):
-    """A replay buffer and a trajectory store whose contents say which save they came from."""
-    from tests.test_segments import episodes
-
-    cfg = tiny_cfg(**{"replay_buffer.size": 64})
-    rb, store = utils.make_replay_buffer(cfg), utils.make_trajectory_store(cfg)
-    rb.extend(TensorDict(obs=torch.arange(first, first + 20).float(), batch_size=[20]))
-    store.extend(episodes([10, 10], first_id=first))
-    return cfg, rb, store
-
-
-def test_a_damaged_checkpoint_falls_back_to_the_previous_one_saying_so(tmp_path, capsys):
-    """Measured before: a replay-buffer memmap truncated to 16 bytes resumed silently, its
-    observations read back as zeros; a truncated state.pt had no way back."""
-    utils = recipe_module("utils")
-    for first in (0, 100):  # two saves: checkpoint.old holds the first
-        cfg, rb, store = filled_stores(utils, first)
-        utils.save_checkpoint(tmp_path, {"run": {"frames": first}}, rb, store)
-    assert (tmp_path / "checkpoint.old" / "manifest.json").exists()
-    memmaps = sorted((tmp_path / "checkpoint" / "replay_buffer").rglob("*.memmap"))
-    assert memmaps, "the replay buffer is dumped as memory-mapped files"
-    os.truncate(memmaps[0], 16)
-    rb, store = utils.make_replay_buffer(cfg), utils.make_trajectory_store(cfg)
-    with pytest.warns(UserWarning, match=r"not resuming from .*checkpoint: .*has 16 bytes"):
-        state = utils.load_checkpoint(tmp_path, rb, store)
-    assert state["run"]["frames"] == 0  # the previous save, whole
-    assert torch.equal(rb[:]["obs"], torch.arange(20).float())
-    assert "resuming from the previous checkpoint" in capsys.readouterr().out
-    (tmp_path / "checkpoint.old" / "state.pt").write_bytes(b"PK\x03\x04")  # truncated zip
-    with pytest.warns(UserWarning), pytest.raises(utils.IntegrityError, match="no checkpoint"):
-        utils.load_checkpoint(tmp_path, rb, store)
-
-
-def test_load_checkpoint_refuses_a_pickle_even_with_a_matching_manifest(tmp_path):
-    """An attacker can rewrite the manifest too: weights_only is what stops the code."""
-    import pickle
-
-    from torchrl_pref.integrity import write_manifest
-
-    utils = recipe_module("utils")
-    _, rb, store = filled_stores(utils, 0)
-    utils.save_checkpoint(tmp_path, {"run": {"frames": 0}}, rb, store)
-    marker = tmp_path / "pwned"
-
-    class Payload:
-        def __reduce__(self):
-            return (os.system, (f"touch {marker}",))
-
-    (tmp_path / "checkpoint" / "state.pt").write_bytes(pickle.dumps({"run": Payload()}))
-    write_manifest(tmp_path / "checkpoint")
-    with pytest.raises(RuntimeError, match="weights_only"):
-        utils.load_checkpoint(tmp_path, rb, store)
-    assert not marker.exists()

@@ -182,13 +182,10 @@ class TrajectoryStore:
             if self._episodes[episode].ended_before(oldest) and episode not in open_episodes:
                 del self._episodes[episode]
 
-    def dumps(self, path: str | Path) -> None:
-        """Write the stored steps and the episode bookkeeping under ``path``."""
-        path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
-        if len(self):
-            self.storage.dumps(path / "storage")
-        meta = {
+    def state_dict(self) -> dict:
+        """The episode bookkeeping and write count (tensors and plain numbers): with the
+        storage's steps (e.g. through :class:`~torchrl_pref.RingCheckpointer`), the store."""
+        return {
             "capacity": self.capacity,
             "written": self._written,
             "episodes": {e: ep.indices() for e, ep in self._episodes.items()},
@@ -196,23 +193,42 @@ class TrajectoryStore:
             "stream_done": self._stream_done,
             "next_episode": self._next_episode,
         }
-        torch.save(meta, path / "meta.pt")
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict` (the storage's steps are restored apart)."""
+        if state["capacity"] != self.capacity:
+            raise ValueError(
+                f"the state is of a store of capacity {state['capacity']}, not {self.capacity}."
+            )
+        self._written = int(state["written"])
+        self._episodes = {int(e): _Episode([idx]) for e, idx in state["episodes"].items()}
+        self._stream_episode = dict(state["stream_episode"])
+        self._stream_done = dict(state["stream_done"])
+        self._next_episode = int(state["next_episode"])
+
+    def dumps(self, path: str | Path) -> None:
+        """Write the whole storage (its full capacity) and the bookkeeping under ``path``.
+
+        A run's periodic checkpoints use :class:`~torchrl_pref.RingCheckpointer`
+        instead, which writes only the steps added since the previous checkpoint.
+        """
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        if len(self):
+            self.storage.dumps(path / "storage")
+        torch.save(self.state_dict(), path / "meta.pt")
 
     def loads(self, path: str | Path) -> None:
         """Restore what :meth:`dumps` wrote (into a store of the same capacity)."""
         path = Path(path)
-        meta = torch.load(path / "meta.pt")
-        if meta["capacity"] != self.capacity:
+        state = torch.load(path / "meta.pt", weights_only=True)
+        if state["capacity"] != self.capacity:
             raise ValueError(
-                f"{path} holds a store of capacity {meta['capacity']}, not {self.capacity}."
+                f"{path} holds a store of capacity {state['capacity']}, not {self.capacity}."
             )
         if (path / "storage").exists():
             self.storage.loads(path / "storage")
-        self._written = meta["written"]
-        self._episodes = {e: _Episode([idx]) for e, idx in meta["episodes"].items()}
-        self._stream_episode = meta["stream_episode"]
-        self._stream_done = meta["stream_done"]
-        self._next_episode = meta["next_episode"]
+        self.load_state_dict(state)
 
     def is_heldout(self, episode: int) -> bool:
         """Whether episode id ``episode`` is set aside (see the class)."""

@@ -1,0 +1,198 @@
+"""RunCheckpoints: a run's checkpoints, verified on resume, that cost what the data costs.
+
+A run directory holds ``checkpoint`` and the one before it, ``checkpoint.old``.
+Each is small: ``state.pt`` (state dicts, counters, RNG states: tensors and plain
+containers only, read with ``torch.load(weights_only=True)``), the index of the
+replay buffer's and the trajectory store's steps, and ``manifest.json`` (size and
+SHA-256 of every file, written last). The steps themselves are written once, as
+segments under ``stores/`` (:class:`~torchrl_pref.RingCheckpointer`): a periodic
+checkpoint writes the steps collected since the previous one, not the stores'
+capacity, and the disk never holds two copies of them.
+
+On resume the newest checkpoint whose files all verify (the segments it names
+included) is loaded; falling back to the previous one is said, and when none
+verifies an :class:`~torchrl_pref.integrity.IntegrityError` lists each fault.
+The preference labels are not part of a checkpoint: the
+:class:`~torchrl_pref.PreferenceBuffer` commits every label to disk as it comes.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import shutil
+import warnings
+from collections.abc import Iterable
+from pathlib import Path
+
+import torch
+from tensordict.utils import NestedKey
+from torchrl.data import ReplayBuffer
+
+from torchrl_pref.data import RingCheckpointer, TrajectoryStore
+from torchrl_pref.integrity import MANIFEST, IntegrityError, verify_manifest, write_manifest
+
+#: A run's checkpoint directories, newest first.
+CHECKPOINTS = ("checkpoint", "checkpoint.old")
+#: The rings a checkpoint saves, by directory name.
+RINGS = ("replay_buffer", "trajectories")
+
+
+class RunCheckpoints:
+    """Save and resume a run: state dicts, the replay buffer and the trajectory store.
+
+    The replay buffer and the store are rings of the same ``capacity`` receiving
+    the same steps (see :func:`~torchrl_pref.relabel`); ``replay_buffer_mutable``
+    names the buffer's entries rewritten in place, saved whole each time.
+
+    Args:
+        run_dir: the run's directory.
+        capacity: slots of the replay buffer and of the trajectory store.
+        replay_buffer_mutable: entries of the replay buffer that relabelling rewrites.
+
+    Examples:
+        >>> import tempfile
+        >>> import torch
+        >>> from pathlib import Path
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_pref import TrajectoryStore
+        >>> def stores():
+        ...     return TensorDictReplayBuffer(storage=LazyTensorStorage(50)), TrajectoryStore(50)
+        >>> tmp = tempfile.TemporaryDirectory()
+        >>> run = Path(tmp.name)
+        >>> rb, store = stores()
+        >>> steps = TensorDict({"pixels": torch.zeros(30, 1, 8, 8, dtype=torch.uint8),
+        ...                     ("next", "reward"): torch.zeros(30, 1)}, batch_size=[30])
+        >>> _ = rb.extend(steps.exclude("pixels")); store.extend(steps.select("pixels"))
+        >>> RunCheckpoints(run, capacity=50).save({"frames": 30}, rb, store)
+        >>> rb, store = stores()
+        >>> RunCheckpoints(run, capacity=50).load(rb, store)
+        {'frames': 30}
+        >>> len(rb), rb.write_count, store.num_written
+        (30, 30, 30)
+        >>> tmp.cleanup()
+    """
+
+    def __init__(
+        self,
+        run_dir: str | os.PathLike,
+        capacity: int,
+        replay_buffer_mutable: Iterable[NestedKey] = (("next", "reward"),),
+    ) -> None:
+        self.run_dir = Path(run_dir)
+        self.capacity = capacity
+        stores = self.run_dir / "stores"
+        self.rings = {
+            "replay_buffer": RingCheckpointer(
+                stores / "replay_buffer", capacity, mutable_keys=replay_buffer_mutable
+            ),
+            "trajectories": RingCheckpointer(stores / "trajectories", capacity),
+        }
+        self._newest_is_bad = False  # set when resuming fell back past it
+
+    def exists(self) -> bool:
+        """Whether the run has a checkpoint to resume from (verified or not)."""
+        return any((self.run_dir / name / "state.pt").exists() for name in CHECKPOINTS)
+
+    def save(self, state: dict, replay_buffer: ReplayBuffer, store: TrajectoryStore) -> None:
+        """Write ``checkpoint`` atomically, keeping the previous one as ``checkpoint.old``.
+
+        Args:
+            state: tensors and plain containers (state dicts, counters, RNG states).
+            replay_buffer: a round-robin buffer of ``capacity`` slots.
+            store: the trajectory store, written in step with the buffer.
+        """
+        if "trajectory_store" in state:
+            raise ValueError("state must not hold 'trajectory_store': the checkpoint adds it.")
+        run = self.run_dir
+        tmp, final, old = run / "checkpoint.tmp", run / "checkpoint", run / "checkpoint.old"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        torch.save({**state, "trajectory_store": store.state_dict()}, tmp / "state.pt")
+        self.rings["replay_buffer"].save(
+            replay_buffer.storage, replay_buffer.write_count, tmp / "replay_buffer"
+        )
+        self.rings["trajectories"].save(store.storage, store.num_written, tmp / "trajectories")
+        write_manifest(tmp)
+        if self._newest_is_bad:  # the one resumed from stays the previous one
+            shutil.rmtree(final, ignore_errors=True)
+            self._newest_is_bad = False
+        elif final.exists():
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(final, old)
+        os.replace(tmp, final)
+        for name, ring in self.rings.items():
+            ring.prune([final / name, old / name])
+
+    def _verify(self, path: Path) -> bool:
+        """Whether ``path`` verifies; False for a checkpoint of torchrl_pref 0.1.0, which
+        dumped the stores whole and had no ring indexes (only its manifest is checked)."""
+        legacy = (path / "trajectories" / "meta.pt").exists()
+        if legacy and not (path / MANIFEST).exists():  # written before manifests, too
+            warnings.warn(f"{path} has no manifest: resuming from it unverified.", stacklevel=3)
+        else:
+            verify_manifest(path)
+        if legacy:
+            return False
+        for name, ring in self.rings.items():
+            ring.verify(path / name)
+        return True
+
+    def load(self, replay_buffer: ReplayBuffer, store: TrajectoryStore) -> dict:
+        """Fill an empty buffer and store from the newest checkpoint that verifies.
+
+        Returns:
+            The ``state`` saved.
+
+        Raises:
+            IntegrityError: when no checkpoint verifies (each one's fault is listed).
+            RuntimeError: when ``state.pt`` holds more than tensors and plain containers.
+            FileNotFoundError: when the run has no checkpoint.
+        """
+        faults = []
+        for name in CHECKPOINTS:
+            path = self.run_dir / name
+            if not path.is_dir():
+                continue
+            try:
+                indexed = self._verify(path)
+            except IntegrityError as err:
+                faults.append(str(err))
+                warnings.warn(f"not resuming from {path}: {err}", stacklevel=2)
+                continue
+            if faults:
+                print(
+                    f"resuming from the previous checkpoint, {path}, as the newest failed: "
+                    f"{faults[0]}"
+                )
+                self._newest_is_bad = True
+            state = _load_state(path / "state.pt")
+            if indexed:
+                written = self.rings["replay_buffer"].load(
+                    replay_buffer.storage, path / "replay_buffer", verify=False
+                )
+                replay_buffer.writer.load_state_dict(
+                    {"_cursor": written % self.capacity, "_write_count": written}
+                )
+                self.rings["trajectories"].load(store.storage, path / "trajectories", verify=False)
+                store.load_state_dict(state.pop("trajectory_store"))
+            else:
+                replay_buffer.loads(path / "replay_buffer")
+                store.loads(path / "trajectories")
+            return state
+        if faults:
+            raise IntegrityError(f"no checkpoint of {self.run_dir} verifies: " + "; ".join(faults))
+        raise FileNotFoundError(f"no checkpoint to resume from in {self.run_dir}.")
+
+
+def _load_state(path: Path) -> dict:
+    # tensors and plain containers only: a crafted pickle cannot run code here
+    try:
+        return torch.load(path, weights_only=True)
+    except pickle.UnpicklingError as err:
+        raise RuntimeError(
+            f"refused to resume from {path}: it holds objects other than tensors and plain "
+            "containers, which torch.load(weights_only=True) will not unpickle (a checkpoint "
+            "torchrl_pref wrote never does)."
+        ) from err
