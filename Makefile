@@ -73,7 +73,8 @@ bench-reward: install
 	$(BIN)/python benchmarks/reward.py
 
 bench-checkpoint: install
-	$(BIN)/python benchmarks/checkpoint.py --full-once --csv docs/data/checkpoint_bench.csv
+	$(BIN)/python benchmarks/checkpoint.py --full-once --csv docs/data/checkpoint_bench.csv \
+		--markdown docs/data/checkpoint_bench.md
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache site

@@ -45,6 +45,9 @@ markdown_extensions:
       permalink: true
   - pymdownx.highlight
   - pymdownx.superfences
+  - pymdownx.snippets:       # docs/results.md includes the tables `make curves` writes
+      base_path: [docs]
+      check_paths: true
 validation:
   links:
     not_found: warn

@@ -112,6 +112,26 @@ def measure(capacity: int, filled: int, added: int, root: Path, full: bool) -> d
     return row
 
 
+def markdown(rows: list[dict], added: int, cpu: str) -> str:
+    lines = [
+        f"| capacity | filled frames | full dump | first checkpoint | next, +{added} frames "
+        "| resume (verify + load) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        full = f"{r['full_bytes'] / 1e9:.2f} GB, {r['full_s']:.1f} s"
+        if "full_measured_at" in r:
+            full += f" (measured at {r['full_measured_at']})"
+        lines.append(
+            f"| {r['capacity']:,} | {r['filled']:,} | {full} | "
+            f"{r['first_bytes'] / 1e9:.3f} GB, {r['first_s']:.2f} s | "
+            f"{r['periodic_bytes'] / 1e6:.1f} MB, {r['periodic_s']:.2f} s | {r['resume_s']:.2f} s |"
+        )
+    lines.append("")
+    lines.append(f"CPU: {cpu}; one torch thread; local disk.")
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--capacities", type=int, nargs="+", default=[100_000, 1_000_000])
@@ -120,6 +140,7 @@ def main() -> None:
     parser.add_argument("--full-once", action="store_true", help="one full dump per capacity")
     parser.add_argument("--out", type=Path, default=None, help="directory on the disk to measure")
     parser.add_argument("--csv", type=Path, default=None, help="write the rows here too")
+    parser.add_argument("--markdown", type=Path, default=None, help="and as a markdown table")
     args = parser.parse_args()
     torch.set_num_threads(1)
     root = Path(tempfile.mkdtemp(dir=args.out))
@@ -156,6 +177,8 @@ def main() -> None:
             f"{r['first_bytes'] / 1e9:8.3f} {r['first_s']:7.2f} | "
             f"{r['periodic_bytes'] / 1e6:9.1f} {r['periodic_s']:6.3f} | {r['resume_s']:8.2f}{note}"
         )
+    if args.markdown:
+        args.markdown.write_text(markdown(rows, args.added, cpu_model()))
     if args.csv:
         fields = sorted({k for r in rows for k in r})
         with open(args.csv, "w", newline="") as f:

@@ -254,6 +254,67 @@ def plot_profiles(groups: dict[str, list[dict]], path: Path, reps: int) -> None:
     plt.close(fig)
 
 
+#: How the tables name each arm.
+ARM_NAMES = {
+    "aug_moving": "PEBBLE + augmentation (moving)",
+    "aug_static": "PEBBLE + augmentation (static)",
+    "pebble": "PEBBLE",
+    "sac_true": "SAC, true reward (ceiling)",
+}
+#: The comparisons made when none is given: P(first > second) of the final returns.
+COMPARISONS = (
+    ("aug_moving/goal", "pebble/goal"),
+    ("aug_static/goal", "pebble/goal"),
+    ("aug_moving/oracle", "pebble/oracle"),
+)
+
+
+def _cell(value, fmt: str = "{:.2f}") -> str:
+    return "" if value is None or value == "" else fmt.format(value)
+
+
+def markdown_tables(runs: list[dict], aggregates: list[dict]) -> str:
+    """The aggregate table and the one-row-per-run table of docs/results.md."""
+    by_group = {}
+    for run in runs:
+        by_group.setdefault(group_name(run), run)
+    lines = [
+        "| arm | teacher | runs | final eval IQM [95% CI] | mean | >= 80 | flag reached "
+        "(mean) | eval after pre-training (mean) | P(> PEBBLE) [95% CI] | median wall |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in aggregates:
+        run = by_group[row["group"]]
+        improvement = next(
+            (v for k, v in row.items() if k.startswith("p_improvement_over_") and v), ""
+        )
+        success = [r["final_eval_success"] for r in runs if group_name(r) == row["group"]]
+        success = [v for v in success if v not in (None, "")]
+        lines.append(
+            f"| {ARM_NAMES.get(run['arm'], run['arm'])} | {run['teacher']} | {row['runs']} | "
+            f"{row['final_iqm']:.1f} [{row['final_low']:.1f}, {row['final_high']:.1f}] | "
+            f"{row['final_mean']:.1f} | {row['runs_at_80_or_more']} of {row['runs']} | "
+            f"{_cell(np.mean(success) if success else None, '{:.0%}')} | "
+            f"{_cell(row['after_pretraining_mean'], '{:.1f}')} | {improvement} | "
+            f"{row['median_wall_s']:.0f} s |"
+        )
+    lines += [
+        "",
+        "| arm | teacher | seed | final eval (10 episodes) | flag reached | eval after "
+        "pre-training | held-out accuracy | held-out flag pairs | wall | CPU |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for run in sorted(runs, key=lambda r: (group_name(r), r["seed"])):
+        lines.append(
+            f"| {ARM_NAMES.get(run['arm'], run['arm'])} | {run['teacher']} | {run['seed']} | "
+            f"{run['final_eval_return']:.1f} | {_cell(run['final_eval_success'], '{:.0%}')} | "
+            f"{_cell(run['eval_return_after_pretraining'], '{:.1f}')} | "
+            f"{_cell(run['heldout_accuracy'])} | {_cell(run['heldout_flag_accuracy'])} | "
+            f"{run['wall_s']:.0f} s | {run['cpu']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def write_csv(path: Path, rows: list[dict], columns=None) -> None:
     columns = list(columns or rows[0])
     with open(path, "w", newline="") as f:
@@ -277,7 +338,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-seed", type=int, default=100, help="seeds from here on tune")
     parser.add_argument("--reps", type=int, default=20_000, help="bootstrap resamples")
     parser.add_argument(
-        "--compare", nargs=2, default=["aug_moving/goal", "pebble/goal"], metavar=("X", "Y")
+        "--compare",
+        nargs=2,
+        action="append",
+        metavar=("X", "Y"),
+        help="P(X > Y) of the final returns (repeatable; default: the COMPARISONS)",
     )
     args = parser.parse_args(argv)
     if args.runs is not None:
@@ -302,19 +367,24 @@ def main(argv: list[str] | None = None) -> int:
     curves = curve_rows(groups, args.reps)
     write_csv(args.data / f"{args.prefix}_curves.csv", curves)
     aggregates = aggregate_rows(groups, args.reps)
-    x, y = args.compare
-    if x in groups and y in groups:
+    for x, y in args.compare or COMPARISONS:
+        if x not in groups or y not in groups:
+            continue
         p, low, high = probability_of_improvement(
             np.array([r["final_eval_return"] for r in groups[x]]),
             np.array([r["final_eval_return"] for r in groups[y]]),
             args.reps,
         )
+        column = "p_improvement_over_" + y.replace("/", "_")
         for row in aggregates:
-            row["p_improvement_over_" + y.replace("/", "_")] = (
-                "" if row["group"] != x else f"{p:.3f} [{low:.3f}, {high:.3f}]"
-            )
+            if row["group"] == x:
+                row[column] = f"{p:.3f} [{low:.3f}, {high:.3f}]"
+            else:
+                row.setdefault(column, "")
         print(f"P({x} > {y}) = {p:.3f}, 95% interval [{low:.3f}, {high:.3f}]")
-    write_csv(args.data / f"{args.prefix}_aggregates.csv", aggregates)
+    columns = list(dict.fromkeys(k for row in aggregates for k in row))
+    write_csv(args.data / f"{args.prefix}_aggregates.csv", aggregates, columns)
+    (args.data / f"{args.prefix}_tables.md").write_text(markdown_tables(runs, aggregates))
     plot_curves(curves, groups, args.img / f"{args.prefix}_curves.png")
     plot_profiles(groups, args.img / f"{args.prefix}_profile.png", min(args.reps, 2000))
     for row in aggregates:
@@ -323,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
             f"[{row['final_low']:.1f}, {row['final_high']:.1f}], "
             f">= 80 in {row['runs_at_80_or_more']}"
         )
-    print(f"wrote {args.prefix}_*.csv under {args.data} and its figures under {args.img}")
+    print(f"wrote {args.prefix}_*.csv and _tables.md under {args.data}, figures under {args.img}")
     return 0
 
 

@@ -567,12 +567,46 @@ def describe_run(summary: dict, cfg: DictConfig) -> str:
             f"On episodes that never gave a query, the learned reward orders {accuracy:.0%} of "
             f"the pairs as the true return does{goal_text}."
         )
-    lines.append(
-        "Compare with docs/results.md (SAC on the true reward, PEBBLE without augmentation, "
-        "10 seeds each)."
-    )
+    lines += documented_results(cfg)
     lines.append(f"Files: {summary['run_dir']} (summary.yaml, evaluations.csv, queries/, logs/).")
     return "\n".join(lines)
+
+
+#: The demo sweep's aggregates (``recipes/learning_curves.py``), committed with the docs.
+DEMO_AGGREGATES = Path(__file__).resolve().parents[1] / "docs" / "data" / "demo_aggregates.csv"
+_ARMS = {
+    "aug_moving": "PEBBLE + augmentation",
+    "pebble": "PEBBLE",
+    "aug_static": "augmentation (static)",
+    "sac_true": "SAC on the true reward",
+}
+
+
+def documented_results(cfg: DictConfig, path: Path = DEMO_AGGREGATES) -> list[str]:
+    """What docs/results.md measured at the demo's scale, for the same teacher, in one line."""
+    demo_scale = cfg.env.domain == "mountaincar" and cfg.collector.total_frames == 20_000
+    if not demo_scale or not path.exists():
+        return ["Compare with docs/results.md (every arm, several seeds, rliable aggregates)."]
+    import csv
+
+    teacher = cfg.teacher.get("preset", cfg.teacher.kind)
+    with open(path) as f:
+        rows = {row["group"]: row for row in csv.DictReader(f)}
+    parts = []
+    for arm, name in _ARMS.items():
+        row = rows.get(arm if arm == "sac_true" else f"{arm}/{teacher}")  # sac_true: no teacher
+        if row:
+            parts.append(
+                f"{name} {float(row['final_iqm']):.1f} [{float(row['final_low']):.1f}, "
+                f"{float(row['final_high']):.1f}], >= 80 in {row['runs_at_80_or_more']} of "
+                f"{row['runs']}"
+            )
+    if not parts:
+        return [f"docs/results.md has no demo runs with teacher '{teacher}' to compare with."]
+    return [
+        f"Measured at this scale (docs/results.md, final eval IQM [95% CI] over seeds, teacher "
+        f"'{teacher}'): " + "; ".join(parts) + "."
+    ]
 
 
 # ---------------------------------------------------------------------- checkpoints

@@ -111,6 +111,20 @@ def test_aggregates_are_rliable_iqm_with_intervals(sweep, curves_module):
     assert float(curve[1]["iqm"]) == pytest.approx(stats.trim_mean(PEBBLE, 0.25))
 
 
+def test_the_results_tables_are_written_from_the_same_runs(sweep, curves_module):
+    data = sweep / "data"
+    curves_module.main([str(sweep), "--data", str(data), "--img", str(sweep / "img")])
+    tables = (data / "demo_tables.md").read_text().splitlines()
+    aggregate = next(line for line in tables if line.startswith("| PEBBLE + augmentation (moving)"))
+    cells = [c.strip() for c in aggregate.strip("|").split("|")]
+    assert cells[1:3] == ["goal", "6"]
+    assert cells[3] == f"{stats.trim_mean(AUG, 0.25):.1f}" + cells[3][cells[3].index(" ") :]
+    assert cells[5] == "5 of 6" and cells[6] == "83%"  # 5 of 6 runs had success 1.0
+    assert cells[8].startswith("0.") and cells[8].endswith("]")  # P(> PEBBLE) and its interval
+    per_run = [line for line in tables if line.count("|") == 11 and "Test CPU" in line]
+    assert len(per_run) == len(AUG) + len(PEBBLE) + 1
+
+
 def test_no_runs_fails_clearly(tmp_path, curves_module, capsys):
     assert curves_module.main([str(tmp_path)]) == 1
     assert "no finished run" in capsys.readouterr().err

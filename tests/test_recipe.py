@@ -383,3 +383,30 @@ def test_recipe_runs_on_cuda(tmp_path, obs):
     summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
     assert summary["frames"] == 400 and summary["labels"] == 16
     assert all(math.isfinite(v) for v in read_scalar(run_dir, "reward/loss_ce"))
+
+
+def test_a_run_at_the_demo_scale_is_told_what_the_docs_measured(tmp_path):
+    utils = recipe_module("utils")
+    aggregates = tmp_path / "demo_aggregates.csv"
+    aggregates.write_text(
+        "group,runs,final_iqm,final_low,final_high,runs_at_80_or_more\n"
+        "aug_moving/goal,10,70.1,15.9,90.6,5\n"
+        "pebble/goal,10,59.2,-23.4,88.7,4\n"
+        "pebble/oracle,5,80.0,60.0,90.0,3\n"
+        "sac_true,5,92.0,90.0,93.0,5\n"
+    )
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.create(
+        {
+            "env": {"domain": "mountaincar"},
+            "collector": {"total_frames": 20_000},
+            "teacher": {"kind": "simulated", "preset": "goal"},
+        }
+    )
+    (line,) = utils.documented_results(cfg, aggregates)
+    assert "teacher 'goal'" in line and "PEBBLE + augmentation 70.1 [15.9, 90.6]" in line
+    assert ">= 80 in 4 of 10" in line and "SAC on the true reward 92.0" in line
+    assert "80.0" not in line  # the oracle arm is another teacher's
+    cfg.collector.total_frames = 400
+    assert "Compare with docs/results.md" in utils.documented_results(cfg, aggregates)[0]
