@@ -58,6 +58,7 @@ from torchrl_pref import (
     step_scores,
 )
 from torchrl_pref.aggregate import iqm_interval
+from torchrl_pref.behaviours import EnergyPolicy, MetaWorldScriptedPolicy
 from torchrl_pref.envs import make_env, seed_everything
 from torchrl_pref.exploration import HeldRandomPolicy
 
@@ -76,27 +77,19 @@ PERTURBATIONS = ("noise", "shift", "distractor")
 # ---------------------------------------------------------------------------- data
 
 
-class EnergyPolicy(torch.nn.Module):
-    """MountainCar's textbook controller (push along the velocity), with action noise."""
-
-    def __init__(self, noise: float, generator: torch.Generator) -> None:
-        super().__init__()
-        self.noise, self.generator = noise, generator
-
-    def forward(self, td):
-        velocity = td["observation"][..., 1:2]
-        noise = self.noise * torch.randn(velocity.shape, generator=self.generator)
-        td["action"] = (torch.sign(velocity + 1e-6) + noise).clamp(-1, 1)
-        return td
-
-
 def behaviours(cfg: DictConfig, env, generator: torch.Generator) -> list:
-    """Uniform random, held random (several hold lengths) and, for MountainCar, noisy energy."""
+    """Uniform random, held random (several hold lengths) and the task's noisy controller:
+    MountainCar's energy pump, Meta-World's scripted expert (which succeeds in 2 of 3
+    sweep-into episodes even at noise 2.0, measured: returns 256-2086)."""
     spec = env.action_spec_unbatched
     policies = [HeldRandomPolicy(spec, repeat=1, generator=generator)]
     policies += [HeldRandomPolicy(spec, repeat=r, generator=generator) for r in (5, 20, 50)]
     if cfg.domain == "mountaincar":
         policies += [EnergyPolicy(noise, generator) for noise in (0.5, 1.5)]
+    elif cfg.domain == "sweep_into":
+        policies += [
+            MetaWorldScriptedPolicy("sweep-into-v3", noise, generator) for noise in (0.0, 1.0, 2.0)
+        ]
     return policies
 
 

@@ -1,7 +1,7 @@
 # The demo over seeds and arms, two jobs at a time on one machine (Hydra's joblib launcher):
 #   python recipes/pebble_aug.py --config-name demo_study -m arm=aug_moving,pebble seed=0,1,2
 # Each run goes to runs/demo_study/<arm>_<teacher>/seed<S>; a finished run is skipped, so
-# the same command resumes a sweep. `make study-demo` runs every arm of docs/results.md,
+# the same command resumes a sweep. `make demo-study` runs every arm of docs/results.md,
 # then `recipes/learning_curves.py` aggregates them (rliable).
 defaults:
   - demo

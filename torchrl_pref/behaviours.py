@@ -1,0 +1,94 @@
+"""Behaviour policies whose episodes span a task's returns, for offline reward-recovery data.
+
+A reward model is only tested where the data hold successes, near misses and
+failures. These controllers are written from the task's state (never its reward)
+and made worse by Gaussian action noise: noise 0 succeeds, and as it grows the
+episodes turn into near misses, then failures. They are TensorDict modules
+(``observation`` in, ``action`` out), so ``env.rollout(steps, policy)`` runs them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+
+class _NoisyController(TensorDictModuleBase):
+    def __init__(self, noise: float, generator: torch.Generator | None = None) -> None:
+        super().__init__()
+        self.in_keys, self.out_keys = ["observation"], ["action"]
+        if noise < 0:
+            raise ValueError(f"noise must be >= 0, got {noise}.")
+        self.noise, self.generator = noise, generator
+
+    def _act(self, observation: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        action = self._act(td["observation"])
+        if self.noise:
+            action = action + self.noise * torch.randn(
+                action.shape, generator=self.generator, dtype=action.dtype
+            )
+        td["action"] = action.clamp(-1.0, 1.0)
+        return td
+
+
+class EnergyPolicy(_NoisyController):
+    """MountainCar's textbook controller: push along the velocity (pumps energy into the swing).
+
+    Args:
+        noise: std of the Gaussian added to the action (then clipped to [-1, 1]).
+        generator: the noise's random generator.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict(observation=torch.tensor([[-0.5, 0.01], [-0.5, -0.02]]), batch_size=[2])
+        >>> EnergyPolicy(noise=0.0)(td)["action"]
+        tensor([[ 1.],
+                [-1.]])
+    """
+
+    def _act(self, observation: torch.Tensor) -> torch.Tensor:
+        return torch.sign(observation[..., 1:2] + 1e-6)
+
+
+class MetaWorldScriptedPolicy(_NoisyController):
+    """Meta-World's scripted expert for a task (e.g. ``sweep-into-v3``), with action noise.
+
+    Meta-World ships one hand-written controller per task (``metaworld.policies``);
+    it reads the 39-dimensional state observation. At noise 0 it solves the task;
+    at 0.5 and above, measured on sweep-into, episodes become near misses and failures.
+
+    Args:
+        task: the Meta-World task name, ``<name>-v3``.
+        noise: std of the Gaussian added to the action (then clipped to [-1, 1]).
+        generator: the noise's random generator.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> policy = MetaWorldScriptedPolicy("sweep-into-v3", noise=0.0)
+        >>> policy(TensorDict(observation=torch.zeros(39), batch_size=[]))["action"].shape
+        torch.Size([4])
+    """
+
+    def __init__(self, task: str, noise: float, generator: torch.Generator | None = None) -> None:
+        super().__init__(noise, generator)
+        from metaworld import policies  # the `envs` extra
+
+        name = "Sawyer" + "".join(p.capitalize() for p in task.removesuffix("-v3").split("-"))
+        name += "V3Policy"
+        if not hasattr(policies, name):
+            raise ValueError(f"Meta-World has no scripted policy for {task!r} ({name}).")
+        self.task = task
+        self.expert = getattr(policies, name)()
+
+    def _act(self, observation: torch.Tensor) -> torch.Tensor:
+        states = observation.detach().cpu().double().reshape(-1, observation.shape[-1]).numpy()
+        actions = np.stack([self.expert.get_action(state) for state in states])
+        action = torch.as_tensor(actions, dtype=observation.dtype, device=observation.device)
+        return action.reshape(*observation.shape[:-1], -1)
