@@ -39,6 +39,7 @@ RUN_COLUMNS = (
     "heldout_accuracy",
     "heldout_flag_accuracy",
     "labels",
+    "equal_labels",
     "wall_s",
     "cpu",
 )
@@ -69,12 +70,21 @@ def read_runs(root: Path, max_seed: int = 100) -> list[dict]:
                 "heldout_accuracy": summary.get("reward_heldout_accuracy"),
                 "heldout_flag_accuracy": summary.get("reward_heldout_goal_accuracy"),
                 "labels": summary.get("labels"),
+                "equal_labels": summary.get("equal_labels", last_logged(run_dir, "feedback/equal")),
                 "wall_s": summary.get("wall_s"),
                 "cpu": summary.get("cpu", ""),
                 "evaluations": read_evaluations(run_dir),
             }
         )
     return runs
+
+
+def last_logged(run_dir: Path, name: str) -> float | None:
+    """The last value of a scalar the recipe's CSV logger wrote (runs before the summary had it)."""
+    for path in run_dir.glob(f"logs/*/scalars/{name}.csv"):
+        rows = path.read_text().split()
+        return float(rows[-1].split(",")[1]) if rows else None
+    return None
 
 
 def read_evaluations(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
@@ -273,6 +283,13 @@ def _cell(value, fmt: str = "{:.2f}") -> str:
     return "" if value is None or value == "" else fmt.format(value)
 
 
+def ties(run: dict) -> str:
+    equal, labels = run.get("equal_labels"), run.get("labels")
+    if equal in (None, "") or not labels:
+        return ""
+    return f"{int(equal)} of {int(labels)}"
+
+
 def markdown_tables(runs: list[dict], aggregates: list[dict]) -> str:
     """The aggregate table and the one-row-per-run table of docs/results.md."""
     by_group = {}
@@ -301,8 +318,8 @@ def markdown_tables(runs: list[dict], aggregates: list[dict]) -> str:
     lines += [
         "",
         "| arm | teacher | seed | final eval (10 episodes) | flag reached | eval after "
-        "pre-training | held-out accuracy | held-out flag pairs | wall | CPU |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "pre-training | held-out accuracy | held-out flag pairs | ties | wall | CPU |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for run in sorted(runs, key=lambda r: (group_name(r), r["seed"])):
         lines.append(
@@ -310,7 +327,7 @@ def markdown_tables(runs: list[dict], aggregates: list[dict]) -> str:
             f"{run['final_eval_return']:.1f} | {_cell(run['final_eval_success'], '{:.0%}')} | "
             f"{_cell(run['eval_return_after_pretraining'], '{:.1f}')} | "
             f"{_cell(run['heldout_accuracy'])} | {_cell(run['heldout_flag_accuracy'])} | "
-            f"{run['wall_s']:.0f} s | {run['cpu']} |"
+            f"{ties(run)} | {run['wall_s']:.0f} s | {run['cpu']} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -419,6 +419,7 @@ def main(cfg: DictConfig) -> None:
         **{k.replace("reward/", "reward_"): v for k, v in state.reward_heldout.items()},
         "labels": teacher.counts.labelled,
         "asked": teacher.counts.asked,
+        "equal_labels": teacher.counts.equal,  # ties: labels that carry no preference
         "wall_s": round(time.perf_counter() - start, 1),
         "reward_train_s": round(state.reward_train_s, 1),
         "feedback_s": round(times.get("feedback", 0.0), 1),

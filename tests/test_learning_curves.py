@@ -39,6 +39,7 @@ def write_run(root, group, seed, final, periodic, finished=True):
         "reward_heldout_accuracy": 0.8,
         "reward_heldout_goal_accuracy": 1.0,
         "labels": 200,
+        "equal_labels": 150 + seed,
         "wall_s": 300.0 + seed,
         "cpu": "Test CPU",
     }
@@ -121,8 +122,9 @@ def test_the_results_tables_are_written_from_the_same_runs(sweep, curves_module)
     assert cells[3] == f"{stats.trim_mean(AUG, 0.25):.1f}" + cells[3][cells[3].index(" ") :]
     assert cells[5] == "5 of 6" and cells[6] == "83%"  # 5 of 6 runs had success 1.0
     assert cells[8].startswith("0.") and cells[8].endswith("]")  # P(> PEBBLE) and its interval
-    per_run = [line for line in tables if line.count("|") == 11 and "Test CPU" in line]
+    per_run = [line for line in tables if line.count("|") == 12 and "Test CPU" in line]
     assert len(per_run) == len(AUG) + len(PEBBLE) + 1
+    assert "| 153 of 200 |" in next(line for line in per_run if "| goal | 3 |" in line)
 
 
 def test_no_runs_fails_clearly(tmp_path, curves_module, capsys):
@@ -130,3 +132,11 @@ def test_no_runs_fails_clearly(tmp_path, curves_module, capsys):
     assert "no finished run" in capsys.readouterr().err
     assert curves_module.main(["--data", str(tmp_path / "none")]) == 1
     assert "collect a sweep first" in capsys.readouterr().err
+
+
+def test_runs_whose_summary_lacks_the_ties_read_them_from_the_logs(tmp_path, curves_module):
+    scalars = tmp_path / "logs" / "demo_study" / "scalars" / "feedback"
+    scalars.mkdir(parents=True)
+    (scalars / "equal.csv").write_text("6000,40.0\n8000,93.0\n")
+    assert curves_module.last_logged(tmp_path, "feedback/equal") == 93.0
+    assert curves_module.last_logged(tmp_path, "feedback/asked") is None
