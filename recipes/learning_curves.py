@@ -297,7 +297,8 @@ def markdown_tables(runs: list[dict], aggregates: list[dict]) -> str:
         by_group.setdefault(group_name(run), run)
     lines = [
         "| arm | teacher | runs | final eval IQM [95% CI] | mean | >= 80 | flag reached "
-        "(mean) | eval after pre-training (mean) | P(> PEBBLE) [95% CI] | median wall |",
+        "(mean) | eval after pre-training (mean) | P(> PEBBLE, same teacher) [95% CI] "
+        "| median wall |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in aggregates:

@@ -1,9 +1,14 @@
 # The CPU demo: PEBBLE + augmentation on MountainCar from a pixel reward model, a state
-# policy, 200 simulated labels; 3.5-4.3 minutes a run, two at a time, on 2 CPU cores.
+# policy, 200 simulated labels; about 4.5 minutes a run on 2 CPU cores (Intel Xeon, AMX).
 #   python recipes/pebble_aug.py --config-name demo [teacher=human] [reward.augment=false]
 defaults:
   - pebble_aug
   - _self_
+
+# One torch thread, as each job of the documented sweep (demo_study): `make demo` is then
+# seed 0 of docs/results.md bit for bit on the same CPU. With both cores a run is ~15%
+# faster alone (252 s against ~290 s) but sums floats in another order: another sample.
+threads: 1
 
 env:
   domain: mountaincar
