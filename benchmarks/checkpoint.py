@@ -7,8 +7,9 @@ The store holds what the recipe's ``segment_steps`` keeps per step: an 84x84x3
 uint8 frame, the action, the state, flags, the true reward, a step id (21.2 kB a
 step). For each capacity and number of filled frames, side by side in one process:
 
-* ``full``: ``Storage.dumps``, what a checkpoint wrote before (TorchRL's tensor
-  storage checkpointer: the storage at its full capacity, zeros included);
+* ``full``: what a checkpoint wrote before: ``Storage.dumps`` (TorchRL's tensor
+  storage checkpointer: the storage at its full capacity, zeros included), then the
+  checkpoint's manifest (SHA-256 of every file);
 * ``first``: :class:`~torchrl_pref.RingCheckpointer` saving a ring of that many
   frames for the first time (every filled frame is new);
 * ``periodic``: the checkpoint after ``--added`` more frames (what a run's
@@ -38,6 +39,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage
 
 from torchrl_pref import RingCheckpointer
+from torchrl_pref.integrity import write_manifest
 
 FRAME = (3, 84, 84)
 
@@ -91,7 +93,7 @@ def measure(capacity: int, filled: int, added: int, root: Path, full: bool) -> d
     fill(storage, 0, filled, capacity)
     row = {"capacity": capacity, "filled": filled, "added": added}
     if full:
-        row["full_s"] = timed(lambda: storage.dumps(root / "full"))
+        row["full_s"] = timed(lambda: (storage.dumps(root / "full"), write_manifest(root / "full")))
         row["full_bytes"] = disk_bytes(root / "full")
         shutil.rmtree(root / "full")
     rings = RingCheckpointer(root / "segments", capacity)
@@ -114,8 +116,8 @@ def measure(capacity: int, filled: int, added: int, root: Path, full: bool) -> d
 
 def markdown(rows: list[dict], added: int, cpu: str) -> str:
     lines = [
-        f"| capacity | filled frames | full dump | first checkpoint | next, +{added} frames "
-        "| resume (verify + load) |",
+        "| capacity | filled frames | before: full dump + manifest | first checkpoint "
+        f"| next, +{added} frames | resume (verify + load) |",
         "|---|---|---|---|---|---|",
     ]
     for r in rows:
