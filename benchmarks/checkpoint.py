@@ -27,9 +27,8 @@ from __future__ import annotations
 
 import argparse
 import csv
-import platform
 import shutil
-import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -40,6 +39,9 @@ from torchrl.data import LazyTensorStorage
 
 from torchrl_pref import RingCheckpointer
 from torchrl_pref.integrity import write_manifest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+from utils import cpu_model  # the recipe's: every timing names its CPU alike
 
 FRAME = (3, 84, 84)
 
@@ -75,17 +77,6 @@ def timed(fn) -> float:
     start = time.perf_counter()
     fn()
     return time.perf_counter() - start
-
-
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return platform.processor() or "unknown"
 
 
 def measure(capacity: int, filled: int, added: int, root: Path, full: bool) -> dict:
@@ -146,7 +137,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     root = Path(tempfile.mkdtemp(dir=args.out))
-    print(f"CPU: {cpu_model()}; torch threads 1; files under {root}")
+    cpu = cpu_model()
+    print(f"CPU: {cpu}; torch threads 1; files under {root}")
     rows = []
     try:
         for capacity in args.capacities:
@@ -180,14 +172,14 @@ def main() -> None:
             f"{r['periodic_bytes'] / 1e6:9.1f} {r['periodic_s']:6.3f} | {r['resume_s']:8.2f}{note}"
         )
     if args.markdown:
-        args.markdown.write_text(markdown(rows, args.added, cpu_model()))
+        args.markdown.write_text(markdown(rows, args.added, cpu))
     if args.csv:
         fields = sorted({k for r in rows for k in r})
         with open(args.csv, "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=["cpu", *fields])
             writer.writeheader()
             for r in rows:
-                writer.writerow({"cpu": cpu_model(), **r})
+                writer.writerow({"cpu": cpu, **r})
 
 
 if __name__ == "__main__":

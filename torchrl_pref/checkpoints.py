@@ -34,8 +34,6 @@ from torchrl_pref.integrity import MANIFEST, IntegrityError, verify_manifest, wr
 
 #: A run's checkpoint directories, newest first.
 CHECKPOINTS = ("checkpoint", "checkpoint.old")
-#: The rings a checkpoint saves, by directory name.
-RINGS = ("replay_buffer", "trajectories")
 
 
 class RunCheckpoints:

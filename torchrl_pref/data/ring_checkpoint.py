@@ -321,10 +321,10 @@ class RingCheckpointer:
             The write count saved (set it on the writer: cursor ``written % capacity``).
         """
         path = Path(path)
+        if len(storage):  # before hashing every segment
+            raise ValueError(f"load into an empty storage; this one holds {len(storage)} steps.")
         if verify:
             self.verify(path)
-        if len(storage):
-            raise ValueError(f"load into an empty storage; this one holds {len(storage)} steps.")
         index = self._read_index(path)
         written = index["written"]
         oldest = written - min(written, self.capacity)
