@@ -12,11 +12,12 @@ Every factory returns a TorchRL env with:
 * for sweep-into, ``success`` from Meta-World's info.
 
 ``fast_render`` (default on) turns MuJoCo's shadows and anti-aliasing off
-before the first render (later it has no effect); it applies to training and
-evaluation alike, so the reward model sees one style. Measured with random
-actions on a 2-core CPU (Mesa EGL), whole env steps including the frame:
-quadruped-walk 22 -> 91 steps/s, sweep-into 11 -> 55 steps/s; MountainCar
-(pygame, resized from 400x600) runs at ~250 steps/s.
+before the first render (later it has no effect), and draws MountainCar's scene
+with OpenCV at the frame size (``torchrl_pref.mountaincar_render``) instead of
+gymnasium's 400x600 pygame render; it applies to training and evaluation alike,
+so the reward model sees one style. Measured with random actions on a 2-core CPU
+(Mesa EGL), whole env steps including the frame: quadruped-walk 22 -> 91 steps/s,
+sweep-into 11 -> 55 steps/s, MountainCar at 48x48 190 -> 1400 steps/s.
 """
 
 from __future__ import annotations
@@ -70,10 +71,18 @@ def seed_everything(seed: int) -> None:
     np.random.seed(seed)  # noqa: NPY002  (gymnasium and dm_control draw from it)
 
 
-def _mountaincar(seed: int, size: int, pixels: bool = True) -> EnvBase:
-    from torchrl.envs import GymEnv
+def _mountaincar(seed: int, size: int, fast_render: bool, pixels: bool = True) -> EnvBase:
+    from torchrl.envs import GymEnv, GymWrapper
 
-    env = GymEnv("MountainCarContinuous-v0", from_pixels=pixels, pixels_only=False)
+    if fast_render and pixels:
+        import gymnasium as gym
+
+        from torchrl_pref.mountaincar_render import DrawnMountainCar
+
+        raw = gym.make("MountainCarContinuous-v0", render_mode="rgb_array")
+        env = GymWrapper(DrawnMountainCar(raw, size), from_pixels=True, pixels_only=False)
+    else:
+        env = GymEnv("MountainCarContinuous-v0", from_pixels=pixels, pixels_only=False)
     env.set_seed(seed)
     return env
 
@@ -224,7 +233,8 @@ def make_env(
         size: frame height and width.
         grayscale: one channel instead of RGB.
         frame_stack: frames stacked along channels (``C = frame_stack * channels``).
-        fast_render: MuJoCo shadows and anti-aliasing off (the two MuJoCo domains).
+        fast_render: MuJoCo shadows and anti-aliasing off (the two MuJoCo domains);
+            MountainCar drawn at ``size`` by OpenCV rather than by pygame at 400x600.
         device: device of the output tensordicts.
         pixels: False renders nothing (``observation`` only): an evaluation env of
             a state policy, whose frames nobody reads.
@@ -246,7 +256,7 @@ def make_env(
     seed_everything(seed)
     transforms = []
     if domain == "mountaincar":
-        base = _mountaincar(seed, size, pixels)
+        base = _mountaincar(seed, size, fast_render, pixels)
     elif domain == "quadruped_walk":
         base = _quadruped_walk(seed, size, fast_render, pixels)
         state_keys = [k for k in base.observation_spec if k != "pixels"]
