@@ -27,6 +27,7 @@ _MIN_POSITION, _MAX_POSITION, _GOAL_POSITION = -1.2, 0.6, 0.45
 _SCALE = _SCREEN_W / (_MAX_POSITION - _MIN_POSITION)
 _CAR_W, _CAR_H, _CLEARANCE = 40.0, 20.0, 10.0
 _WHEEL_RADIUS = int(_CAR_H / 2.5)
+_LINE_INK = 680.0
 _SHIFT = 4  # OpenCV's sub-pixel bits for polygon and circle coordinates
 _TRACK_X = np.linspace(_MIN_POSITION, _MAX_POSITION, 100)
 
@@ -70,9 +71,10 @@ def draw_mountaincar(position: float, size: int = 84, supersample: int = 4) -> n
 
     frame = np.full((side, side, 3), 255, dtype=np.uint8)
     track = np.stack([(_TRACK_X - _MIN_POSITION) * _SCALE, _height(_TRACK_X) * _SCALE], -1)
-    # gymnasium's lines are 1 screen pixel wide (~1/480 of the frame): thinner than a pixel
-    # here, so drawn 1 pixel wide in the grey that leaves the same ink after averaging
-    ink = round(255 * (1 - min(1.0, side / 480)))
+    # gymnasium's anti-aliased lines are 1 screen pixel wide, thinner than a pixel here:
+    # drawn 1 pixel wide in the grey that leaves the same ink after averaging (measured:
+    # pygame's track holds the ink of a line side/680 pixels wide)
+    ink = round(255 * (1 - min(1.0, side / _LINE_INK)))
     line = (ink, ink, ink)
     cv2.polylines(frame, [pixels(track)], False, line, 1, cv2.LINE_AA, _SHIFT)
 
