@@ -11,7 +11,7 @@ export PYOPENGL_PLATFORM ?= egl
 export SDL_VIDEODRIVER ?= dummy
 export WANDB_MODE ?= offline
 
-.PHONY: install demo picture test docs study demo-study curves lint format bench bench-reward bench-checkpoint check-core clean
+.PHONY: install demo picture test docs study demo-study curves lint format bench bench-reward bench-checkpoint bench-render check-core clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -71,6 +71,9 @@ bench: install
 
 bench-reward: install
 	$(BIN)/python benchmarks/reward.py
+
+bench-render: install
+	$(BIN)/python benchmarks/render.py --csv docs/data/render_bench.csv
 
 bench-checkpoint: install
 	$(BIN)/python benchmarks/checkpoint.py --full-once --csv docs/data/checkpoint_bench.csv \
