@@ -29,10 +29,14 @@ plots; ``from_results=<results.csv>`` rebuilds both from a results file alone::
 
 from __future__ import annotations
 
+import csv
+import json
 import math
 import os
 import sys
 import time
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -47,6 +51,7 @@ from tensordict import TensorDict
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from torchrl_pref import (
+    EpisodeCache,
     MotionMaskAugment,
     PreferenceLoss,
     RewardEnsemble,
@@ -58,7 +63,8 @@ from torchrl_pref import (
     step_scores,
 )
 from torchrl_pref.aggregate import iqm_interval
-from torchrl_pref.behaviours import EnergyPolicy, MetaWorldScriptedPolicy
+from torchrl_pref.behaviours import EnergyPolicy, LinearPolicy, MetaWorldScriptedPolicy
+from torchrl_pref.data import episode_record
 from torchrl_pref.envs import make_env, seed_everything
 from torchrl_pref.exploration import HeldRandomPolicy
 
@@ -77,55 +83,77 @@ PERTURBATIONS = ("noise", "shift", "distractor")
 # ---------------------------------------------------------------------------- data
 
 
-def behaviours(cfg: DictConfig, env, generator: torch.Generator) -> list:
-    """Uniform random, held random (several hold lengths) and the task's noisy controller:
-    MountainCar's energy pump, Meta-World's scripted expert (which succeeds in 2 of 3
-    sweep-into episodes even at noise 2.0, measured: returns 256-2086)."""
-    spec = env.action_spec_unbatched
-    policies = [HeldRandomPolicy(spec, repeat=1, generator=generator)]
-    policies += [HeldRandomPolicy(spec, repeat=r, generator=generator) for r in (5, 20, 50)]
+def behaviours(cfg: DictConfig) -> list[tuple[str, Callable[[torch.Generator], object]]]:
+    """(name, generator -> policy) pairs whose episodes span the task's returns.
+
+    Every domain: uniform random and held random actions (holds of 5, 20, 50 steps).
+    MountainCar: the energy pump with action noise 0.5 and 1.5. sweep-into: Meta-World's
+    scripted expert at noise 0, 1, 2 (measured: it succeeds in 2 of 3 episodes even at
+    noise 2.0, returns 256-2086). quadruped-walk: the snapshots of an augmented random
+    search on the true reward (``recipes/quadruped_behaviours.py`` writes them to
+    ``ars_dir``), from the zero policy to the best.
+    """
+    spec = make_env(cfg.domain, seed=cfg.data_seed, size=8, pixels=False).action_spec_unbatched
+    out = [("random", lambda g: HeldRandomPolicy(spec, repeat=1, generator=g))]
+    for hold in (5, 20, 50):
+        out.append((f"held{hold}", lambda g, h=hold: HeldRandomPolicy(spec, repeat=h, generator=g)))
     if cfg.domain == "mountaincar":
-        policies += [EnergyPolicy(noise, generator) for noise in (0.5, 1.5)]
+        for noise in (0.5, 1.5):
+            out.append((f"energy{noise:g}", lambda g, n=noise: EnergyPolicy(n, g)))
     elif cfg.domain == "sweep_into":
-        policies += [
-            MetaWorldScriptedPolicy("sweep-into-v3", noise, generator) for noise in (0.0, 1.0, 2.0)
-        ]
-    return policies
+        for noise in (0.0, 1.0, 2.0):
+            policy = partial(MetaWorldScriptedPolicy, "sweep-into-v3", noise)
+            out.append((f"scripted{noise:g}", lambda g, p=policy: p(generator=g)))
+    elif cfg.domain == "quadruped_walk":
+        directory = Path(hydra.utils.to_absolute_path(cfg.ars_dir))
+        table = directory / "snapshots.json"
+        if not table.exists():
+            raise FileNotFoundError(
+                f"ars_dir={cfg.ars_dir}: no ARS snapshots (snapshots.json) there; "
+                "write them with `python recipes/quadruped_behaviours.py`."
+            )
+        for k, snap in enumerate(json.loads(table.read_text())):
+            state = torch.load(directory / f"snapshot_{k}.pt", weights_only=True)
+            name = f"ars{k}_{snap['mean_return']:.0f}"
+            out.append((name, lambda g, st=state: LinearPolicy.from_state_dict(st)))
+    return out
 
 
-def collect(cfg: DictConfig) -> list[TensorDict]:
-    """Episodes (pixels, state, action, true reward, goal), cached under ``cache_dir``."""
-    name = f"{cfg.domain}_s{cfg.size}_g{int(cfg.grayscale)}_e{cfg.episodes}_seed{cfg.data_seed}.pt"
-    path = Path(hydra.utils.to_absolute_path(cfg.cache_dir)) / name
-    if path.exists():
-        return [TensorDict(e, batch_size=[e["true_reward"].shape[0]]) for e in torch.load(path)]
+def collect(cfg: DictConfig) -> EpisodeCache:
+    """``cfg.episodes`` episodes of the behaviours in turn, rendered once into an EpisodeCache.
+
+    Episode ``i`` seeds the env and the behaviour's noise from ``(data_seed, i)``, so a
+    collection cut short and resumed holds what an uninterrupted one would.
+    """
+    names = [name for name, _ in behaviours(cfg)]
+    directory = Path(hydra.utils.to_absolute_path(cfg.cache_dir))
+    directory /= f"{cfg.domain}_s{cfg.size}_g{int(cfg.grayscale)}_seed{cfg.data_seed}"
+    config = {
+        "domain": cfg.domain,
+        "size": cfg.size,
+        "grayscale": cfg.grayscale,
+        "data_seed": cfg.data_seed,
+        "max_steps": cfg.max_steps,
+        "behaviours": names,
+    }
+    cache = EpisodeCache(directory, config)
+    if len(cache) >= cfg.episodes:
+        return cache
     env = make_env(cfg.domain, seed=cfg.data_seed, size=cfg.size, grayscale=cfg.grayscale)
-    generator = torch.Generator().manual_seed(cfg.data_seed)
-    policies = behaviours(cfg, env, generator)
-    episodes = []
-    start = time.perf_counter()
-    for i in range(cfg.episodes):
-        rollout = env.rollout(cfg.max_steps, policies[i % len(policies)])
-        goal = rollout["next", "terminated"].reshape(-1)
-        if ("next", "success") in rollout.keys(True):
-            goal = rollout["next", "success"].reshape(-1) > 0
-        episode = TensorDict(
-            pixels=rollout["next", "pixels"],
-            observation=rollout["next", "observation"],
-            action=rollout["action"],
-            true_reward=rollout["next", "reward"].reshape(-1),
-            goal=goal.bool(),
-            is_init=rollout["is_init"].reshape(-1),
-            batch_size=rollout.batch_size,
-        )
-        episode["next", "done"] = rollout["next", "done"].reshape(-1)
-        episodes.append(episode)
+    made = behaviours(cfg)
+
+    def rollout(index: int):
+        seed = cfg.data_seed * 100_000 + index
+        env.set_seed(seed)
+        policy = made[index % len(made)][1](torch.Generator().manual_seed(seed))
+        return episode_record(env.rollout(cfg.max_steps, policy))
+
+    start, before = time.perf_counter(), len(cache)
+    cache.fill(cfg.episodes, rollout, lambda index: names[index % len(names)])
     env.close()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save([e.to_dict() for e in episodes], path)
-    frames = sum(e.numel() for e in episodes)
-    print(f"collected {frames} frames in {time.perf_counter() - start:.0f} s -> {path}")
-    return episodes
+    frames = sum(cache.infos[i]["steps"] for i in range(before, len(cache)))
+    print(f"collected {frames} frames in {time.perf_counter() - start:.0f} s -> {directory}")
+    return cache
 
 
 def make_store(episodes: list[TensorDict]) -> TrajectoryStore:
@@ -229,21 +257,25 @@ def evaluate(cfg, ensemble, heldout_pairs, heldout_episodes, generator) -> dict[
 
 
 def summarise(rows: list[dict], out_dir: Path) -> list[dict]:
-    import csv
-
-    skip = ("domain", "variant", "budget", "seed", "epochs", "train_s")
+    skip = (*TEXT_COLUMNS, "budget", "seed", "epochs", "train_s")
     metrics = [k for k in rows[0] if k not in skip]
     summary = []
-    for variant in VARIANTS:
-        for budget in sorted({r["budget"] for r in rows}):
-            group = [r for r in rows if r["variant"] == variant and r["budget"] == budget]
-            if not group:
-                continue
-            entry = {"variant": variant, "budget": budget, "seeds": len(group)}
-            for metric in metrics:
-                iqm, low, high = iqm_interval([g[metric] for g in group], reps=5_000)
-                entry[metric], entry[f"{metric}_low"], entry[f"{metric}_high"] = iqm, low, high
-            summary.append(entry)
+    for teacher in sorted({r["teacher"] for r in rows}):
+        for variant in VARIANTS:
+            for budget in sorted({r["budget"] for r in rows}):
+                group = [
+                    r
+                    for r in rows
+                    if (r["teacher"], r["variant"], r["budget"]) == (teacher, variant, budget)
+                ]
+                if not group:
+                    continue
+                entry = {"teacher": teacher, "variant": variant, "budget": budget}
+                entry["seeds"] = len(group)
+                for metric in metrics:
+                    iqm, low, high = iqm_interval([g[metric] for g in group], reps=5_000)
+                    entry[metric], entry[f"{metric}_low"], entry[f"{metric}_high"] = iqm, low, high
+                summary.append(entry)
     with open(out_dir / "summary.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(summary[0]))
         writer.writeheader()
@@ -266,43 +298,94 @@ def plot(summary: list[dict], out_dir: Path, domain: str) -> None:
         ("invariance_distractor", "reward change, distractor (/std)"),
     ]
     fig, axes = plt.subplots(2, 3, figsize=(13, 7))
+    teachers = sorted({s["teacher"] for s in summary})
+    styles = dict(zip(teachers, ["-", "--", ":", "-."], strict=False))
     for ax, (metric, title) in zip(axes.flat, panels, strict=True):
-        for variant in VARIANTS:
-            group = [s for s in summary if s["variant"] == variant]
-            if not group:
-                continue
-            x = [s["budget"] for s in group]
-            y = np.array([s[metric] for s in group])
-            low = np.nan_to_num(y - np.array([s[f"{metric}_low"] for s in group]))
-            high = np.nan_to_num(np.array([s[f"{metric}_high"] for s in group]) - y)
-            ax.errorbar(x, y, yerr=[low, high], marker="o", capsize=3, label=variant)
+        for i, variant in enumerate(VARIANTS):
+            for teacher in teachers:
+                group = [s for s in summary if (s["variant"], s["teacher"]) == (variant, teacher)]
+                if not group:
+                    continue
+                x = [s["budget"] for s in group]
+                y = np.array([s[metric] for s in group])
+                low = np.nan_to_num(y - np.array([s[f"{metric}_low"] for s in group]))
+                high = np.nan_to_num(np.array([s[f"{metric}_high"] for s in group]) - y)
+                label = variant if len(teachers) == 1 else f"{variant}, {teacher}"
+                ax.errorbar(
+                    x, y, yerr=[low, high], marker="o", capsize=3, label=label,
+                    color=f"C{i}", linestyle=styles[teacher],
+                )  # fmt: skip
         ax.set_xscale("log")
         ax.set_xlabel("labels")
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
-    axes.flat[0].legend(title="augmentation")
+    axes.flat[0].legend(title="augmentation", fontsize=7)
     fig.suptitle(f"Reward recovery on {domain} (IQM and 95% bootstrap interval over seeds)")
     fig.tight_layout()
     fig.savefig(out_dir / "reward_recovery.png", dpi=110)
     plt.close(fig)
 
 
+def plot_returns(infos: list[dict], path: Path, domain: str) -> None:
+    """A histogram of the episodes' true returns, stacked by behaviour."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(dict.fromkeys(info["behaviour"] for info in infos))
+    values = [[i["return"] for i in infos if i["behaviour"] == name] for name in names]
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.hist(values, bins=30, stacked=True, label=names)
+    ax.set_xlabel("true episode return")
+    ax.set_ylabel("episodes")
+    ax.set_title(f"{domain}: {len(infos)} behaviour episodes", fontsize=10)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+TEXT_COLUMNS = ("domain", "teacher", "variant")
+
+
 def _number(key: str, text: str) -> float | int:
     return int(float(text)) if key in ("budget", "seed", "epochs") else float(text)
 
 
+def read_results(path: Path) -> list[dict]:
+    """The rows of a results.csv; files written before the teacher column are the oracle's."""
+    with open(path) as f:
+        rows = [
+            {k: v if k in TEXT_COLUMNS else _number(k, v) for k, v in row.items()}
+            for row in csv.DictReader(f)
+        ]
+    for row in rows:
+        row.setdefault("teacher", "oracle")
+    return rows
+
+
+def write_results(path: Path, rows: list[dict]) -> None:
+    """All rows, atomically: a kill mid-write leaves the previous file."""
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
+
+
+def cell(row: dict) -> tuple:
+    """What identifies one run of the study: teacher, variant, budget, seed."""
+    return row["teacher"], row["variant"], int(row["budget"]), int(row["seed"])
+
+
 @hydra.main(config_path="config", config_name="reward_recovery", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    import csv
-
     out_dir = Path(hydra.utils.to_absolute_path(cfg.out_dir))
     out_dir.mkdir(parents=True, exist_ok=True)
     if cfg.from_results:  # the summary and plot again from a results.csv, nothing trained
-        with open(hydra.utils.to_absolute_path(cfg.from_results)) as f:
-            rows = [
-                {k: v if k in ("domain", "variant") else _number(k, v) for k, v in row.items()}
-                for row in csv.DictReader(f)
-            ]
+        rows = read_results(Path(hydra.utils.to_absolute_path(cfg.from_results)))
         summary = summarise(rows, out_dir)
         plot(summary, out_dir, rows[0]["domain"])
         print(f"wrote {out_dir / 'summary.csv'} and {out_dir / 'reward_recovery.png'}")
@@ -310,7 +393,9 @@ def main(cfg: DictConfig) -> None:
     (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
     seed_everything(cfg.data_seed)
     start = time.perf_counter()
-    episodes = collect(cfg)
+    cache = collect(cfg)
+    episodes = cache.episodes()[: cfg.episodes]
+    plot_returns(cache.infos[: cfg.episodes], out_dir / "returns.png", cfg.domain)
     split = torch.randperm(len(episodes), generator=torch.Generator().manual_seed(cfg.data_seed))
     n_heldout = max(1, int(len(episodes) * cfg.heldout_fraction))
     heldout = [episodes[i] for i in split[:n_heldout].tolist()]
@@ -318,7 +403,7 @@ def main(cfg: DictConfig) -> None:
     heldout_store = make_store(heldout)
     frame_shape = tuple(episodes[0]["pixels"].shape[-3:])
     action_dim = episodes[0]["action"].shape[-1] if cfg.use_action else 0
-    returns = [e["true_reward"].sum().item() for e in episodes]
+    returns = [info["return"] for info in cache.infos[: cfg.episodes]]
     print(
         f"{len(episodes)} episodes ({sum(e.numel() for e in episodes)} frames), returns "
         f"{min(returns):.1f} .. {max(returns):.1f}; {n_heldout} held out"
@@ -326,38 +411,43 @@ def main(cfg: DictConfig) -> None:
     heldout_pairs = heldout_store.sample_pairs(
         cfg.heldout_pairs, cfg.segment, torch.Generator().manual_seed(12345)
     )
-    rows = []
     results = out_dir / "results.csv"
-    for seed in range(cfg.seeds):
-        generator = torch.Generator().manual_seed(1000 + seed)
-        teacher = SimulatedTeacher.from_preset(cfg.teacher, seed=seed)
-        largest = max([*cfg.budgets, cfg.ablation_budget if cfg.ablations else 0])
-        pool = train_store.sample_pairs(largest, cfg.segment, generator)
-        labels, answered = teacher.label(pool)
-        pool["label"] = labels
-        runs = [(b, v) for b in cfg.budgets for v in cfg.variants]
-        runs += [(cfg.ablation_budget, v) for v in cfg.ablations]
-        for budget, variant in runs:
-            pairs = pool[:budget][answered[:budget]]
-            tic = time.perf_counter()
-            ensemble, epochs = train(cfg, variant, pairs, frame_shape, action_dim, seed)
-            train_s = time.perf_counter() - tic
-            metrics = evaluate(
-                cfg, ensemble, heldout_pairs, heldout, torch.Generator().manual_seed(seed)
-            )
-            row = {"domain": cfg.domain, "variant": variant, "budget": budget, "seed": seed}
-            rows.append({**row, **metrics, "epochs": epochs, "train_s": round(train_s, 1)})
-            print(
-                f"seed {seed} budget {budget:4d} {variant:6s}: "
-                f"acc {metrics['heldout_accuracy']:.3f} goal {metrics['goal_accuracy']:.3f} "
-                f"spearman {metrics['spearman_step']:.3f} "
-                f"inv noise {metrics['invariance_noise']:.3f} ({train_s:.0f} s)",
-                flush=True,
-            )
-            with open(results, "w", newline="") as f:  # every run, as soon as it ends
-                writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-                writer.writeheader()
-                writer.writerows(rows)
+    rows = read_results(results) if results.exists() else []
+    done = {cell(row) for row in rows}
+    if done:
+        print(f"{len(done)} finished runs in {results}: kept, not redone")
+    for teacher_name in cfg.teachers:
+        for seed in range(cfg.seeds):
+            runs = [(b, v) for b in cfg.budgets for v in cfg.variants]
+            runs += [(cfg.ablation_budget, v) for v in cfg.ablations]
+            runs = [r for r in runs if (teacher_name, r[1], r[0], seed) not in done]
+            if not runs:
+                continue
+            generator = torch.Generator().manual_seed(1000 + seed)
+            teacher = SimulatedTeacher.from_preset(teacher_name, seed=seed)
+            largest = max([*cfg.budgets, cfg.ablation_budget if cfg.ablations else 0])
+            pool = train_store.sample_pairs(largest, cfg.segment, generator)
+            labels, answered = teacher.label(pool)
+            pool["label"] = labels
+            for budget, variant in runs:
+                pairs = pool[:budget][answered[:budget]]
+                tic = time.perf_counter()
+                ensemble, epochs = train(cfg, variant, pairs, frame_shape, action_dim, seed)
+                train_s = time.perf_counter() - tic
+                metrics = evaluate(
+                    cfg, ensemble, heldout_pairs, heldout, torch.Generator().manual_seed(seed)
+                )
+                row = {"domain": cfg.domain, "teacher": teacher_name, "variant": variant}
+                row.update(budget=budget, seed=seed)
+                rows.append({**row, **metrics, "epochs": epochs, "train_s": round(train_s, 1)})
+                print(
+                    f"{teacher_name} seed {seed} budget {budget:4d} {variant:6s}: "
+                    f"acc {metrics['heldout_accuracy']:.3f} goal {metrics['goal_accuracy']:.3f} "
+                    f"spearman {metrics['spearman_step']:.3f} "
+                    f"inv noise {metrics['invariance_noise']:.3f} ({train_s:.0f} s)",
+                    flush=True,
+                )
+                write_results(results, rows)  # every run, as soon as it ends
     summary = summarise(rows, out_dir)
     plot(summary, out_dir, cfg.domain)
     print(f"done in {time.perf_counter() - start:.0f} s: {results}, {out_dir / 'summary.csv'}")

@@ -41,3 +41,20 @@ def test_refusals_name_the_task_or_the_noise():
         MetaWorldScriptedPolicy("fly-v3", 0.0)
     with pytest.raises(ValueError, match="noise must be >= 0"):
         EnergyPolicy(-1.0)
+
+
+def test_the_linear_policy_normalises_clips_and_round_trips_through_weights_only(tmp_path):
+    from torchrl_pref.behaviours import LinearPolicy
+
+    policy = LinearPolicy(
+        torch.tensor([[1.0, 0.0], [0.0, -3.0]]), mean=[1.0, 0.0], std=[2.0, 1.0], low=-1, high=1
+    )
+    td = TensorDict(observation=torch.tensor([[3.0, 0.1], [1.0, -2.0]]), batch_size=[2])
+    action = policy(td)["action"]
+    assert torch.allclose(action, torch.tensor([[1.0, -0.3], [0.0, 1.0]]))  # 6.0 clipped to 1
+    assert action.dtype == torch.float32
+    torch.save(policy.state_dict(), tmp_path / "p.pt")
+    again = LinearPolicy.from_state_dict(torch.load(tmp_path / "p.pt", weights_only=True))
+    assert torch.equal(again(td.clone())["action"], action)
+    with pytest.raises(ValueError, match=r"mean and std must be \[2\]"):
+        LinearPolicy(torch.zeros(1, 2), mean=[0.0], std=[1.0, 1.0])

@@ -38,6 +38,7 @@ def test_study_writes_every_run_and_the_summary(tmp_path):
     with open(tmp_path / "out" / "results.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 * (2 * 3 + 2)  # seeds x (budgets x variants + ablations)
+    assert {r["teacher"] for r in rows} == {"oracle"}
     main = {(v, b, s) for v in ("none", "moving", "static") for b in ("12", "24") for s in "01"}
     ablations = {(v, "12", s) for v in ("moving_sigma3", "moving_detached") for s in "01"}
     assert {(r["variant"], r["budget"], r["seed"]) for r in rows} == main | ablations
@@ -55,8 +56,17 @@ def test_study_writes_every_run_and_the_summary(tmp_path):
     entry = next(s for s in summary if (s["variant"], s["budget"]) == ("none", "12"))
     assert math.isclose(float(entry["heldout_accuracy"]), sum(group) / 2, rel_tol=1e-9)
     assert (tmp_path / "out" / "reward_recovery.png").stat().st_size > 10_000
-    again = run_study(tmp_path, "seeds=1", "variants=[none]", "ablations=[]")
+    again = run_study(
+        tmp_path, "seeds=1", "variants=[none]", "ablations=[]", "teachers=[oracle,mistake]"
+    )
     assert "collected" not in again  # the dataset came from the cache
+    assert "oracle seed" not in again  # finished cells are kept, not redone
+    with open(tmp_path / "out" / "results.csv") as f:
+        after = list(csv.DictReader(f))
+    assert after[: len(rows)] == rows
+    added = {(r["teacher"], r["variant"], r["budget"], r["seed"]) for r in after[len(rows) :]}
+    assert added == {("mistake", "none", "12", "0"), ("mistake", "none", "24", "0")}
+    assert (tmp_path / "out" / "returns.png").stat().st_size > 5_000
 
 
 def test_background_perturbations_touch_only_static_pixels():

@@ -6,7 +6,7 @@ uvicorn) and is imported when first used; the environment factories
 (``torchrl_pref.envs``) need the ``envs`` extra.
 """
 
-from torchrl_pref.data import PreferenceBuffer, RingCheckpointer, TrajectoryStore
+from torchrl_pref.data import EpisodeCache, PreferenceBuffer, RingCheckpointer, TrajectoryStore
 from torchrl_pref.evaluation import pair_scores, reward_scores, step_scores
 from torchrl_pref.feedback import PreferenceRound, RoundResult, relabel
 from torchrl_pref.modules import (
@@ -38,6 +38,7 @@ __version__ = "0.1.0"
 __all__ = [
     "DisagreementSelector",
     "EntropySelector",
+    "EpisodeCache",
     "FeedbackCounts",
     "HumanTeacher",
     "KCenterDisagreementSelector",

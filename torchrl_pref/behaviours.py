@@ -92,3 +92,57 @@ class MetaWorldScriptedPolicy(_NoisyController):
         actions = np.stack([self.expert.get_action(state) for state in states])
         action = torch.as_tensor(actions, dtype=observation.dtype, device=observation.device)
         return action.reshape(*observation.shape[:-1], -1)
+
+
+def _float64(value) -> torch.Tensor:
+    if isinstance(value, torch.Tensor):
+        return value.detach().to(torch.float64)
+    return torch.as_tensor(np.asarray(value), dtype=torch.float64)
+
+
+class LinearPolicy(TensorDictModuleBase):
+    """``action = clip(W (observation - mean) / std, low, high)``: what ARS trains.
+
+    Made by :func:`torchrl_pref.random_search.augmented_random_search`; its
+    ``state_dict`` holds tensors only (``torch.load(weights_only=True)`` reads it).
+
+    Args:
+        weight: ``[action_dim, obs_dim]``.
+        mean, std: ``[obs_dim]`` state normalisation.
+        low, high: the action bounds (scalars or ``[action_dim]``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> policy = LinearPolicy(torch.eye(2), torch.zeros(2), torch.ones(2) * 2)
+        >>> policy(TensorDict(observation=torch.tensor([1.0, 4.0]), batch_size=[]))["action"]
+        tensor([0.5000, 1.0000])
+        >>> LinearPolicy.from_state_dict(policy.state_dict()).weight.shape
+        torch.Size([2, 2])
+    """
+
+    def __init__(self, weight, mean, std, low=-1.0, high=1.0) -> None:
+        super().__init__()
+        self.in_keys, self.out_keys = ["observation"], ["action"]
+        weight = _float64(weight)
+        self.register_buffer("weight", weight)
+        self.register_buffer("mean", _float64(mean))
+        self.register_buffer("std", _float64(std))
+        self.register_buffer("low", _float64(low).expand(weight.shape[0]).clone())
+        self.register_buffer("high", _float64(high).expand(weight.shape[0]).clone())
+        if self.mean.shape != (weight.shape[1],) or self.std.shape != (weight.shape[1],):
+            raise ValueError(
+                f"mean and std must be [{weight.shape[1]}] (the weight's columns), "
+                f"got {tuple(self.mean.shape)} and {tuple(self.std.shape)}."
+            )
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> LinearPolicy:
+        return cls(state["weight"], state["mean"], state["std"], state["low"], state["high"])
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        observation = td["observation"]
+        action = ((observation.double() - self.mean) / self.std) @ self.weight.T
+        action = torch.maximum(torch.minimum(action, self.high), self.low)
+        td["action"] = action.to(observation.dtype)
+        return td

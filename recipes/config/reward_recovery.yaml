@@ -5,10 +5,11 @@
 domain: mountaincar
 size: 48
 grayscale: true
-episodes: 16               # collected once (a mix of behaviours), cached under cache_dir
+episodes: 16               # collected once (the behaviours in turn), cached under cache_dir
 max_steps: 999
 data_seed: 0
-cache_dir: runs/reward_recovery/cache
+cache_dir: runs/reward_recovery/cache   # one EpisodeCache per domain/size/seed: rendered once
+ars_dir: runs/quadruped_ars  # quadruped-walk's behaviours: ARS snapshots (recipes/quadruped_behaviours.py)
 heldout_fraction: 0.25     # of the episodes, never used for training queries
 heldout_pairs: 300
 out_dir: runs/reward_recovery/${domain}
@@ -19,7 +20,7 @@ budgets: [50, 200]
 variants: [none, moving, static]
 ablations: [moving_sigma3, moving_detached]   # at ablation_budget only
 ablation_budget: 50
-teacher: oracle
+teachers: [oracle]         # presets of SimulatedTeacher: oracle, mistake (eps_mistake=0.1), ...
 segment: 25
 use_action: true           # r(s, a): MountainCar's true reward charges the action
 members: 3

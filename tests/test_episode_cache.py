@@ -1,0 +1,142 @@
+"""EpisodeCache: episodes written once, read back memory-mapped, whole or not at all."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_pref import EpisodeCache
+from torchrl_pref.data import episode_record
+from torchrl_pref.envs import make_env
+
+
+def toy_episode(index: int) -> TensorDict:
+    """Episode ``index``: its length and contents follow from the index alone."""
+    steps = 5 + index % 4
+    generator = torch.Generator().manual_seed(index)
+    return TensorDict(
+        pixels=torch.randint(0, 256, (steps, 1, 8, 8), dtype=torch.uint8, generator=generator),
+        true_reward=torch.rand(steps, generator=generator),
+        goal=torch.arange(steps) == steps - 1
+        if index % 2
+        else torch.zeros(steps, dtype=torch.bool),
+        batch_size=[steps],
+    )
+
+
+def test_episodes_come_back_bit_for_bit_memory_mapped(tmp_path):
+    cache = EpisodeCache(tmp_path, {"domain": "toy"})
+    for i in range(3):
+        cache.append(toy_episode(i), behaviour=f"b{i}")
+    reopened = EpisodeCache(tmp_path, {"domain": "toy"})
+    assert len(reopened) == 3
+    for i, episode in enumerate(reopened.episodes()):
+        assert (episode == toy_episode(i)).all()
+        assert type(episode["pixels"]).__name__ == "MemoryMappedTensor"
+    info = reopened.infos[1]
+    assert info["behaviour"] == "b1" and info["steps"] == 6 and info["goal"] is True
+    assert info["return"] == pytest.approx(toy_episode(1)["true_reward"].sum().item())
+    assert reopened.returns(["b0", "b2"]) == [
+        reopened.infos[0]["return"],
+        reopened.infos[2]["return"],
+    ]
+
+
+def test_fill_collects_only_the_missing_episodes(tmp_path):
+    calls = []
+
+    def rollout(index):
+        calls.append(index)
+        return toy_episode(index)
+
+    EpisodeCache(tmp_path).fill(2, rollout, lambda i: "random", log=None)
+    EpisodeCache(tmp_path).fill(5, rollout, lambda i: "random", log=None)
+    assert calls == [0, 1, 2, 3, 4]
+    assert len(EpisodeCache(tmp_path)) == 5
+
+
+def test_another_config_is_refused_naming_the_key(tmp_path):
+    EpisodeCache(tmp_path, {"domain": "sweep_into", "size": 48, "episodes": 40})
+    with pytest.raises(ValueError, match=r"size: 48 \(on disk\) != 84"):
+        EpisodeCache(tmp_path, {"domain": "sweep_into", "size": 84, "episodes": 40})
+
+
+def test_bad_episodes_are_refused_and_change_nothing(tmp_path):
+    cache = EpisodeCache(tmp_path)
+    with pytest.raises(KeyError, match="true_reward"):
+        cache.append(TensorDict(pixels=torch.zeros(3, 1, 2, 2), batch_size=[3]), "x")
+    with pytest.raises(ValueError, match=r"TensorDict \[T\] with T > 0"):
+        cache.append(TensorDict(true_reward=torch.zeros(0), batch_size=[0]), "x")
+    with pytest.raises(ValueError, match=r"TensorDict \[T\]"):
+        cache.append(TensorDict(true_reward=torch.zeros(2, 3), batch_size=[2, 3]), "x")
+    assert len(EpisodeCache(tmp_path)) == 0 and sorted(p.name for p in tmp_path.iterdir()) == [
+        "config.json"
+    ]
+
+
+def test_a_gap_in_the_numbering_is_named(tmp_path):
+    cache = EpisodeCache(tmp_path)
+    for i in range(3):
+        cache.append(toy_episode(i), "b")
+    (tmp_path / "000001").rename(tmp_path / "000007")
+    with pytest.raises(ValueError, match="has a gap"):
+        EpisodeCache(tmp_path)
+
+
+CHILD = """
+import sys, time
+sys.path.insert(0, {root!r})
+from tests.test_episode_cache import toy_episode
+from torchrl_pref import EpisodeCache
+
+def slow(index):
+    time.sleep(0.02)
+    return toy_episode(index)
+
+EpisodeCache({directory!r}).fill(10_000, slow, lambda i: f"b{{i}}", log=None)
+"""
+
+
+def test_sigkill_while_filling_keeps_whole_episodes_and_resumes(tmp_path):
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    script = textwrap.dedent(CHILD.format(root=root, directory=str(tmp_path / "c")))
+    generator = torch.Generator().manual_seed(0)
+    sizes = []
+    for _ in range(5):
+        before = len(EpisodeCache(tmp_path / "c"))
+        proc = subprocess.Popen([sys.executable, "-c", script])
+        deadline = time.time() + 60
+        while len(list((tmp_path / "c").glob("0*"))) < before + 2 and time.time() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.3 * torch.rand((), generator=generator).item())
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        cache = EpisodeCache(tmp_path / "c")  # removes a half-written episode
+        assert len(cache) > before
+        sizes.append(len(cache))
+        for i in range(len(cache)):
+            assert (cache[i] == toy_episode(i)).all(), f"episode {i} differs after a kill"
+            assert cache.infos[i]["behaviour"] == f"b{i}"
+        assert not list((tmp_path / "c").glob(".partial-*"))
+    assert sizes == sorted(sizes)
+
+
+def test_episode_record_of_a_real_rollout_holds_what_the_study_reads():
+    env = make_env("mountaincar", seed=0, size=16, grayscale=True)
+    rollout = env.rollout(30)
+    record = episode_record(rollout)
+    env.close()
+    assert torch.equal(record["pixels"], rollout["next", "pixels"])
+    assert torch.equal(record["true_reward"], rollout["next", "reward"].reshape(-1))
+    assert record["is_init"].sum() == 1 and record["is_init"][0]
+    assert record["goal"].dtype == torch.bool and not record["goal"].any()
+    assert json.dumps(record["true_reward"].tolist())  # plain floats

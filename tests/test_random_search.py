@@ -1,0 +1,43 @@
+"""Augmented random search: it improves a linear policy, and its snapshots run in make_env."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from torchrl_pref.behaviours import LinearPolicy
+from torchrl_pref.envs import make_env
+from torchrl_pref.random_search import augmented_random_search, flat_observation
+
+
+def test_ars_improves_point_mass_and_writes_loadable_snapshots(tmp_path):
+    snaps = augmented_random_search(
+        "point_mass", "easy", seconds=25, directions=8, top=4, step_size=0.05, noise=0.05,
+        episode_steps=200, snapshot_every=5, eval_episodes=3, out_dir=tmp_path, log=None,
+    )  # fmt: skip
+    assert snaps[0].mean_return < 5  # zero weights: the mass stays where it starts
+    assert max(s.mean_return for s in snaps[1:]) > snaps[0].mean_return + 20
+    assert [s.iteration for s in snaps] == sorted(s.iteration for s in snaps)
+    table = json.loads((tmp_path / "snapshots.json").read_text())
+    assert len(table) == len(snaps)
+    last = torch.load(tmp_path / f"snapshot_{len(snaps) - 1}.pt", weights_only=True)
+    assert torch.equal(LinearPolicy.from_state_dict(last).weight, snaps[-1].policy.weight)
+
+
+def test_a_snapshot_reads_the_state_as_make_env_lays_it_out():
+    env = make_env("quadruped_walk", seed=0, pixels=False)
+    td = env.reset()
+    dm = env.base_env._env
+    raw = flat_observation(dm.task.get_observation(dm.physics))
+    assert torch.allclose(td["observation"].double(), torch.as_tensor(raw), atol=1e-5)
+    policy = LinearPolicy(torch.randn(12, raw.shape[0]), torch.zeros(raw.shape[0]), torch.ones(78))
+    rollout = env.rollout(5, policy)
+    assert rollout["action"].shape == (5, 12) and rollout["action"].abs().max() <= 1
+    env.close()
+
+
+def test_bad_search_settings_are_named():
+    with pytest.raises(ValueError, match=r"top must be in \[1, directions=4\]"):
+        augmented_random_search(seconds=1, directions=4, top=5, log=None)
