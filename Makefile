@@ -51,9 +51,11 @@ demo-study: install
 	$(STUDY) arm=aug_moving,pebble teacher.preset=oracle seed=$(SEEDS5)
 	$(BIN)/python recipes/learning_curves.py runs/demo_study
 
-# The figures and tables again from the committed CSVs (docs/data/demo_*.csv).
+# The figures and tables again from the committed CSVs (docs/data/demo_*.csv; demo_20k_*:
+# the previous setting, 20000 frames on pygame frames, every arm).
 curves: install
 	$(BIN)/python recipes/learning_curves.py
+	$(BIN)/python recipes/learning_curves.py --prefix demo_20k
 
 lint: install
 	$(BIN)/ruff check .

@@ -584,7 +584,11 @@ _ARMS = {
 
 def documented_results(cfg: DictConfig, path: Path = DEMO_AGGREGATES) -> list[str]:
     """What docs/results.md measured at the demo's scale, for the same teacher, in one line."""
-    demo_scale = cfg.env.domain == "mountaincar" and cfg.collector.total_frames == 20_000
+    demo = OmegaConf.load(Path(__file__).resolve().parent / "config" / "demo.yaml")
+    demo_scale = (
+        cfg.env.domain == demo.env.domain
+        and cfg.collector.total_frames == demo.collector.total_frames
+    )
     if not demo_scale or not path.exists():
         return ["Compare with docs/results.md (every arm, several seeds, rliable aggregates)."]
     import csv

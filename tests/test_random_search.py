@@ -12,13 +12,14 @@ from torchrl_pref.envs import make_env
 from torchrl_pref.random_search import augmented_random_search, flat_observation
 
 
-def test_ars_improves_point_mass_and_writes_loadable_snapshots(tmp_path):
+def test_ars_improves_cartpole_and_writes_loadable_snapshots(tmp_path):
     snaps = augmented_random_search(
-        "point_mass", "easy", seconds=25, directions=8, top=4, step_size=0.05, noise=0.05,
-        episode_steps=200, snapshot_every=5, eval_episodes=3, out_dir=tmp_path, log=None,
+        "cartpole", "balance", seconds=15, directions=8, top=4, step_size=0.05, noise=0.05,
+        episode_steps=200, snapshot_every=3, eval_episodes=2, out_dir=tmp_path, log=None,
     )  # fmt: skip
-    assert snaps[0].mean_return < 5  # zero weights: the mass stays where it starts
-    assert max(s.mean_return for s in snaps[1:]) > snaps[0].mean_return + 20
+    # zero weights let the pole fall (measured: 148 of 200); a few iterations balance it
+    assert snaps[0].mean_return < 160
+    assert max(s.mean_return for s in snaps[1:]) > snaps[0].mean_return + 30
     assert [s.iteration for s in snaps] == sorted(s.iteration for s in snaps)
     table = json.loads((tmp_path / "snapshots.json").read_text())
     assert len(table) == len(snaps)

@@ -400,7 +400,7 @@ def test_a_run_at_the_demo_scale_is_told_what_the_docs_measured(tmp_path):
     cfg = OmegaConf.create(
         {
             "env": {"domain": "mountaincar"},
-            "collector": {"total_frames": 20_000},
+            "collector": {"total_frames": 30_000},  # the demo's (recipes/config/demo.yaml)
             "teacher": {"kind": "simulated", "preset": "goal"},
         }
     )

@@ -97,7 +97,7 @@ class MetaWorldScriptedPolicy(_NoisyController):
 def _float64(value) -> torch.Tensor:
     if isinstance(value, torch.Tensor):
         return value.detach().to(torch.float64)
-    return torch.as_tensor(np.asarray(value), dtype=torch.float64)
+    return torch.tensor(np.array(value, dtype=np.float64))
 
 
 class LinearPolicy(TensorDictModuleBase):
