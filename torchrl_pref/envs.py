@@ -154,6 +154,7 @@ def _metaworld_fixes(env, size: int, camera: str = "corner", info_keys=("success
 
     class MetaWorldFixes(gym.Wrapper):
         renderer = None
+        segmentation_renderer = None
 
         def step(self, action):
             obs, reward, terminated, truncated, info = self.env.step(action)
@@ -172,11 +173,26 @@ def _metaworld_fixes(env, size: int, camera: str = "corner", info_keys=("success
                 self.renderer.update_scene(base.data, camera=camera)
                 return self.renderer.render()
 
+        def segmentation(self) -> np.ndarray:
+            """The scenery pixels of the current frame (``torchrl_pref.backgrounds``)."""
+            from torchrl_pref.backgrounds import _scenery, _static_geoms
+
+            base = self.env.unwrapped
+            with _restore_egl_context():
+                if self.segmentation_renderer is None:
+                    renderer = mujoco.Renderer(base.model, height=size, width=size)
+                    renderer.enable_segmentation_rendering()
+                    self.segmentation_renderer = renderer
+                self.segmentation_renderer.update_scene(base.data, camera=camera)
+                segmentation = self.segmentation_renderer.render()
+            return _scenery(segmentation, _static_geoms(base.model))
+
         def close(self):
-            if self.renderer is not None:
-                with _restore_egl_context():
-                    self.renderer.close()
-                self.renderer = None
+            with _restore_egl_context():
+                for renderer in (self.renderer, self.segmentation_renderer):
+                    if renderer is not None:
+                        renderer.close()
+            self.renderer = self.segmentation_renderer = None
             super().close()
 
     return MetaWorldFixes(env)

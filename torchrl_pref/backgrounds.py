@@ -1,0 +1,166 @@
+"""Backgrounds behind the agent: which pixels are scenery, and textures to put there.
+
+The paper argues that its augmentation makes the reward model ignore what does not
+move with the agent. The distractor test of the reward-recovery study checks that
+directly: it swaps the scenery of every frame for a texture that changes between
+episodes. That needs, per frame, the pixels that show scenery:
+
+* the MuJoCo domains: MuJoCo's segmentation rendering gives every pixel's geom; a
+  pixel is scenery when it shows the sky or a geom welded to the world (floor,
+  table, walls: ``model.body_weldid == 0``), so the robot and the objects it moves
+  stay (:func:`scene_background`, rendered at the env's frame size and camera);
+* MountainCar: its background is one colour (white), so scenery is where the frame
+  is white (:func:`colour_background`).
+
+:func:`textures` generates the replacement backgrounds (smooth coloured noise, one
+palette per texture: nothing is fetched at run time) and :func:`composite` puts one
+behind the agent.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import step_mdp
+
+
+def _static_geoms(model) -> np.ndarray:
+    """Per geom: welded to the world (scenery) or not."""
+    return model.body_weldid[model.geom_bodyid] == 0
+
+
+def _scenery(segmentation: np.ndarray, static: np.ndarray) -> np.ndarray:
+    ids, types = segmentation[..., 0], segmentation[..., 1]
+    import mujoco
+
+    geom = types == mujoco.mjtObj.mjOBJ_GEOM
+    known = np.where(geom & (ids >= 0), ids, 0)
+    return (ids < 0) | (geom & static[known])
+
+
+def scene_background(env: EnvBase) -> torch.Tensor:
+    """The scenery pixels ``[size, size]`` (bool) of the frame ``env`` shows now.
+
+    ``env`` is a ``make_env("quadruped_walk" | "sweep_into", ...)`` env; the mask is
+    rendered with MuJoCo's segmentation at the env's frame size and camera (and
+    turned like sweep-into's frames).
+
+    Examples:
+        >>> from torchrl_pref.envs import make_env
+        >>> env = make_env("quadruped_walk", seed=0, size=32)
+        >>> td = env.reset()
+        >>> mask = scene_background(env)
+        >>> mask.shape, bool(mask.any()), bool((~mask).any())  # floor and sky, and the robot
+        (torch.Size([32, 32]), True, True)
+    """
+    base = env.base_env
+    size = env.observation_spec["pixels"].shape[-1]
+    inner = getattr(base, "_env", None)
+    physics = getattr(inner, "physics", None)
+    if physics is not None:  # dm_control
+        camera = getattr(inner, "_render_kwargs", {}).get("camera_id", 0)  # the frames' camera
+        segmentation = physics.render(size, size, camera_id=camera, segmentation=True)
+        return torch.from_numpy(_scenery(segmentation, _static_geoms(physics.model)))
+    while inner is not None and not hasattr(inner, "segmentation"):
+        inner = getattr(inner, "env", None)  # gymnasium's wrappers, down to the package's
+    if inner is not None:  # Meta-World
+        return torch.from_numpy(np.ascontiguousarray(inner.segmentation()[::-1, ::-1]))
+    raise TypeError(
+        f"scene_background needs a make_env quadruped_walk or sweep_into env, got {type(base)}."
+    )
+
+
+def colour_background(pixels: torch.Tensor, colour: int = 255) -> torch.Tensor:
+    """Pixels ``[..., C, H, W]`` whose every channel equals ``colour``: ``[..., H, W]`` bool.
+
+    Examples:
+        >>> frame = torch.full((1, 4, 4), 255, dtype=torch.uint8)
+        >>> frame[0, 1, 1] = 0
+        >>> colour_background(frame).sum().item()
+        15
+    """
+    return (pixels == colour).all(dim=-3)
+
+
+def rollout_with_background(
+    env: EnvBase, policy, max_steps: int, background=scene_background
+) -> TensorDictBase:
+    """``env.rollout(max_steps, policy)`` plus ``("next", "background")``: each frame's scenery.
+
+    The mask is that of ``("next", "pixels")`` (the frame after the action), taken by
+    ``background(env)`` after every step; the episode ends at the first ``done``.
+    """
+    td = env.reset()
+    steps, masks = [], []
+    for _ in range(max_steps):
+        td = env.step(policy(td))
+        masks.append(background(env))
+        steps.append(td.clone())
+        if td["next", "done"].any():
+            break
+        td = step_mdp(td)
+    rollout = torch.stack(steps)
+    rollout["next", "background"] = torch.stack(masks).unsqueeze(-3)
+    return rollout
+
+
+def textures(count: int, size: int, seed: int = 0, scale: int = 4) -> torch.Tensor:
+    """``count`` procedural RGB textures ``[count, 3, size, size]`` uint8, each its own palette.
+
+    Smooth noise (a ``scale x scale`` random grid, upsampled with cubic
+    interpolation, plus a finer octave) mapped through three random colours.
+
+    Examples:
+        >>> t = textures(2, 16, seed=0)
+        >>> t.shape, t.dtype, bool((t[0] != t[1]).any())
+        (torch.Size([2, 3, 16, 16]), torch.uint8, True)
+    """
+    if count < 1 or size < 1 or scale < 1:
+        raise ValueError(f"count, size and scale must be >= 1, got {count}, {size}, {scale}.")
+    rng = np.random.default_rng(seed)
+    out = np.empty((count, size, size, 3), np.uint8)
+    for i in range(count):
+        field = np.zeros((size, size), np.float32)
+        for octave, weight in ((scale, 1.0), (scale * 3, 0.35)):
+            grid = rng.random((octave, octave)).astype(np.float32)
+            field += weight * cv2.resize(grid, (size, size), interpolation=cv2.INTER_CUBIC)
+        field = (field - field.min()) / max(float(np.ptp(field)), 1e-6)
+        palette = rng.integers(0, 256, (3, 3)).astype(np.float32)  # three colours
+        low, mid, high = palette
+        weights = field[..., None]
+        colour = np.where(
+            weights < 0.5, low + (mid - low) * 2 * weights, mid + (high - mid) * (2 * weights - 1)
+        )
+        out[i] = colour.clip(0, 255).astype(np.uint8)
+    return torch.from_numpy(out).permute(0, 3, 1, 2).contiguous()
+
+
+def composite(
+    pixels: torch.Tensor, background: torch.Tensor, texture: torch.Tensor
+) -> torch.Tensor:
+    """Frames ``[..., C, H, W]`` with ``texture`` ``[3, H, W]`` where ``background`` is True.
+
+    ``background`` is ``[..., H, W]`` or ``[..., 1, H, W]``; grey frames (``C = 1``) get
+    the texture's luminance.
+
+    Examples:
+        >>> frames = torch.zeros(2, 1, 4, 4, dtype=torch.uint8)
+        >>> mask = torch.zeros(2, 1, 4, 4, dtype=torch.bool)
+        >>> mask[..., :2] = True
+        >>> out = composite(frames, mask, torch.full((3, 4, 4), 200, dtype=torch.uint8))
+        >>> out[0, 0, 0].tolist()
+        [200, 200, 0, 0]
+    """
+    if texture.shape[-2:] != pixels.shape[-2:]:
+        raise ValueError(
+            f"texture {tuple(texture.shape)} and frames {tuple(pixels.shape)} differ in size."
+        )
+    if pixels.shape[-3] == 1:
+        weights = torch.tensor([0.299, 0.587, 0.114]).view(3, 1, 1)
+        texture = (texture.float() * weights).sum(0, keepdim=True).round().to(torch.uint8)
+    if background.dim() == pixels.dim() - 1:
+        background = background.unsqueeze(-3)
+    return torch.where(background, texture.to(pixels.dtype), pixels)
