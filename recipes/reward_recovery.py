@@ -63,6 +63,13 @@ from torchrl_pref import (
     step_scores,
 )
 from torchrl_pref.aggregate import iqm_interval
+from torchrl_pref.backgrounds import (
+    colour_background,
+    cue_textures,
+    rollout_with_background,
+    textures,
+    with_backgrounds,
+)
 from torchrl_pref.behaviours import EnergyPolicy, LinearPolicy, MetaWorldScriptedPolicy
 from torchrl_pref.data import episode_record
 from torchrl_pref.envs import make_env, seed_everything
@@ -146,7 +153,11 @@ def collect(cfg: DictConfig) -> EpisodeCache:
         seed = cfg.data_seed * 100_000 + index
         env.set_seed(seed)
         policy = made[index % len(made)][1](torch.Generator().manual_seed(seed))
-        return episode_record(env.rollout(cfg.max_steps, policy))
+        if cfg.domain == "mountaincar":  # one colour behind the car: its mask is its white
+            record = episode_record(env.rollout(cfg.max_steps, policy))
+            record["background"] = colour_background(record["pixels"]).unsqueeze(-3)
+            return record
+        return episode_record(rollout_with_background(env, policy, cfg.max_steps))
 
     start, before = time.perf_counter(), len(cache)
     cache.fill(cfg.episodes, rollout, lambda index: names[index % len(names)])
@@ -326,6 +337,114 @@ def plot(summary: list[dict], out_dir: Path, domain: str) -> None:
     plt.close(fig)
 
 
+def recovery(cfg: DictConfig, data: tuple, heldout_pairs, results: Path) -> list[dict]:
+    """Every (teacher, seed, budget, variant) cell not in ``results``; rows written as they end."""
+    train_store, _, heldout, frame_shape, action_dim = data
+    rows = read_results(results) if results.exists() else []
+    done = {cell(row) for row in rows}
+    if done:
+        print(f"{len(done)} finished runs in {results}: kept, not redone")
+    for teacher_name in cfg.teachers:
+        for seed in range(cfg.seeds):
+            runs = [(b, v) for b in cfg.budgets for v in cfg.variants]
+            runs += [(cfg.ablation_budget, v) for v in cfg.ablations]
+            runs = [r for r in runs if (teacher_name, r[1], r[0], seed) not in done]
+            if not runs:
+                continue
+            generator = torch.Generator().manual_seed(1000 + seed)
+            teacher = SimulatedTeacher.from_preset(teacher_name, seed=seed)
+            largest = max([*cfg.budgets, cfg.ablation_budget if cfg.ablations else 0])
+            pool = train_store.sample_pairs(largest, cfg.segment, generator)
+            labels, answered = teacher.label(pool)
+            pool["label"] = labels
+            for budget, variant in runs:
+                pairs = pool[:budget][answered[:budget]]
+                tic = time.perf_counter()
+                ensemble, epochs = train(cfg, variant, pairs, frame_shape, action_dim, seed)
+                train_s = time.perf_counter() - tic
+                metrics = evaluate(
+                    cfg, ensemble, heldout_pairs, heldout, torch.Generator().manual_seed(seed)
+                )
+                row = {"domain": cfg.domain, "teacher": teacher_name, "variant": variant}
+                row.update(budget=budget, seed=seed)
+                rows.append({**row, **metrics, "epochs": epochs, "train_s": round(train_s, 1)})
+                print(
+                    f"{teacher_name} seed {seed} budget {budget:4d} {variant:6s}: "
+                    f"acc {metrics['heldout_accuracy']:.3f} goal {metrics['goal_accuracy']:.3f} "
+                    f"spearman {metrics['spearman_step']:.3f} "
+                    f"inv noise {metrics['invariance_noise']:.3f} ({train_s:.0f} s)",
+                    flush=True,
+                )
+                write_results(results, rows)  # every run, as soon as it ends
+    return rows
+
+
+def distractor(cfg: DictConfig, data: tuple, path: Path) -> list[dict]:
+    """The distractor test: a background cue that gives the label away in training.
+
+    Every training segment shows a texture behind the agent (``torchrl_pref.backgrounds``:
+    the scenery of MuJoCo's segmentation, MountainCar's white): a warm one behind the
+    preferred segment of each pair, a cool one behind the other (B-Pref's oracle labels).
+    Held-out pairs are scored as they are (``clean``), with the cue kept
+    (``consistent``), with neutral textures (``neutral``: the cue absent) and with the
+    cue inverted (``inverted``). ``drop = neutral - inverted``: how much the reward model
+    follows the background rather than the agent.
+    """
+    train_store, heldout_store, _, frame_shape, action_dim = data
+    rows = read_results(path) if path.exists() else []
+    done = {cell(row) for row in rows}
+    size, count = frame_shape[-1], cfg.distractor.textures
+    warm = textures(count, size, seed=1, tone="warm")
+    cool = textures(count, size, seed=2, tone="cool")
+    neutral = textures(count, size, seed=3)
+    pairs = heldout_store.sample_pairs(
+        cfg.heldout_pairs, cfg.segment, torch.Generator().manual_seed(12345)
+    )
+    truth, _ = SimulatedTeacher.from_preset("oracle").label(pairs)
+    generator = torch.Generator().manual_seed(777)
+    mixed = neutral[torch.randint(count, (len(pairs), 2), generator=generator)]
+    views = {
+        "clean": pairs,
+        "consistent": with_backgrounds(pairs, cue_textures(truth, warm, cool, generator)),
+        "neutral": with_backgrounds(pairs, mixed),
+        "inverted": with_backgrounds(
+            pairs, cue_textures(truth, warm, cool, generator, inverted=True)
+        ),
+    }
+    for seed in range(cfg.seeds):
+        runs = [(b, v) for b in cfg.distractor.budgets for v in cfg.distractor.variants]
+        runs = [r for r in runs if ("oracle", r[1], r[0], seed) not in done]
+        if not runs:
+            continue
+        pool = train_store.sample_pairs(
+            max(cfg.distractor.budgets), cfg.segment, torch.Generator().manual_seed(2000 + seed)
+        )
+        labels, answered = SimulatedTeacher.from_preset("oracle", seed=seed).label(pool)
+        pool["label"] = labels
+        cue = cue_textures(labels, warm, cool, torch.Generator().manual_seed(seed))
+        pool = with_backgrounds(pool, cue)
+        for budget, variant in runs:
+            tic = time.perf_counter()
+            chosen = pool[:budget][answered[:budget]]
+            ensemble, epochs = train(cfg, variant, chosen, frame_shape, action_dim, seed)
+            accuracy = {
+                f"accuracy_{name}": reward_scores(ensemble, view)["accuracy"]
+                for name, view in views.items()
+            }
+            row = {"domain": cfg.domain, "teacher": "oracle", "variant": variant}
+            row.update(budget=budget, seed=seed, **accuracy)
+            row["drop"] = accuracy["accuracy_neutral"] - accuracy["accuracy_inverted"]
+            row.update(epochs=epochs, train_s=round(time.perf_counter() - tic, 1))
+            rows.append(row)
+            print(
+                f"distractor seed {seed} budget {budget:4d} {variant:6s}: "
+                + " ".join(f"{k.removeprefix('accuracy_')} {v:.3f}" for k, v in accuracy.items()),
+                flush=True,
+            )
+            write_results(path, rows)
+    return rows
+
+
 def plot_returns(infos: list[dict], path: Path, domain: str) -> None:
     """A histogram of the episodes' true returns, stacked by behaviour."""
     import matplotlib
@@ -411,43 +530,11 @@ def main(cfg: DictConfig) -> None:
     heldout_pairs = heldout_store.sample_pairs(
         cfg.heldout_pairs, cfg.segment, torch.Generator().manual_seed(12345)
     )
+    data = (train_store, heldout_store, heldout, frame_shape, action_dim)
     results = out_dir / "results.csv"
-    rows = read_results(results) if results.exists() else []
-    done = {cell(row) for row in rows}
-    if done:
-        print(f"{len(done)} finished runs in {results}: kept, not redone")
-    for teacher_name in cfg.teachers:
-        for seed in range(cfg.seeds):
-            runs = [(b, v) for b in cfg.budgets for v in cfg.variants]
-            runs += [(cfg.ablation_budget, v) for v in cfg.ablations]
-            runs = [r for r in runs if (teacher_name, r[1], r[0], seed) not in done]
-            if not runs:
-                continue
-            generator = torch.Generator().manual_seed(1000 + seed)
-            teacher = SimulatedTeacher.from_preset(teacher_name, seed=seed)
-            largest = max([*cfg.budgets, cfg.ablation_budget if cfg.ablations else 0])
-            pool = train_store.sample_pairs(largest, cfg.segment, generator)
-            labels, answered = teacher.label(pool)
-            pool["label"] = labels
-            for budget, variant in runs:
-                pairs = pool[:budget][answered[:budget]]
-                tic = time.perf_counter()
-                ensemble, epochs = train(cfg, variant, pairs, frame_shape, action_dim, seed)
-                train_s = time.perf_counter() - tic
-                metrics = evaluate(
-                    cfg, ensemble, heldout_pairs, heldout, torch.Generator().manual_seed(seed)
-                )
-                row = {"domain": cfg.domain, "teacher": teacher_name, "variant": variant}
-                row.update(budget=budget, seed=seed)
-                rows.append({**row, **metrics, "epochs": epochs, "train_s": round(train_s, 1)})
-                print(
-                    f"{teacher_name} seed {seed} budget {budget:4d} {variant:6s}: "
-                    f"acc {metrics['heldout_accuracy']:.3f} goal {metrics['goal_accuracy']:.3f} "
-                    f"spearman {metrics['spearman_step']:.3f} "
-                    f"inv noise {metrics['invariance_noise']:.3f} ({train_s:.0f} s)",
-                    flush=True,
-                )
-                write_results(results, rows)  # every run, as soon as it ends
+    rows = recovery(cfg, data, heldout_pairs, results)
+    if cfg.distractor.budgets:
+        distractor(cfg, data, out_dir / "distractor.csv")
     summary = summarise(rows, out_dir)
     plot(summary, out_dir, cfg.domain)
     print(f"done in {time.perf_counter() - start:.0f} s: {results}, {out_dir / 'summary.csv'}")

@@ -8,9 +8,11 @@ import torch
 from torchrl_pref.backgrounds import (
     colour_background,
     composite,
+    cue_textures,
     rollout_with_background,
     scene_background,
     textures,
+    with_backgrounds,
 )
 from torchrl_pref.envs import make_env
 from torchrl_pref.mountaincar_render import draw_mountaincar
@@ -79,3 +81,46 @@ def test_textures_are_seeded_smooth_and_checked():
     assert step < 0.3 * (shuffled[:, :, 1:] - shuffled[:, :, :-1]).abs().mean()
     with pytest.raises(ValueError, match="count, size and scale"):
         textures(0, 32)
+
+
+def test_the_cue_follows_the_label_and_inverts():
+    a, b = textures(3, 8, seed=0), textures(3, 8, seed=1)
+    labels = torch.tensor([1.0, 0.0, 0.5, 1.0])
+    generator = torch.Generator().manual_seed(0)
+    cue = cue_textures(labels, a, b, generator)
+    lie = cue_textures(labels, a, b, torch.Generator().manual_seed(0), inverted=True)
+
+    def family(t):
+        return "a" if any(torch.equal(t, x) for x in a) else "b"
+
+    assert [family(cue[0, 1]), family(cue[0, 0]), family(cue[1, 0]), family(cue[1, 1])] == list(
+        "abab"
+    )
+    assert [family(lie[0, 1]), family(lie[1, 0])] == ["b", "b"]
+    assert cue.shape == (4, 2, 3, 8, 8)
+
+
+def test_with_backgrounds_paints_each_segment_behind_the_agent():
+    from tensordict import TensorDict
+
+    pixels = torch.zeros(2, 2, 3, 1, 8, 8, dtype=torch.uint8)
+    mask = torch.zeros(2, 2, 3, 1, 8, 8, dtype=torch.bool)
+    mask[..., 4:] = True
+    pairs = TensorDict(
+        segments=TensorDict(pixels=pixels, background=mask, batch_size=[2, 2, 3]), batch_size=[2]
+    )
+    tex = torch.full((2, 2, 3, 8, 8), 200, dtype=torch.uint8)
+    out = with_backgrounds(pairs, tex)
+    assert (out["segments", "pixels"][..., 4:] == 200).all()
+    assert (out["segments", "pixels"][..., :4] == 0).all()
+    assert (pairs["segments", "pixels"] == 0).all()  # the input is left alone
+    with pytest.raises(KeyError, match="background"):
+        with_backgrounds(pairs.exclude(("segments", "background")), tex)
+
+
+def test_warm_and_cool_families_differ_in_red_and_blue():
+    warm, cool = textures(8, 16, seed=0, tone="warm"), textures(8, 16, seed=0, tone="cool")
+    assert (warm[:, 0] >= 128).all() and (warm[:, 2] < 128).all()
+    assert (cool[:, 2] >= 128).all() and (cool[:, 0] < 128).all()
+    with pytest.raises(ValueError, match="tone must be"):
+        textures(1, 8, tone="blue")

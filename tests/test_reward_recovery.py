@@ -33,8 +33,22 @@ def run_study(tmp_path, *extra):
 
 
 def test_study_writes_every_run_and_the_summary(tmp_path):
-    first = run_study(tmp_path)
+    first = run_study(
+        tmp_path, "distractor.budgets=[12]", "distractor.variants=[none,moving]",
+        "distractor.textures=2",
+    )  # fmt: skip
     assert "collected" in first
+    with open(tmp_path / "out" / "distractor.csv") as f:
+        cued = list(csv.DictReader(f))
+    assert {(r["variant"], r["seed"]) for r in cued} == {
+        (v, s) for v in ("none", "moving") for s in "01"
+    }
+    for row in cued:
+        views = [
+            float(row[f"accuracy_{k}"]) for k in ("clean", "consistent", "neutral", "inverted")
+        ]
+        assert all(0 <= v <= 1 for v in views)
+        assert math.isclose(float(row["drop"]), views[2] - views[3], abs_tol=1e-9)
     with open(tmp_path / "out" / "results.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 * (2 * 3 + 2)  # seeds x (budgets x variants + ablations)

@@ -107,11 +107,15 @@ def rollout_with_background(
     return rollout
 
 
-def textures(count: int, size: int, seed: int = 0, scale: int = 4) -> torch.Tensor:
+def textures(
+    count: int, size: int, seed: int = 0, scale: int = 4, tone: str | None = None
+) -> torch.Tensor:
     """``count`` procedural RGB textures ``[count, 3, size, size]`` uint8, each its own palette.
 
     Smooth noise (a ``scale x scale`` random grid, upsampled with cubic
     interpolation, plus a finer octave) mapped through three random colours.
+    ``tone="warm"`` draws every colour with red above 128 and blue below, ``"cool"``
+    the reverse: two families a reward model can tell apart (the distractor cue).
 
     Examples:
         >>> t = textures(2, 16, seed=0)
@@ -120,6 +124,8 @@ def textures(count: int, size: int, seed: int = 0, scale: int = 4) -> torch.Tens
     """
     if count < 1 or size < 1 or scale < 1:
         raise ValueError(f"count, size and scale must be >= 1, got {count}, {size}, {scale}.")
+    if tone not in (None, "warm", "cool"):
+        raise ValueError(f"tone must be None, 'warm' or 'cool', got {tone!r}.")
     rng = np.random.default_rng(seed)
     out = np.empty((count, size, size, 3), np.uint8)
     for i in range(count):
@@ -129,6 +135,10 @@ def textures(count: int, size: int, seed: int = 0, scale: int = 4) -> torch.Tens
             field += weight * cv2.resize(grid, (size, size), interpolation=cv2.INTER_CUBIC)
         field = (field - field.min()) / max(float(np.ptp(field)), 1e-6)
         palette = rng.integers(0, 256, (3, 3)).astype(np.float32)  # three colours
+        if tone is not None:
+            high_red = tone == "warm"
+            palette[:, 0] = palette[:, 0] / 2 + (128 if high_red else 0)
+            palette[:, 2] = palette[:, 2] / 2 + (0 if high_red else 128)
         low, mid, high = palette
         weights = field[..., None]
         colour = np.where(
@@ -160,7 +170,63 @@ def composite(
         )
     if pixels.shape[-3] == 1:
         weights = torch.tensor([0.299, 0.587, 0.114]).view(3, 1, 1)
-        texture = (texture.float() * weights).sum(0, keepdim=True).round().to(torch.uint8)
+        texture = (texture.float() * weights).sum(-3, keepdim=True).round().to(torch.uint8)
     if background.dim() == pixels.dim() - 1:
         background = background.unsqueeze(-3)
     return torch.where(background, texture.to(pixels.dtype), pixels)
+
+
+def cue_textures(
+    labels: torch.Tensor,
+    family_a: torch.Tensor,
+    family_b: torch.Tensor,
+    generator: torch.Generator | None = None,
+    inverted: bool = False,
+) -> torch.Tensor:
+    """One texture per segment ``[N, 2, 3, H, W]`` that gives the label away (or lies about it).
+
+    The preferred segment of each pair (``labels``: 1 when the second is preferred)
+    gets a texture of ``family_a`` and the other one of ``family_b`` (swapped with
+    ``inverted``); a tie (0.5) gets a family at random per segment. A reward model
+    that learns the cue ranks the inverted pairs wrong.
+
+    Examples:
+        >>> a, b = textures(1, 4, seed=0), textures(1, 4, seed=1)
+        >>> t = cue_textures(torch.tensor([1.0, 0.0]), a, b)
+        >>> torch.equal(t[0, 1], a[0]), torch.equal(t[0, 0], b[0]), torch.equal(t[1, 0], a[0])
+        (True, True, True)
+    """
+    n = labels.shape[0]
+
+    def pick(family: torch.Tensor) -> torch.Tensor:
+        return family[torch.randint(len(family), (n,), generator=generator)]
+
+    a, b = pick(family_a), pick(family_b)
+    if inverted:
+        a, b = b, a
+    second_preferred = labels > 0.5
+    tie = labels == 0.5
+    coin = torch.rand(n, 2, generator=generator) < 0.5
+    first = torch.where(second_preferred.view(-1, 1, 1, 1), b, a)
+    second = torch.where(second_preferred.view(-1, 1, 1, 1), a, b)
+    out = torch.stack([first, second], dim=1)
+    if tie.any():
+        random_family = torch.where(coin.view(n, 2, 1, 1, 1), a.unsqueeze(1), b.unsqueeze(1))
+        out = torch.where(tie.view(-1, 1, 1, 1, 1), random_family, out)
+    return out
+
+
+def with_backgrounds(pairs: TensorDictBase, segment_textures: torch.Tensor) -> TensorDictBase:
+    """Query pairs whose ``("segments", "pixels")`` show ``segment_textures`` behind the agent.
+
+    ``segment_textures`` ``[N, 2, 3, H, W]``, one per segment, constant over it; the
+    scenery is ``("segments", "background")`` (``[N, 2, T, 1, H, W]``). The other
+    entries are shared with ``pairs``, the pixels are new.
+    """
+    if ("segments", "background") not in pairs.keys(True):
+        raise KeyError("The pairs need ('segments', 'background'): scenery masks of each frame.")
+    pixels, mask = pairs["segments", "pixels"], pairs["segments", "background"]
+    out = pairs.clone(recurse=False)
+    out["segments"] = pairs["segments"].clone(recurse=False)
+    out["segments", "pixels"] = composite(pixels, mask, segment_textures.unsqueeze(2))
+    return out

@@ -31,6 +31,10 @@ batch_pairs: 32
 sigmas: [1.0, 2.0]
 lambda_inv: 0.6
 device: cpu
+distractor:                # the background-cue test (distractor.csv); budgets: [] skips it
+  budgets: []
+  variants: [none, moving, static]
+  textures: 16             # per family: warm (behind the preferred segment), cool, neutral
 
 hydra:
   run:

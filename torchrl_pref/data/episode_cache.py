@@ -34,7 +34,8 @@ def episode_record(rollout: TensorDictBase) -> TensorDict:
     Entries: ``pixels`` (the frame after each action, what ``r(s')`` reads),
     ``observation``, ``action``, ``true_reward`` ``[T]``, ``goal`` ``[T]`` (the task's
     success flag where it has one, else ``terminated``), ``is_init`` ``[T]`` (True at
-    the first step only) and ``("next", "done")``.
+    the first step only), ``("next", "done")`` and, where the rollout has one,
+    ``background`` (each frame's scenery, ``torchrl_pref.backgrounds``).
 
     Examples:
         >>> from torchrl_pref.envs import make_env
@@ -59,6 +60,8 @@ def episode_record(rollout: TensorDictBase) -> TensorDict:
         batch_size=steps,
     )
     record["next", "done"] = rollout["next", "done"].reshape(-1)
+    if ("next", "background") in rollout.keys(True):
+        record["background"] = rollout["next", "background"]
     return record
 
 
