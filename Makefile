@@ -37,8 +37,20 @@ test: install
 docs: install
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
 
+# Issue 13's reward-recovery study on the three domains (episodes rendered once into
+# runs/recovery/cache; finished cells are kept), then its CSVs and figures into docs/.
+RECOVERY_DOMAINS := mountaincar sweep_into quadruped_walk
 study: install
-	$(BIN)/python recipes/reward_recovery.py
+	$(BIN)/python recipes/quadruped_behaviours.py
+	for d in $(RECOVERY_DOMAINS); do \
+		$(BIN)/python recipes/reward_recovery.py --config-name recovery_$$d || exit 1; \
+		cp runs/recovery/$$d/results.csv docs/data/reward_recovery_$$d.csv; \
+		cp runs/recovery/$$d/summary.csv docs/data/reward_recovery_$$d\_summary.csv; \
+		cp runs/recovery/$$d/reward_recovery.png docs/img/reward_recovery_$$d.png; \
+		cp runs/recovery/$$d/returns.png docs/img/returns_$$d.png; \
+		if [ -f runs/recovery/$$d/distractor.csv ]; then \
+			cp runs/recovery/$$d/distractor.csv docs/data/distractor_$$d.csv; fi; \
+	done
 
 # The demo's comparison (docs/results.md): Hydra multirun, two jobs at a time; finished
 # runs are skipped, so the same command resumes. Then collect and plot (rliable).

@@ -248,7 +248,7 @@ def evaluate(cfg, ensemble, heldout_pairs, heldout_episodes, generator) -> dict[
     }
     step_learned, step_true = [], []
     changes = {kind: [] for kind in PERTURBATIONS}
-    for episode in heldout_episodes:
+    for episode in heldout_episodes[: cfg.score_episodes or None]:
         r = predict(ensemble, episode["pixels"], episode["action"])
         step_learned.append(r)
         step_true.append(episode["true_reward"])
@@ -494,6 +494,32 @@ def write_results(path: Path, rows: list[dict]) -> None:
     os.replace(tmp, path)
 
 
+#: Config keys that choose which cells run (not what a cell computes): they may change
+#: between runs over the same results.
+CELL_KEYS = {"seeds", "budgets", "variants", "teachers", "ablations", "distractor", "from_results"}
+
+
+def check_same_setting(cfg: DictConfig, out_dir: Path) -> None:
+    """Finished cells are kept only if they were computed with this setting: else refuse."""
+    previous = out_dir / "config.yaml"
+    if not previous.exists() or not any((out_dir / n).exists() for n in RESULT_FILES):
+        return
+    old = OmegaConf.to_container(OmegaConf.load(previous))
+    new = OmegaConf.to_container(cfg, resolve=True)
+    differ = sorted(
+        k for k in set(old) | set(new) if k not in CELL_KEYS and old.get(k) != new.get(k)
+    )
+    if differ:
+        changes = ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in differ)
+        raise ValueError(
+            f"{out_dir} holds results computed with another setting ({changes}); "
+            "choose another out_dir, or delete its results to recompute them."
+        )
+
+
+RESULT_FILES = ("results.csv", "distractor.csv")
+
+
 def cell(row: dict) -> tuple:
     """What identifies one run of the study: teacher, variant, budget, seed."""
     return row["teacher"], row["variant"], int(row["budget"]), int(row["seed"])
@@ -509,7 +535,8 @@ def main(cfg: DictConfig) -> None:
         plot(summary, out_dir, rows[0]["domain"])
         print(f"wrote {out_dir / 'summary.csv'} and {out_dir / 'reward_recovery.png'}")
         return
-    (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    check_same_setting(cfg, out_dir)
+    (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     seed_everything(cfg.data_seed)
     start = time.perf_counter()
     cache = collect(cfg)

@@ -24,12 +24,12 @@ TINY = [
 ]
 
 
-def run_study(tmp_path, *extra):
+def run_study(tmp_path, *extra, ok=True):
     cmd = [sys.executable, str(REPO / "recipes" / "reward_recovery.py"), *TINY, *extra]
     cmd += [f"cache_dir={tmp_path / 'cache'}", f"out_dir={tmp_path / 'out'}"]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
-    assert done.returncode == 0, done.stderr[-3000:]
-    return done.stdout
+    assert (done.returncode == 0) == ok, done.stderr[-3000:]
+    return done.stdout if ok else done.stderr
 
 
 def test_study_writes_every_run_and_the_summary(tmp_path):
@@ -81,6 +81,8 @@ def test_study_writes_every_run_and_the_summary(tmp_path):
     added = {(r["teacher"], r["variant"], r["budget"], r["seed"]) for r in after[len(rows) :]}
     assert added == {("mistake", "none", "12", "0"), ("mistake", "none", "24", "0")}
     assert (tmp_path / "out" / "returns.png").stat().st_size > 5_000
+    refused = run_study(tmp_path, "seeds=1", "members=2", ok=False)
+    assert "another setting (members: 3 -> 2)" in refused
 
 
 def test_background_perturbations_touch_only_static_pixels():

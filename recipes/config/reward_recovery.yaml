@@ -12,6 +12,7 @@ cache_dir: runs/reward_recovery/cache   # one EpisodeCache per domain/size/seed:
 ars_dir: runs/quadruped_ars  # quadruped-walk's behaviours: ARS snapshots (recipes/quadruped_behaviours.py)
 heldout_fraction: 0.25     # of the episodes, never used for training queries
 heldout_pairs: 300
+score_episodes: null       # held-out episodes for the per-step scores and invariances (null: all)
 out_dir: runs/reward_recovery/${domain}
 from_results: null         # a results.csv: rebuild summary.csv and the plot from it, train nothing
 
