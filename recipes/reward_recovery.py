@@ -62,7 +62,7 @@ from torchrl_pref import (
     reward_scores,
     step_scores,
 )
-from torchrl_pref.aggregate import iqm_interval
+from torchrl_pref.aggregate import iqm_interval, labels_to_reach
 from torchrl_pref.backgrounds import (
     colour_background,
     cue_textures,
@@ -291,7 +291,36 @@ def summarise(rows: list[dict], out_dir: Path) -> list[dict]:
         writer = csv.DictWriter(f, fieldnames=list(summary[0]))
         writer.writeheader()
         writer.writerows(summary)
+    reach = labels_to_baseline(rows)
+    if reach:
+        write_results(out_dir / "labels_to_baseline.csv", reach)
     return summary
+
+
+def labels_to_baseline(rows: list[dict], metric: str = "heldout_accuracy") -> list[dict]:
+    """Per teacher and variant: the labels at which it reaches the baseline's (``none``)
+    accuracy at the largest budget, with a 95% stratified bootstrap interval
+    (``torchrl_pref.aggregate.labels_to_reach``; ``inf``: not within the budgets).
+    Only where every seed has every budget."""
+    out = []
+    for teacher in sorted({r["teacher"] for r in rows}):
+        mine = [r for r in rows if r["teacher"] == teacher and r["variant"] in VARIANTS]
+        budgets = sorted({r["budget"] for r in mine if r["variant"] == "none"})
+        seeds = sorted({r["seed"] for r in mine})
+        table = {(r["variant"], r["budget"], r["seed"]): r[metric] for r in mine}
+        if not budgets or any(("none", budgets[-1], s) not in table for s in seeds):
+            continue
+        target = np.array([table["none", budgets[-1], s] for s in seeds])
+        for variant in dict.fromkeys(r["variant"] for r in mine):
+            cells = [[table.get((variant, b, s)) for b in budgets] for s in seeds]
+            if any(v is None for row in cells for v in row):
+                continue
+            point, low, high = labels_to_reach(np.array(cells), budgets, target, reps=5_000)
+            out.append(
+                {"teacher": teacher, "variant": variant, "target_budget": budgets[-1],
+                 "labels": point, "labels_low": low, "labels_high": high}
+            )  # fmt: skip
+    return out
 
 
 def plot(summary: list[dict], out_dir: Path, domain: str) -> None:

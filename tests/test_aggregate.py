@@ -34,3 +34,20 @@ def test_probability_of_improvement_counts_pairs_and_ties_half():
     assert p == pytest.approx(wins)
     assert 0.0 <= low <= p <= high <= 1.0
     assert probability_of_improvement(y, x, reps=100)[0] == pytest.approx(1 - wins)
+
+
+def test_labels_to_reach_finds_the_first_budget_at_the_target_and_says_when_none_does():
+    from torchrl_pref.aggregate import labels_to_reach
+
+    rng = np.random.default_rng(0)
+    budgets = [50, 100, 200, 500, 1000]
+    means = np.array([0.55, 0.6, 0.7, 0.8, 0.85])
+    scores = means + 0.01 * rng.standard_normal((10, 5))
+    target = 0.7 + 0.01 * rng.standard_normal(10)
+    point, low, high = labels_to_reach(scores, budgets, target, reps=2000)
+    assert point in (200.0, 500.0) and low <= point <= high
+    assert low >= 100 and high <= 500  # tight scores: the interval stays near 200
+    never = labels_to_reach(scores - 0.5, budgets, target, reps=500)
+    assert never[0] == float("inf")
+    with pytest.raises(ValueError, match=r"scores must be \[runs, 5\]"):
+        labels_to_reach(scores[:, :3], budgets, target)
