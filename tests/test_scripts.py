@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -29,3 +30,30 @@ def test_loop_benchmark_prints_its_ratios(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     assert "PEBBLE step / plain SAC" in done.stdout
     assert "trajectory store 2" in done.stdout  # ~21 kB: one uint8 84x84 RGB frame per step
+
+
+def test_backgrounds_picture(tmp_path):
+    out = tmp_path / "backgrounds.png"
+    cmd = [sys.executable, str(REPO / "scripts" / "backgrounds_picture.py"), "--out", str(out)]
+    done = subprocess.run([*cmd, "--size", "32"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    image = cv2.imread(str(out))
+    assert image.shape == (2 * 32, 3 * 32, 3)  # 2 domains; frame, mask, painted
+    mask = image[:32, 32:64]
+    assert set(np.unique(mask)) <= {0, 255} and 0 < (mask == 255).mean() < 1
+
+
+def test_render_benchmark_writes_its_ratios(tmp_path):
+    out = tmp_path / "render.csv"
+    cmd = [
+        sys.executable,
+        str(REPO / "benchmarks" / "render.py"),
+        "--steps",
+        "200",
+        "--csv",
+        str(out),
+    ]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = out.read_text().splitlines()
+    assert rows[0].startswith("renderer,size,steps_per_s,speedup") and len(rows) == 4
