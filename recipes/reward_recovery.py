@@ -525,7 +525,10 @@ def write_results(path: Path, rows: list[dict]) -> None:
 
 #: Config keys that choose which cells run (not what a cell computes): they may change
 #: between runs over the same results.
-CELL_KEYS = {"seeds", "budgets", "variants", "teachers", "ablations", "distractor", "from_results"}
+CELL_KEYS = {
+    "seeds", "budgets", "variants", "teachers", "ablations", "distractor", "from_results",
+    "collect_only",
+}  # fmt: skip
 
 
 def check_same_setting(cfg: DictConfig, out_dir: Path) -> None:
@@ -571,6 +574,9 @@ def main(cfg: DictConfig) -> None:
     cache = collect(cfg)
     episodes = cache.episodes()[: cfg.episodes]
     plot_returns(cache.infos[: cfg.episodes], out_dir / "returns.png", cfg.domain)
+    if cfg.collect_only:
+        print(f"{len(cache)} episodes in {cache.directory}; collect_only: nothing trained")
+        return
     split = torch.randperm(len(episodes), generator=torch.Generator().manual_seed(cfg.data_seed))
     n_heldout = max(1, int(len(episodes) * cfg.heldout_fraction))
     heldout = [episodes[i] for i in split[:n_heldout].tolist()]

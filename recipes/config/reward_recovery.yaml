@@ -14,6 +14,7 @@ heldout_fraction: 0.25     # of the episodes, never used for training queries
 heldout_pairs: 300
 score_episodes: null       # held-out episodes for the per-step scores and invariances (null: all)
 out_dir: runs/reward_recovery/${domain}
+collect_only: false        # true: render the episodes into the cache (and returns.png), train nothing
 from_results: null         # a results.csv: rebuild summary.csv and the plot from it, train nothing
 
 seeds: 5
