@@ -64,12 +64,14 @@ from utils import (
     make_sac_agent,
     make_sac_optimizer,
     make_teacher,
+    make_training_environment,
     make_trajectory_store,
     reset_critic,
     reward_frame,
     rng_state,
     segment_steps,
     set_rng_state,
+    streams_and_steps,
     transitions,
     validate_config,
 )
@@ -227,7 +229,7 @@ def main(cfg: DictConfig) -> None:
     run_dir.mkdir(parents=True, exist_ok=True)
 
     # ---------------------------------------------------------------- build
-    train_env = make_environment(cfg)
+    train_env = make_training_environment(cfg)
     goal = cfg.env.domain in TERMINATES_AT_GOAL
     # a state policy reads no frame: its evaluation renders none
     eval_env = make_environment(cfg, seed_offset=1000, pixels=cfg.policy.obs == "pixels")
@@ -292,8 +294,8 @@ def main(cfg: DictConfig) -> None:
     stop = StopRequest()
     start, start_frames = time.perf_counter(), state.frames
     bar = tqdm.tqdm(total=cfg.collector.total_frames, initial=state.frames, desc="pebble_aug")
-    for data in collector:
-        data = data.reshape(-1)
+    for batch in collector:
+        streams, data = streams_and_steps(batch)  # [envs, T] and [envs * T], store order
         n = data.numel()
         state.frames += n
         frames = state.frames
@@ -302,7 +304,7 @@ def main(cfg: DictConfig) -> None:
 
         # --------------------------------------------- every phase: store the steps
         with timeit("store"):
-            store.extend(segment_steps(data, first_step=frames - n, store_frame=frame))
+            store.extend(segment_steps(streams, first_step=frames - n, store_frame=frame))
             steps = transitions(data, frame, encoder is not None, entropy_encoder)
             if not cfg.reward.learned:  # the ceiling: SAC on the true reward
                 steps["next", "reward"] = steps["true_reward"]

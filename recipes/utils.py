@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import random
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +60,28 @@ def make_environment(cfg: DictConfig, seed_offset: int = 0, pixels: bool = True)
     return env.append_transform(RewardSum())
 
 
+def make_training_environment(cfg: DictConfig):
+    """The env the collector steps: one, or ``collector.num_workers`` in as many processes.
+
+    With N > 1 it is TorchRL's ``ParallelEnv`` of N copies of :func:`make_environment`
+    (env ``i`` seeded ``seed + i``); its batches are ``[N, T]``, one stream per env.
+    """
+    workers = cfg.collector.num_workers
+    if workers == 1:
+        return make_environment(cfg)
+    from torchrl.envs import ParallelEnv
+
+    makers = [partial(make_environment, cfg, seed_offset=i) for i in range(workers)]
+    return ParallelEnv(workers, makers, device=cfg.device)
+
+
+def streams_and_steps(batch: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
+    """A collector's batch as ``[envs, T]`` streams and as steps ``[envs * T]`` in the order
+    the trajectory store writes them (time-major), so the SAC buffer stays slot for slot."""
+    streams = batch if batch.ndim == 2 else batch.unsqueeze(0)
+    return streams, streams.transpose(0, 1).reshape(-1)
+
+
 def episode_length(cfg: DictConfig) -> int:
     return EPISODE_LENGTHS[cfg.env.domain]
 
@@ -68,6 +91,7 @@ def validate_config(cfg: DictConfig) -> None:
     at_least = {
         "collector.total_frames": 1,
         "collector.frames_per_batch": 1,
+        "collector.num_workers": 1,
         "collector.init_random_frames": 0,
         "collector.random_action_repeat": 1,
         "replay_buffer.size": 1,
@@ -116,6 +140,12 @@ def validate_config(cfg: DictConfig) -> None:
         raise ValueError(
             f"collector.total_frames={cfg.collector.total_frames} is less than one batch "
             f"(collector.frames_per_batch={cfg.collector.frames_per_batch})."
+        )
+    workers = cfg.collector.num_workers
+    if cfg.collector.frames_per_batch % workers:
+        raise ValueError(
+            f"collector.frames_per_batch={cfg.collector.frames_per_batch} must be a multiple of "
+            f"collector.num_workers={workers} (each env steps the same number of times)."
         )
     if cfg.reward.stop_accuracy is not None and not cfg.reward.stop_accuracy > 0:
         raise ValueError(
@@ -286,13 +316,20 @@ class SeededCollector:
         for policy, frames in self._phases:
             if frames <= 0:
                 continue
+            # Unbounded, stopped here: a collector that reaches its total_frames closes the
+            # env, and a closed ParallelEnv restarts its workers (fresh envs, first seeds).
             self._current = Collector(
                 self._env,
                 policy,
                 frames_per_batch=self._cfg.collector.frames_per_batch,
-                total_frames=frames,
+                total_frames=-1,
             )
-            yield from self._current
+            collected = 0
+            for batch in self._current:
+                yield batch
+                collected += batch.numel()
+                if collected >= frames:
+                    break
             self._current.shutdown(close_env=False)  # the next phase steps the same env
             self._current = None
 
@@ -371,10 +408,13 @@ def segment_steps(
     """What the trajectory store keeps for queries: the reward model's frame, the action,
     the state at the same time, the true reward and whether the step reached the goal.
 
-    ``step_id`` numbers the run's steps from ``first_step`` (names segments in exports).
+    ``step_id`` numbers the run's steps from ``first_step`` (names segments in exports);
+    ``data`` is ``[T]`` or ``[envs, T]`` (numbered in the store's time-major order).
     """
     out = data.select("action", "is_init", ("next", "done"))
-    out["step_id"] = torch.arange(first_step, first_step + data.numel()).reshape(data.shape)
+    ids = torch.arange(first_step, first_step + data.numel())
+    # the store writes [envs, T] time-major: ids follow the write order
+    out["step_id"] = ids.reshape(data.shape[::-1]).transpose(0, -1) if data.ndim == 2 else ids
     out["pixels"] = data[store_frame]
     out["observation"] = data[(*store_frame[:-1], "observation")]
     out["true_reward"] = data["next", "reward"].squeeze(-1)

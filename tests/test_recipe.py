@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from torchrl_pref import PreferenceBuffer
@@ -119,6 +120,12 @@ def tiny_cfg(**changes):
         ("env.domain", "pong", r"env\.domain"),
         ("reward.frame", "during", r"reward\.frame"),
         ("reward.heldout_every", 1, r"reward\.heldout_every must be 0"),
+        ("collector.num_workers", 0, r"collector\.num_workers"),
+        (
+            "collector.num_workers",
+            3,
+            r"frames_per_batch=250 must be a multiple of collector\.num_workers=3",
+        ),
     ],
 )
 def test_bad_config_values_are_refused_naming_the_key(key, value, match):
@@ -221,6 +228,50 @@ def test_checkpoint_and_resume_continue_counters(tmp_path):
     with open(run_dir / "logs/pebble_aug/scalars/feedback/asked.csv") as f:
         steps = [row[0] for row in csv.reader(f)]
     assert steps[-1] == "500"  # the fourth round, after the resume
+
+
+def test_parallel_envs_keep_one_stream_each_through_checkpoint_and_resume(tmp_path):
+    """collector.num_workers=2: segments never cross envs, and a resumed run goes on."""
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from torchrl_pref import TrajectoryStore
+    from torchrl_pref.checkpoints import RunCheckpoints
+
+    budget = ["collector.num_workers=2", "pebble.max_feedback=32", "checkpoint.interval=200"]
+    run_dir = run_recipe(tmp_path, *budget)
+    summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
+    assert summary["frames"] == 400 and summary["labels"] == 24
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100_000), batch_size=8)
+    store = TrajectoryStore(100_000, holdout_every=5)
+    RunCheckpoints(run_dir, capacity=100_000).load(rb, store)
+    assert store.num_written == rb.write_count == 400
+    segments = store.sample_segments(300, length=10, split="all")
+    gaps = segments["step_id"][:, 1:] - segments["step_id"][:, :-1]
+    assert (gaps == 2).all()  # two envs written time-major: a segment is one env's steps
+    # ...and one env's physics: MountainCar's position moves by the next velocity
+    x, v = segments["observation"][..., 0], segments["observation"][..., 1]
+    inside = (x[:, 1:] > -1.19) & (x[:, 1:] < 0.59)
+    assert torch.allclose((x[:, :-1] + v[:, 1:])[inside], x[:, 1:][inside], atol=1e-5)
+    # the SAC buffer holds the same steps, slot for slot
+    slots = torch.arange(400)
+    assert torch.equal(
+        rb.storage.get(slots)["observation"], store.storage.get(slots)["observation"]
+    )
+    resumed = tmp_path / "again"
+    resumed.mkdir()
+    cmd = [sys.executable, str(REPO / "recipes" / "pebble_aug.py"), *TINY]
+    cmd += [*budget, "collector.total_frames=600", f"resume={run_dir}", f"hydra.run.dir={resumed}"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=resumed)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "at frame 400" in done.stdout
+    summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
+    assert summary["frames"] == 600 and summary["labels"] == 32
+    store = TrajectoryStore(100_000, holdout_every=5)
+    RunCheckpoints(run_dir, capacity=100_000).load(
+        rb.__class__(storage=LazyTensorStorage(100_000)), store
+    )
+    gaps = store.sample_segments(300, length=10, split="all")["step_id"].diff(dim=-1)
+    assert store.num_written == 600 and (gaps == 2).all()  # the streams went on after resume
 
 
 def test_resume_never_runs_code_from_a_checkpoint(tmp_path):

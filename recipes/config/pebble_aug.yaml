@@ -27,6 +27,7 @@ collector:
   frames_per_batch: 250
   init_random_frames: 1000   # seed steps with random actions
   random_action_repeat: 1    # steps each seed action is held (1: PEBBLE's uniform actions)
+  num_workers: 1             # envs stepped in parallel processes (TorchRL's ParallelEnv); one stream each
 
 replay_buffer:
   size: 100000
