@@ -11,7 +11,7 @@ export PYOPENGL_PLATFORM ?= egl
 export SDL_VIDEODRIVER ?= dummy
 export WANDB_MODE ?= offline
 
-.PHONY: install demo picture test docs study demo-study curves lint format bench bench-reward bench-checkpoint bench-render check-core clean
+.PHONY: install demo picture test docs study demo-study curves lint format bench bench-reward bench-checkpoint bench-render bench-collection check-core clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -85,6 +85,9 @@ bench: install
 
 bench-reward: install
 	$(BIN)/python benchmarks/reward.py
+
+bench-collection: install
+	$(BIN)/python benchmarks/collection.py --csv docs/data/collection_bench.csv
 
 bench-render: install
 	$(BIN)/python benchmarks/render.py --csv docs/data/render_bench.csv
