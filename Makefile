@@ -87,7 +87,8 @@ bench-reward: install
 	$(BIN)/python benchmarks/reward.py
 
 bench-collection: install
-	$(BIN)/python benchmarks/collection.py --csv docs/data/collection_bench.csv
+	$(BIN)/python benchmarks/collection.py --csv docs/data/collection_bench.csv \
+		--markdown docs/data/collection_bench.md
 
 bench-render: install
 	$(BIN)/python benchmarks/render.py --csv docs/data/render_bench.csv

@@ -16,6 +16,7 @@ nav:
       - Environments: envs.md
       - The PEBBLE recipe: recipe.md
       - Labelling in the browser: human_labelling.md
+      - Scaling out: scaling.md
   - Results: results.md
   - API reference:
       - Transforms: api/transforms.md

@@ -50,6 +50,7 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=84)
     parser.add_argument("--frames", type=int, default=2000)
     parser.add_argument("--csv", type=Path, default=None)
+    parser.add_argument("--markdown", type=Path, default=None, help="the table for the docs")
     args = parser.parse_args()
     torch.set_num_threads(1)
     rows, cpu = [], cpu_model()
@@ -73,6 +74,14 @@ def main() -> None:
             writer = csv.DictWriter(f, list(rows[0]))
             writer.writeheader()
             writer.writerows(rows)
+    if args.markdown:
+        lines = ["| domain | envs | frames/s | vs one env |", "|---|---|---|---|"]
+        lines += [
+            f"| {r['domain']} | {r['workers']} | {r['frames_per_s']:.1f} | {r['speedup']:.2f}x |"
+            for r in rows
+        ]
+        lines.append(f"\n{args.size}x{args.size} RGB, one thread per process, {cpu}.")
+        args.markdown.write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

@@ -1,13 +1,13 @@
 # The CPU demo: PEBBLE + augmentation on MountainCar from a pixel reward model, a state
-# policy, 200 simulated labels; ~4 minutes a run alone on 2 CPU cores (Intel Xeon, AMX).
+# policy, 200 simulated labels; 5.0 minutes a run alone on 2 CPU cores (Intel Xeon, AMX: 299.5 s).
 #   python recipes/pebble_aug.py --config-name demo [teacher=human] [reward.augment=false]
 defaults:
   - pebble_aug
   - _self_
 
 # One torch thread, as each job of the documented sweep (demo_study): `make demo` is then
-# seed 0 of docs/results.md bit for bit on the same CPU (measured: 246 s alone). Both cores
-# are no faster here (252 s) and sum floats in another order: another sample.
+# seed 0 of docs/results.md bit for bit on the same CPU (measured: 299.5 s alone). Both cores
+# were no faster at 20k frames (252 s against 246 s) and sum floats in another order.
 threads: 1
 
 env:
