@@ -527,7 +527,7 @@ def write_results(path: Path, rows: list[dict]) -> None:
 #: between runs over the same results.
 CELL_KEYS = {
     "seeds", "budgets", "variants", "teachers", "ablations", "distractor", "from_results",
-    "collect_only",
+    "collect_only", "threads",
 }  # fmt: skip
 
 
@@ -567,6 +567,8 @@ def main(cfg: DictConfig) -> None:
         plot(summary, out_dir, rows[0]["domain"])
         print(f"wrote {out_dir / 'summary.csv'} and {out_dir / 'reward_recovery.png'}")
         return
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)  # studies of two domains side by side: 1 each
     check_same_setting(cfg, out_dir)
     (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     seed_everything(cfg.data_seed)

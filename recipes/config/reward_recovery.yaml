@@ -33,6 +33,7 @@ batch_pairs: 32
 sigmas: [1.0, 2.0]
 lambda_inv: 0.6
 device: cpu
+threads: null             # torch threads (null: torch's default; 1 per study when two run side by side)
 distractor:                # the background-cue test (distractor.csv); budgets: [] skips it
   budgets: []
   variants: [none, moving, static]
