@@ -42,3 +42,38 @@ def test_a_snapshot_reads_the_state_as_make_env_lays_it_out():
 def test_bad_search_settings_are_named():
     with pytest.raises(ValueError, match=r"top must be in \[1, directions=4\]"):
         augmented_random_search(seconds=1, directions=4, top=5, log=None)
+
+
+def test_the_quadruped_recipe_writes_snapshots_the_study_renders(tmp_path):
+    """recipes/quadruped_behaviours.py, then reward_recovery collecting from its snapshots."""
+    import subprocess
+    import sys
+
+    from torchrl_pref import EpisodeCache
+
+    from .test_recipe import REPO
+
+    ars = tmp_path / "ars"
+    cmd = [sys.executable, str(REPO / "recipes" / "quadruped_behaviours.py")]
+    cmd += [f"out_dir={ars}", "seconds=4", "snapshot_every=2", "directions=2", "top=1"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((ars / "done.json").read_text())
+    assert summary["episodes"] > 0 and summary["cpu"]
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert "holds a finished search" in again.stdout
+    snapshots = len(json.loads((ars / "snapshots.json").read_text()))
+    study = [sys.executable, str(REPO / "recipes" / "reward_recovery.py")]
+    study += ["domain=quadruped_walk", "size=16", "grayscale=false", "max_steps=20"]
+    study += [f"episodes={4 + snapshots}", "collect_only=true", f"ars_dir={ars}"]
+    study += [f"cache_dir={tmp_path / 'cache'}", f"out_dir={tmp_path / 'out'}"]
+    done = subprocess.run(study, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    (cache_dir,) = (tmp_path / "cache").iterdir()
+    cache = EpisodeCache(cache_dir, json.loads((cache_dir / "config.json").read_text()))
+    names = [info["behaviour"] for info in cache.infos]
+    assert names[:4] == ["random", "held5", "held20", "held50"]
+    assert all(n.startswith("ars") for n in names[4:]) and len(names) == 4 + snapshots
+    episode = cache[4]
+    assert episode["background"].shape == (20, 1, 16, 16) and episode["background"].any()
+    assert (tmp_path / "out" / "returns.png").exists()
