@@ -14,13 +14,15 @@ from torchrl_pref.random_search import augmented_random_search, flat_observation
 
 def test_ars_improves_cartpole_and_writes_loadable_snapshots(tmp_path):
     snaps = augmented_random_search(
-        "cartpole", "balance", seconds=15, directions=8, top=4, step_size=0.05, noise=0.05,
-        episode_steps=200, snapshot_every=3, eval_episodes=2, out_dir=tmp_path, log=None,
+        "cartpole", "balance", seconds=600, iterations=30, directions=8, top=4, step_size=0.05,
+        noise=0.05, episode_steps=200, snapshot_every=0, eval_episodes=2, out_dir=tmp_path,
+        log=None,
     )  # fmt: skip
-    # zero weights let the pole fall (measured: 148 of 200); a few iterations balance it
-    assert snaps[0].mean_return < 160
-    assert max(s.mean_return for s in snaps[1:]) > snaps[0].mean_return + 30
-    assert [s.iteration for s in snaps] == sorted(s.iteration for s in snaps)
+    # zero weights let the pole fall (measured: 135 of 200); 30 iterations balance it longer
+    # (measured: 185), a noisy climb: each snapshot scores two fixed initial states
+    assert snaps[0].mean_return < 150
+    assert [s.iteration for s in snaps] == list(range(31))
+    assert snaps[-1].mean_return > snaps[0].mean_return + 30
     table = json.loads((tmp_path / "snapshots.json").read_text())
     assert len(table) == len(snaps)
     last = torch.load(tmp_path / f"snapshot_{len(snaps) - 1}.pt", weights_only=True)

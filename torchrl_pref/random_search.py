@@ -81,16 +81,20 @@ def augmented_random_search(
     snapshot_every: float = 120.0,
     eval_episodes: int = 2,
     seed: int = 0,
+    iterations: int | None = None,
     out_dir: str | Path | None = None,
     log: Callable[[str], None] | None = print,
 ) -> list[Snapshot]:
     """ARS V2-t on ``domain``/``task`` for ``seconds`` of wall time; snapshots along the way.
 
     Each iteration perturbs the weights along ``directions`` Gaussian directions
-    (both signs), runs one episode per perturbation, and steps along the ``top``
-    directions by return difference, scaled by their returns' std; states are
-    normalised by running statistics (V2). A snapshot (the unperturbed policy and
-    its return) is taken at the start, every ``snapshot_every`` seconds and at the end.
+    (both signs), runs one episode per perturbation, both signs of a direction from
+    the same initial state (common random numbers: quadruped-walk starts in a random
+    orientation, sometimes upside down, which otherwise swamps the difference), and
+    steps along the ``top`` directions by return difference, scaled by their returns'
+    std; states are normalised by running statistics (V2). A snapshot (the unperturbed
+    policy and its return over ``eval_episodes`` fixed initial states) is taken at the
+    start, every ``snapshot_every`` seconds and at the end.
 
     Args:
         domain, task: the dm_control suite task.
@@ -100,6 +104,7 @@ def augmented_random_search(
         snapshot_every: seconds between snapshots.
         eval_episodes: episodes that score a snapshot.
         seed: seeds the directions and the tasks' initial states.
+        iterations: stop after this many iterations, if sooner than ``seconds``.
         out_dir: if given, each snapshot is written there as it is taken
             (``snapshot_<i>.pt``, tensors only, and ``snapshots.json``).
         log: called with a line per snapshot (``None``: silent).
@@ -126,7 +131,10 @@ def augmented_random_search(
     stats = _RunningStats(obs_dim)
     episodes = 0
 
-    def episode(matrix: np.ndarray, mean: np.ndarray, std: np.ndarray) -> tuple[float, np.ndarray]:
+    def episode(
+        matrix: np.ndarray, mean: np.ndarray, std: np.ndarray, start: int
+    ) -> tuple[float, np.ndarray]:
+        env.task.random.seed(start)  # the initial state (quadruped: a random orientation)
         step = env.reset()
         states, total = [], 0.0
         for _ in range(episode_steps):
@@ -143,7 +151,7 @@ def augmented_random_search(
 
     def snapshot(iteration: int) -> None:
         mean, std = stats.mean.copy(), stats.std
-        returns = [episode(weights, mean, std)[0] for _ in range(eval_episodes)]
+        returns = [episode(weights, mean, std, 10**6 + k)[0] for k in range(eval_episodes)]
         policy = LinearPolicy(weights, mean, std, low=low, high=high)
         snap = Snapshot(
             time.perf_counter() - start, episodes, iteration, float(np.mean(returns)), policy
@@ -166,13 +174,15 @@ def augmented_random_search(
 
     snapshot(0)
     next_snapshot, iteration = snapshot_every, 0
-    while time.perf_counter() - start < seconds:
+    while time.perf_counter() - start < seconds and iteration != iterations:
         deltas = rng.standard_normal((directions, *weights.shape))
+        starts = rng.integers(0, 10**6, directions)
         mean, std = stats.mean.copy(), stats.std
         plus, minus = np.empty(directions), np.empty(directions)
         for i, delta in enumerate(deltas):
-            plus[i], s_plus = episode(weights + noise * delta, mean, std)
-            minus[i], s_minus = episode(weights - noise * delta, mean, std)
+            # both signs from one initial state: the difference is the perturbation's
+            plus[i], s_plus = episode(weights + noise * delta, mean, std, starts[i])
+            minus[i], s_minus = episode(weights - noise * delta, mean, std, starts[i])
             stats.update(np.concatenate([s_plus, s_minus]))
         episodes += 2 * directions
         best = np.argsort(-np.maximum(plus, minus))[:top]

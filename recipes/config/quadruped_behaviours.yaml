@@ -10,7 +10,7 @@ top: 8                     # b: the best directions kept
 step_size: 0.02            # alpha
 noise: 0.03                # nu
 snapshot_every: 180        # seconds
-eval_episodes: 2
+eval_episodes: 4          # fixed initial states, the same for every snapshot
 
 hydra:
   run:
