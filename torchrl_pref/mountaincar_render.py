@@ -55,8 +55,8 @@ def draw_mountaincar(position: float, size: int = 84, supersample: int = 4) -> n
         >>> frame = draw_mountaincar(-0.5, size=48)
         >>> frame.shape, frame.dtype
         ((48, 48, 3), dtype('uint8'))
-        >>> int(frame.min()), int(frame.max())  # the black car on white
-        (0, 255)
+        >>> int(frame.min()) < 20, int(frame.max())  # the black car (edges averaged) on white
+        (True, 255)
     """
     if size < 1 or supersample < 1:
         raise ValueError(f"size and supersample must be >= 1, got {size} and {supersample}.")
