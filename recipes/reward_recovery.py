@@ -100,7 +100,9 @@ def behaviours(cfg: DictConfig) -> list[tuple[str, Callable[[torch.Generator], o
     search on the true reward (``recipes/quadruped_behaviours.py`` writes them to
     ``ars_dir``), from the zero policy to the best.
     """
-    spec = make_env(cfg.domain, seed=cfg.data_seed, size=8, pixels=False).action_spec_unbatched
+    env = make_env(cfg.domain, seed=cfg.data_seed, size=8, pixels=False)  # for its action spec
+    spec = env.action_spec_unbatched
+    env.close()
     out = [("random", lambda g: HeldRandomPolicy(spec, repeat=1, generator=g))]
     for hold in (5, 20, 50):
         out.append((f"held{hold}", lambda g, h=hold: HeldRandomPolicy(spec, repeat=h, generator=g)))
@@ -132,7 +134,8 @@ def collect(cfg: DictConfig) -> EpisodeCache:
     Episode ``i`` seeds the env and the behaviour's noise from ``(data_seed, i)``, so a
     collection cut short and resumed holds what an uninterrupted one would.
     """
-    names = [name for name, _ in behaviours(cfg)]
+    made = behaviours(cfg)
+    names = [name for name, _ in made]
     directory = Path(hydra.utils.to_absolute_path(cfg.cache_dir))
     directory /= f"{cfg.domain}_s{cfg.size}_g{int(cfg.grayscale)}_seed{cfg.data_seed}"
     config = {
@@ -147,7 +150,6 @@ def collect(cfg: DictConfig) -> EpisodeCache:
     if len(cache) >= cfg.episodes:
         return cache
     env = make_env(cfg.domain, seed=cfg.data_seed, size=cfg.size, grayscale=cfg.grayscale)
-    made = behaviours(cfg)
 
     def rollout(index: int):
         seed = cfg.data_seed * 100_000 + index
@@ -287,10 +289,7 @@ def summarise(rows: list[dict], out_dir: Path) -> list[dict]:
                     iqm, low, high = iqm_interval([g[metric] for g in group], reps=5_000)
                     entry[metric], entry[f"{metric}_low"], entry[f"{metric}_high"] = iqm, low, high
                 summary.append(entry)
-    with open(out_dir / "summary.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(summary[0]))
-        writer.writeheader()
-        writer.writerows(summary)
+    write_results(out_dir / "summary.csv", summary)
     reach = labels_to_baseline(rows)
     if reach:
         write_results(out_dir / "labels_to_baseline.csv", reach)
@@ -523,6 +522,9 @@ def write_results(path: Path, rows: list[dict]) -> None:
     os.replace(tmp, path)
 
 
+#: What a study writes per cell, in its out_dir.
+RESULT_FILES = ("results.csv", "distractor.csv")
+
 #: Config keys that choose which cells run (not what a cell computes): they may change
 #: between runs over the same results.
 CELL_KEYS = {
@@ -547,9 +549,6 @@ def check_same_setting(cfg: DictConfig, out_dir: Path) -> None:
             f"{out_dir} holds results computed with another setting ({changes}); "
             "choose another out_dir, or delete its results to recompute them."
         )
-
-
-RESULT_FILES = ("results.csv", "distractor.csv")
 
 
 def cell(row: dict) -> tuple:

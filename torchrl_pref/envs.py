@@ -17,7 +17,8 @@ with OpenCV at the frame size (``torchrl_pref.mountaincar_render``) instead of
 gymnasium's 400x600 pygame render; it applies to training and evaluation alike,
 so the reward model sees one style. Measured with random actions on a 2-core CPU
 (Mesa EGL), whole env steps including the frame: quadruped-walk 22 -> 91 steps/s,
-sweep-into 11 -> 55 steps/s, MountainCar at 48x48 190 -> 1400 steps/s.
+sweep-into 11 -> 55 steps/s, MountainCar at 48x48 grey 333 -> 1496 steps/s
+(``benchmarks/render.py``, one thread).
 """
 
 from __future__ import annotations

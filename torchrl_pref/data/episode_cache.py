@@ -95,12 +95,12 @@ class EpisodeCache:
         path = self.directory / "config.json"
         if path.exists():
             stored = json.loads(path.read_text())
-            if stored != json.loads(json.dumps(self.config)):
-                keys = sorted(set(stored) | set(self.config))
+            wanted = json.loads(json.dumps(self.config))  # as JSON reads it back (tuples: lists)
+            if stored != wanted:
                 diffs = [
-                    f"{k}: {stored.get(k)!r} (on disk) != {self.config.get(k)!r}"
-                    for k in keys
-                    if stored.get(k) != json.loads(json.dumps(self.config.get(k)))
+                    f"{k}: {stored.get(k)!r} (on disk) != {wanted.get(k)!r}"
+                    for k in sorted(set(stored) | set(wanted))
+                    if stored.get(k) != wanted.get(k)
                 ]
                 raise ValueError(
                     f"The episode cache {self.directory} was made with another config: "
