@@ -1,11 +1,13 @@
-"""Collection frames/s on pixels with 1 or N environments (TorchRL's ParallelEnv), side by side.
+"""Collection frames/s on pixels with 1 or N environments (ParallelEnv, Ray), side by side.
 
 Run: ``make bench-collection`` (writes ``docs/data/collection_bench.csv``).
 
 For each domain, random actions through TorchRL's ``Collector`` (the recipe's collector
 class) on ``make_env(domain, size)`` pixels: one env in the main process, then
-``ParallelEnv`` with N workers (``collector.num_workers=N`` in the recipe). Each
-setting collects ``--frames`` after one warm-up batch (worker start-up, first renders).
+``ParallelEnv`` with N workers (``collector.num_workers=N`` in the recipe), then with
+``--backends local ray`` N remote collectors of TorchRL's ``RayCollector`` on a local Ray
+instance (``collector.backend=ray``). Each setting collects ``--frames`` after one warm-up
+batch (worker start-up, first renders). Mesa's ``LP_NUM_THREADS``, when set, is recorded.
 """
 
 from __future__ import annotations
@@ -33,6 +35,26 @@ from torchrl_pref.envs import make_env
 
 def frames_per_second(env, frames: int, frames_per_batch: int) -> float:
     collector = Collector(env, None, frames_per_batch=frames_per_batch, total_frames=-1)
+    return timed(collector, frames)
+
+
+def ray_frames_per_second(makers: list, frames: int, frames_per_batch: int) -> float:
+    from torchrl.collectors.distributed import RayCollector
+
+    collector = RayCollector(
+        makers,
+        None,
+        frames_per_batch=frames_per_batch,
+        total_frames=frames + 2 * frames_per_batch,
+        sync=True,
+        num_collectors=len(makers),
+        ray_init_config={"num_cpus": len(makers), "include_dashboard": False},
+        remote_configs={"num_cpus": 1},
+    )
+    return timed(collector, frames)
+
+
+def timed(collector, frames: int) -> float:
     iterator = iter(collector)
     next(iterator)  # warm-up: worker start-up and first renders
     start, collected = time.perf_counter(), 0
@@ -47,6 +69,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--domains", nargs="+", default=["quadruped_walk", "sweep_into"])
     parser.add_argument("--workers", nargs="+", type=int, default=[1, 2])
+    parser.add_argument("--backends", nargs="+", default=["local"], choices=["local", "ray"])
     parser.add_argument("--size", type=int, default=84)
     parser.add_argument("--frames", type=int, default=2000)
     parser.add_argument("--csv", type=Path, default=None)
@@ -54,33 +77,46 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     rows, cpu = [], cpu_model()
+    lp_threads = os.environ.get("LP_NUM_THREADS", "default")
+    settings = [(backend, workers) for backend in args.backends for workers in args.workers]
     for domain in args.domains:
         base = None
-        for workers in args.workers:
+        for backend, workers in settings:
             maker = partial(make_env, domain, size=args.size)
-            if workers == 1:
-                env = maker(seed=0)
+            makers = [partial(maker, seed=i) for i in range(workers)]
+            if backend == "ray":
+                rate = ray_frames_per_second(makers, args.frames, frames_per_batch=200)
+            elif workers == 1:
+                rate = frames_per_second(maker(seed=0), args.frames, frames_per_batch=200)
             else:
-                env = ParallelEnv(workers, [partial(maker, seed=i) for i in range(workers)])
-            rate = frames_per_second(env, args.frames, frames_per_batch=200)
+                env = ParallelEnv(workers, makers)
+                rate = frames_per_second(env, args.frames, frames_per_batch=200)
             base = base or rate
             rows.append(
-                {"domain": domain, "workers": workers, "size": args.size,
-                 "frames_per_s": round(rate, 1), "speedup": round(rate / base, 2), "cpu": cpu}
+                {"domain": domain, "backend": backend, "workers": workers, "size": args.size,
+                 "frames_per_s": round(rate, 1), "speedup": round(rate / base, 2),
+                 "lp_num_threads": lp_threads, "cpu": cpu}
             )  # fmt: skip
-            print(f"{domain:>15} workers {workers}: {rate:7.1f} frames/s ({rate / base:.2f}x)")
+            print(
+                f"{domain:>15} {backend:>5} workers {workers}: {rate:7.1f} frames/s "
+                f"({rate / base:.2f}x)"
+            )
     if args.csv:
         with open(args.csv, "w", newline="") as f:
             writer = csv.DictWriter(f, list(rows[0]))
             writer.writeheader()
             writer.writerows(rows)
     if args.markdown:
-        lines = ["| domain | envs | frames/s | vs one env |", "|---|---|---|---|"]
+        lines = ["| domain | collector | envs | frames/s | vs one env |", "|---|---|---|---|---|"]
         lines += [
-            f"| {r['domain']} | {r['workers']} | {r['frames_per_s']:.1f} | {r['speedup']:.2f}x |"
+            f"| {r['domain']} | {r['backend']} | {r['workers']} | {r['frames_per_s']:.1f} "
+            f"| {r['speedup']:.2f}x |"
             for r in rows
         ]
-        lines.append(f"\n{args.size}x{args.size} RGB, one thread per process, {cpu}.")
+        lines.append(
+            f"\n{args.size}x{args.size} RGB, one torch thread per process, Mesa's "
+            f"LP_NUM_THREADS {lp_threads}, {cpu}."
+        )
         args.markdown.write_text("\n".join(lines) + "\n")
 
 

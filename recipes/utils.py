@@ -6,6 +6,7 @@ import os
 import random
 from functools import partial
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -15,7 +16,7 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequ
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import ExplorationType, RewardSum, set_exploration_type
+from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate, group_optimizers
 from torchrl.record.loggers import get_logger
@@ -33,9 +34,13 @@ from torchrl_pref import (
     TrajectoryStore,
     make_selector,
 )
+from torchrl_pref._extras import require
 from torchrl_pref.checkpoints import RunCheckpoints
 from torchrl_pref.envs import EPISODE_LENGTHS, make_env
-from torchrl_pref.exploration import HeldRandomPolicy
+from torchrl_pref.exploration import HeldRandomPolicy, SeedStepsThenPolicy
+
+if TYPE_CHECKING:
+    from torchrl.collectors.distributed import RayCollector
 
 # ----------------------------------------------------------------------------- envs
 
@@ -47,17 +52,23 @@ def make_environment(cfg: DictConfig, seed_offset: int = 0, pixels: bool = True)
     no ``done`` preceded (the switch from seed actions to the policy) starts it anew.
     ``pixels=False`` renders nothing (an evaluation env of a state policy).
     """
-    env = make_env(
-        cfg.env.domain,
-        seed=cfg.seed + seed_offset,
-        size=cfg.env.size,
-        grayscale=cfg.env.grayscale,
-        frame_stack=cfg.env.frame_stack,
-        fast_render=cfg.env.fast_render,
-        device=cfg.device,  # outputs on the learner's device; rendering stays on the CPU
-        pixels=pixels,
-    )
-    return env.append_transform(RewardSum())
+    return make_env(**environment_kwargs(cfg, seed_offset, pixels))
+
+
+def environment_kwargs(cfg: DictConfig, seed_offset: int = 0, pixels: bool = True) -> dict:
+    """``make_env``'s arguments for :func:`make_environment`: a remote worker builds its
+    env from them (``partial(make_env, **kwargs)`` pickles by reference to the package)."""
+    return {
+        "domain": cfg.env.domain,
+        "seed": cfg.seed + seed_offset,
+        "size": cfg.env.size,
+        "grayscale": cfg.env.grayscale,
+        "frame_stack": cfg.env.frame_stack,
+        "fast_render": cfg.env.fast_render,
+        "device": cfg.device,  # outputs on the learner's device; rendering stays on the CPU
+        "pixels": pixels,
+        "episode_reward": True,
+    }
 
 
 def make_training_environment(cfg: DictConfig):
@@ -67,7 +78,7 @@ def make_training_environment(cfg: DictConfig):
     (env ``i`` seeded ``seed + i``); its batches are ``[N, T]``, one stream per env.
     """
     workers = cfg.collector.num_workers
-    if workers == 1:
+    if workers == 1 or cfg.collector.backend == "ray":  # Ray's workers build their own
         return make_environment(cfg)
     from torchrl.envs import ParallelEnv
 
@@ -140,6 +151,10 @@ def validate_config(cfg: DictConfig) -> None:
         raise ValueError(
             f"collector.total_frames={cfg.collector.total_frames} is less than one batch "
             f"(collector.frames_per_batch={cfg.collector.frames_per_batch})."
+        )
+    if cfg.collector.backend not in ("local", "ray"):
+        raise ValueError(
+            f"collector.backend must be 'local' or 'ray', got {cfg.collector.backend!r}."
         )
     workers = cfg.collector.num_workers
     if cfg.collector.frames_per_batch % workers:
@@ -340,17 +355,56 @@ class SeededCollector:
 
 def make_collector(
     cfg: DictConfig, env, policy, total_frames: int | None = None, random_frames: int | None = None
-) -> SeededCollector:
-    """The collector; a resumed run passes the frames and random frames still to go."""
-    return SeededCollector(
-        cfg,
-        env,
-        policy,
-        total_frames=cfg.collector.total_frames if total_frames is None else total_frames,
-        random_frames=(
-            cfg.collector.init_random_frames if random_frames is None else random_frames
-        ),
+) -> SeededCollector | RayCollector:
+    """The collector; a resumed run passes the frames and random frames still to go.
+
+    ``collector.backend=local`` steps ``env`` here (:class:`SeededCollector`);
+    ``collector.backend=ray`` runs :func:`make_ray_collector`'s remote collectors.
+    """
+    total = cfg.collector.total_frames if total_frames is None else total_frames
+    random = cfg.collector.init_random_frames if random_frames is None else random_frames
+    if cfg.collector.backend == "ray":
+        return make_ray_collector(cfg, env, policy, total, random)
+    return SeededCollector(cfg, env, policy, total_frames=total, random_frames=random)
+
+
+def make_ray_collector(
+    cfg: DictConfig, env, policy, total_frames: int, random_frames: int
+) -> RayCollector:
+    """TorchRL's ``RayCollector``: ``collector.num_workers`` remote collectors, one env each.
+
+    Env ``i`` is seeded ``seed + i``, as in ``ParallelEnv``; batches are ``[N, T]`` (sync),
+    one stream per env. Each worker keeps its copy of the policy for the whole run (a
+    second collector would start fresh envs): the seed steps are its first
+    ``random_frames / N`` steps (:class:`SeedStepsThenPolicy`), and the learner's weights
+    reach every worker before each batch. Ray connects to ``collector.ray.address``
+    (``null``: a local instance, started with ``collector.ray.init``); each worker asks
+    for ``collector.ray.remote`` (Ray's actor resources: ``num_cpus``, ``num_gpus``, ...).
+    ``env`` only lends its action spec: it is never stepped.
+    """
+    require("ray", "ray")
+    from torchrl.collectors.distributed import RayCollector
+
+    workers = cfg.collector.num_workers
+    seed_policy = HeldRandomPolicy(
+        env.action_spec_unbatched, repeat=cfg.collector.random_action_repeat
     )
+    seeded = SeedStepsThenPolicy(seed_policy, policy, seed_steps=-(-random_frames // workers))
+    makers = [partial(make_env, **environment_kwargs(cfg, i)) for i in range(workers)]
+    ray_cfg = OmegaConf.to_container(cfg.collector.ray, resolve=True)
+    collector = RayCollector(
+        makers,
+        seeded,
+        frames_per_batch=cfg.collector.frames_per_batch,  # split among the workers
+        total_frames=total_frames,  # TorchRL's -1 (unbounded) would yield nothing here
+        sync=True,
+        num_collectors=workers,
+        ray_init_config={"address": ray_cfg["address"], **ray_cfg["init"]},
+        remote_configs=ray_cfg["remote"],
+        update_after_each_batch=True,
+    )
+    collector.update_policy_weights_()
+    return collector
 
 
 def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:

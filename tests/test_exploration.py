@@ -1,4 +1,4 @@
-"""Tests of torchrl_pref.exploration (state-entropy intrinsic reward)."""
+"""Tests of torchrl_pref.exploration (state-entropy reward, seed-step policies)."""
 
 from __future__ import annotations
 
@@ -65,3 +65,69 @@ def test_standardise_gives_each_dimension_equal_weight():
         far_in_small_dim / reference.std(0), reference / reference.std(0)
     )
     torch.testing.assert_close(scaled, expected)
+
+
+def make_seeded(seed_steps: int, repeat: int = 1):
+    from tensordict.nn import TensorDictModule
+    from torchrl.data import Bounded
+
+    from torchrl_pref.exploration import HeldRandomPolicy, SeedStepsThenPolicy
+
+    torch.manual_seed(0)
+    net = TensorDictModule(torch.nn.Linear(3, 2), ["observation"], ["action"])
+    seed = HeldRandomPolicy(
+        Bounded(-1.0, 1.0, (2,)), repeat=repeat, generator=torch.Generator().manual_seed(1)
+    )
+    return SeedStepsThenPolicy(seed, net, seed_steps), net
+
+
+def step(batch: int = 4, start: bool = False):
+    from tensordict import TensorDict
+
+    return TensorDict(
+        observation=torch.ones(batch, 3),
+        is_init=torch.full((batch, 1), start),
+        batch_size=[batch],
+    )
+
+
+def test_seed_steps_come_first_then_the_policy_with_the_same_keys():
+    from torchrl.data import Bounded
+
+    from torchrl_pref.exploration import HeldRandomPolicy
+
+    seeded, net = make_seeded(seed_steps=3, repeat=2)
+    reference = HeldRandomPolicy(
+        Bounded(-1.0, 1.0, (2,)), repeat=2, generator=torch.Generator().manual_seed(1)
+    )
+    outs = [seeded(step(start=i == 0)) for i in range(5)]
+    for i in range(3):  # the seed policy's draws, held as it holds them
+        assert torch.equal(outs[i]["action"], reference(step(start=i == 0))["action"])
+        assert not torch.equal(outs[i]["action"], net(step())["action"])
+    for out in outs[3:]:
+        assert torch.equal(out["action"], net(step())["action"])
+    assert len({tuple(sorted(o.keys())) for o in outs}) == 1  # a rollout stacks them
+    assert seeded.steps == 5
+
+
+def test_weight_updates_reach_the_policy_and_leave_the_step_count_alone():
+    """What a remote collector's copy receives: the learner's parameters and buffers."""
+    import copy
+
+    from tensordict import TensorDict
+
+    learner, _ = make_seeded(seed_steps=2)
+    worker = copy.deepcopy(learner)
+    for _ in range(3):
+        worker(step())
+    with torch.no_grad():
+        learner.policy.module.bias.fill_(5.0)
+    TensorDict.from_module(learner).data.to_module(worker)
+    assert worker.steps == 3 and learner.steps == 0
+    out = worker(step())["action"]
+    assert torch.equal(out, learner.policy(step())["action"])
+
+
+def test_negative_seed_steps_are_refused():
+    with pytest.raises(ValueError, match="seed_steps must be >= 0"):
+        make_seeded(seed_steps=-1)

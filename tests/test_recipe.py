@@ -230,14 +230,78 @@ def test_checkpoint_and_resume_continue_counters(tmp_path):
     assert steps[-1] == "500"  # the fourth round, after the resume
 
 
-def test_parallel_envs_keep_one_stream_each_through_checkpoint_and_resume(tmp_path):
-    """collector.num_workers=2: segments never cross envs, and a resumed run goes on."""
+def ray_overrides(temp_dir: Path) -> list[str]:
+    """A local Ray instance of 2 CPUs whose session files stay under ``temp_dir``."""
+    return [
+        "collector.backend=ray",
+        "collector.ray.init.num_cpus=2",
+        f"+collector.ray.init._temp_dir={temp_dir}",
+    ]
+
+
+@pytest.fixture
+def ray_temp_dir():
+    """Ray's session directory: a short path (its sockets' names are limited), removed after."""
+    pytest.importorskip("ray")
+    import shutil
+    import tempfile
+
+    path = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))
+    yield path
+    shutil.rmtree(path, ignore_errors=True)
+
+
+def test_ray_collectors_take_their_seed_steps_then_follow_the_learners_weights(ray_temp_dir):
+    """Each remote env is seeded seed + i, takes frames/N seed steps, then acts with the
+    weights the learner has when the batch is asked for."""
+    utils = recipe_module("utils")
+    cfg = tiny_cfg(
+        **{
+            "collector.backend": "ray",
+            "collector.num_workers": 2,
+            "collector.frames_per_batch": 40,
+            "collector.ray.init.num_cpus": 2,
+            "collector.ray.init._temp_dir": str(ray_temp_dir),
+        }
+    )
+    env = utils.make_training_environment(cfg)
+    policy, *_ = utils.make_sac_agent(cfg, env)
+    collector = utils.make_collector(cfg, env, policy, total_frames=120, random_frames=40)
+    batches = []
+    for batch in collector:
+        batches.append(batch.exclude("loc", "scale"))
+        if len(batches) == 2:  # a learner's update: the actor now pushes left, always
+            with torch.no_grad():
+                last = policy.module[0].module[0][-1]
+                last.weight.zero_()
+                last.bias.copy_(torch.tensor([-20.0, -20.0]))
+    collector.shutdown()
+    assert [b.batch_size for b in batches] == [torch.Size([2, 20])] * 3  # [envs, T]
+    for i in range(2):  # env i is the env make_environment builds with seed_offset=i
+        first = utils.make_environment(cfg, seed_offset=i).reset()["observation"]
+        assert torch.equal(batches[0][i, 0]["observation"], first)
+    assert not torch.equal(batches[0][0]["observation"], batches[0][1]["observation"])
+    seed_actions, first_policy, updated = (b["action"] for b in batches)
+    assert (seed_actions.abs() < 1).all() and seed_actions.std() > 0.3  # uniform in [-1, 1]
+    assert first_policy.abs().max() < 1 and not torch.allclose(first_policy, updated)
+    assert torch.allclose(updated, torch.full_like(updated, -1.0), atol=1e-4)  # new weights
+    env.close()
+
+
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_parallel_envs_keep_one_stream_each_through_checkpoint_and_resume(
+    tmp_path, backend, request
+):
+    """collector.num_workers=2 (ParallelEnv, or two Ray collectors): segments never cross
+    envs, labels and checkpoints are those of one env, and a resumed run goes on."""
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
     from torchrl_pref import TrajectoryStore
     from torchrl_pref.checkpoints import RunCheckpoints
 
     budget = ["collector.num_workers=2", "pebble.max_feedback=32", "checkpoint.interval=200"]
+    if backend == "ray":
+        budget += ray_overrides(request.getfixturevalue("ray_temp_dir"))
     run_dir = run_recipe(tmp_path, *budget)
     summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
     assert summary["frames"] == 400 and summary["labels"] == 24
@@ -461,3 +525,42 @@ def test_a_run_at_the_demo_scale_is_told_what_the_docs_measured(tmp_path):
     assert "80.0" not in line  # the oracle arm is another teacher's
     cfg.collector.total_frames = 400
     assert "Compare with docs/results.md" in utils.documented_results(cfg, aggregates)[0]
+
+
+@pytest.mark.parametrize("launcher", ["local", "ray_cluster"])
+def test_a_seed_sweep_runs_on_a_hydra_launcher(tmp_path, launcher, request):
+    """Two tiny jobs of a multirun: joblib here (hydra/launcher=local) or Ray tasks on a
+    local Ray instance (hydra/launcher=ray_cluster), each run finished with its labels."""
+    cmd = [sys.executable, str(REPO / "recipes" / "pebble_aug.py"), "-m", *TINY]
+    cmd += [f"hydra/launcher={launcher}", "seed=0,1", "threads=1"]
+    cmd += [f"run_dir={tmp_path}/runs/seed${{seed}}", f"hydra.sweep.dir={tmp_path / 'sweep'}"]
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    if launcher == "ray_cluster":
+        temp_dir = request.getfixturevalue("ray_temp_dir")
+        cmd += ["hydra.launcher.ray.init.num_cpus=2"]
+        cmd += [f"+hydra.launcher.ray.init._temp_dir={temp_dir}"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    expected = {"local": "Joblib.Parallel", "ray_cluster": "Ray Launcher is launching 2 jobs"}
+    assert expected[launcher] in done.stdout + done.stderr
+    for seed in (0, 1):
+        run_dir = tmp_path / "runs" / f"seed{seed}"
+        summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
+        assert summary["frames"] == 400 and summary["labels"] == 16
+        assert len(PreferenceBuffer(run_dir / "preferences")) == 16
+
+
+def test_the_slurm_launcher_config_composes():
+    """No Slurm here: hydra/launcher=slurm composes into submitit's Slurm launcher."""
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(str(REPO / "recipes" / "config"), version_base="1.3"):
+        cfg = compose(
+            "pebble_aug",
+            overrides=["hydra/launcher=slurm", "hydra.launcher.partition=gpu"],
+            return_hydra_config=True,
+        )
+    launcher = cfg.hydra.launcher
+    assert launcher._target_.endswith("SlurmLauncher")
+    assert (launcher.partition, launcher.gpus_per_node, launcher.cpus_per_task) == ("gpu", 1, 8)

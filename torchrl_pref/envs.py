@@ -37,6 +37,7 @@ from torchrl.envs import (
     DoubleToFloat,
     EnvBase,
     InitTracker,
+    RewardSum,
     StepCounter,
     TransformedEnv,
 )
@@ -239,6 +240,7 @@ def make_env(
     fast_render: bool = True,
     device: str | torch.device = "cpu",
     pixels: bool = True,
+    episode_reward: bool = False,
 ) -> TransformedEnv:
     """One of the paper's domains on pixels, with the state, as a TorchRL env.
 
@@ -255,6 +257,8 @@ def make_env(
         device: device of the output tensordicts.
         pixels: False renders nothing (``observation`` only): an evaluation env of
             a state policy, whose frames nobody reads.
+        episode_reward: append TorchRL's ``RewardSum``: each episode's return so far
+            as ``episode_reward`` (a reset that no ``done`` preceded starts it anew).
 
     Examples:
         >>> env = make_env("mountaincar", seed=0)
@@ -294,4 +298,6 @@ def make_env(
     if frame_stack > 1:
         transforms.append(CatFrames(N=frame_stack, dim=-3, in_keys=["pixels"]))
     env = TransformedEnv(base, Compose(*transforms), device=device)
+    if episode_reward:
+        env.append_transform(RewardSum())
     return env

@@ -141,3 +141,49 @@ class HeldRandomPolicy(TensorDictModuleBase):
         self._action = torch.where(mask, fresh, self._action)
         self._age = torch.where(redraw, 0, self._age) + 1
         return tensordict.set("action", self._action.clone())
+
+
+class SeedStepsThenPolicy(TensorDictModuleBase):
+    """A policy that takes seed steps first, then hands over to ``policy``: one module.
+
+    For collectors that keep their own copy of the policy in another process or on
+    another machine (TorchRL's ``RayCollector``), which cannot be given a second
+    policy halfway: each copy counts the steps it takes itself and switches after
+    ``seed_steps``, with no message from the learner. During the seed steps the policy
+    runs too, so every step writes the same keys, and ``seed``'s action replaces its
+    action. The count is a Python attribute, not a buffer: the learner's weight updates
+    (parameters and buffers) leave each copy's count alone.
+
+    Args:
+        seed: the seed-step policy (e.g. :class:`HeldRandomPolicy`).
+        policy: the policy after the seed steps; its parameters are this module's.
+        seed_steps: calls of this module (steps of its env, all envs of a batch at
+            once) that take ``seed``'s action.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.data import Bounded
+        >>> policy = TensorDictModule(torch.nn.Linear(2, 1), ["observation"], ["action"])
+        >>> seeded = SeedStepsThenPolicy(HeldRandomPolicy(Bounded(-1.0, 1.0, (1,))), policy, 2)
+        >>> td = TensorDict(observation=torch.zeros(2), is_init=torch.tensor([False]))
+        >>> [seeded(td.clone())["action"].equal(policy(td.clone())["action"]) for _ in range(3)]
+        [False, False, True]
+    """
+
+    def __init__(self, seed: TensorDictModuleBase, policy: TensorDictModuleBase, seed_steps: int):
+        super().__init__()
+        if seed_steps < 0:
+            raise ValueError(f"seed_steps must be >= 0, got {seed_steps}.")
+        self.seed, self.policy, self.seed_steps = seed, policy, seed_steps
+        self.in_keys = list(dict.fromkeys([*policy.in_keys, *seed.in_keys]))
+        self.out_keys = list(policy.out_keys)
+        self.steps = 0
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self.policy(tensordict)
+        if self.steps < self.seed_steps:
+            tensordict.set("action", self.seed(tensordict.copy())["action"])
+        self.steps += 1
+        return tensordict

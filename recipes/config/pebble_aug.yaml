@@ -28,6 +28,14 @@ collector:
   init_random_frames: 1000   # seed steps with random actions
   random_action_repeat: 1    # steps each seed action is held (1: PEBBLE's uniform actions)
   num_workers: 1             # envs stepped in parallel processes (TorchRL's ParallelEnv); one stream each
+  backend: local             # local | ray: num_workers remote collectors (TorchRL's RayCollector)
+  ray:
+    address: null            # a Ray cluster's address ("auto", "ray://host:10001"); null: start one here
+    init:                    # further ray.init arguments (for the local instance: its CPUs)
+      num_cpus: null
+      include_dashboard: false
+    remote:                  # each remote collector's resources (Ray actor options)
+      num_cpus: 1
 
 replay_buffer:
   size: 100000
