@@ -46,6 +46,7 @@ study: install
 		$(BIN)/python recipes/reward_recovery.py --config-name recovery_$$d || exit 1; \
 		cp runs/recovery/$$d/results.csv docs/data/reward_recovery_$$d.csv; \
 		cp runs/recovery/$$d/summary.csv docs/data/reward_recovery_$${d}_summary.csv; \
+		cp runs/recovery/$$d/tables.md docs/data/reward_recovery_$${d}_tables.md; \
 		cp runs/recovery/$$d/reward_recovery.png docs/img/reward_recovery_$$d.png; \
 		cp runs/recovery/$$d/returns.png docs/img/returns_$$d.png; \
 		if [ -f runs/recovery/$$d/distractor.csv ]; then \

@@ -322,6 +322,92 @@ def labels_to_baseline(rows: list[dict], metric: str = "heldout_accuracy") -> li
     return out
 
 
+#: the tables' columns: summary metric -> header
+TABLE_METRICS = {
+    "heldout_accuracy": "pref. acc.",
+    "goal_accuracy": "goal pairs",
+    "spearman_step": "Spearman step",
+    "pearson_segment": "Pearson segment",
+    "invariance_distractor": "inv. distractor",
+}
+
+
+def write_tables(summary: list[dict], out_dir: Path, distractor_path: Path, domain: str) -> None:
+    """``out_dir/tables.md``, the study's tables in markdown (for docs/results.md): every
+    teacher, variant and budget (IQM [95% interval]), labels to reach the baseline
+    (``out_dir/labels_to_baseline.csv``), and the distractor test (``distractor_path``, if
+    it ran) aggregated the same way."""
+
+    def cell(entry: dict, metric: str) -> str:
+        if math.isnan(entry[metric]):
+            return "n/a"
+        return f"{entry[metric]:.3f} [{entry[f'{metric}_low']:.3f}, {entry[f'{metric}_high']:.3f}]"
+
+    metrics = [m for m in TABLE_METRICS if not all(math.isnan(e[m]) for e in summary)]
+    lines = [f"**{domain}: every cell** (IQM over seeds [95% stratified bootstrap interval])", ""]
+    lines.append(
+        "| teacher | variant | labels | seeds | "
+        + " | ".join(TABLE_METRICS[m] for m in metrics)
+        + " |"
+    )
+    lines.append("|---" * (4 + len(metrics)) + "|")
+    for e in sorted(
+        summary, key=lambda e: (e["teacher"], e["budget"], list(VARIANTS).index(e["variant"]))
+    ):
+        values = " | ".join(cell(e, m) for m in metrics)
+        lines.append(
+            f"| {e['teacher']} | {e['variant']} | {e['budget']} | {e['seeds']} | {values} |"
+        )
+    reach_path = out_dir / "labels_to_baseline.csv"
+    if reach_path.exists():
+        lines += [
+            "",
+            f"**{domain}: labels to reach the baseline** (`none`'s held-out accuracy at "
+            "its largest budget, per seed; inf: not within the budgets)",
+            "",
+        ]
+        lines += [
+            "| teacher | variant | target budget | labels [95% interval] |",
+            "|---|---|---|---|",
+        ]
+        for r in read_results(reach_path):
+            lines.append(
+                f"| {r['teacher']} | {r['variant']} | {r['target_budget']:g} | "
+                f"{r['labels']:g} [{r['labels_low']:g}, {r['labels_high']:g}] |"
+            )
+    if distractor_path.exists():
+        rows = read_results(distractor_path)
+        views = [
+            "accuracy_clean",
+            "accuracy_consistent",
+            "accuracy_neutral",
+            "accuracy_inverted",
+            "drop",
+        ]
+        lines += [
+            "",
+            f"**{domain}: the distractor test** (trained with the cue; held-out pairs "
+            "clean, cue kept, cue absent, cue inverted; drop = absent - inverted)",
+            "",
+        ]
+        lines += [
+            "| variant | labels | seeds | clean | cue kept | cue absent | cue inverted | drop |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for budget in sorted({r["budget"] for r in rows}):
+            for variant in VARIANTS:
+                group = [r for r in rows if (r["variant"], r["budget"]) == (variant, budget)]
+                if not group:
+                    continue
+                entry = {}
+                for view in views:
+                    iqm, low, high = iqm_interval([g[view] for g in group], reps=5_000)
+                    entry[view], entry[f"{view}_low"], entry[f"{view}_high"] = iqm, low, high
+                values = " | ".join(cell(entry, v) for v in views)
+                lines.append(f"| {variant} | {budget} | {len(group)} | {values} |")
+    (out_dir / "tables.md").write_text("\n".join(lines) + "\n")
+
+
 def plot(summary: list[dict], out_dir: Path, domain: str) -> None:
     import matplotlib
 
@@ -529,6 +615,7 @@ RESULT_FILES = ("results.csv", "distractor.csv")
 #: between runs over the same results.
 CELL_KEYS = {
     "seeds", "budgets", "variants", "teachers", "ablations", "distractor", "from_results",
+    "from_distractor",
     "collect_only", "threads",
 }  # fmt: skip
 
@@ -564,7 +651,12 @@ def main(cfg: DictConfig) -> None:
         rows = read_results(Path(hydra.utils.to_absolute_path(cfg.from_results)))
         summary = summarise(rows, out_dir)
         plot(summary, out_dir, rows[0]["domain"])
-        print(f"wrote {out_dir / 'summary.csv'} and {out_dir / 'reward_recovery.png'}")
+        results = Path(hydra.utils.to_absolute_path(cfg.from_results))
+        distractor_path = results.parent / "distractor.csv"
+        if cfg.from_distractor:
+            distractor_path = Path(hydra.utils.to_absolute_path(cfg.from_distractor))
+        write_tables(summary, out_dir, distractor_path, rows[0]["domain"])
+        print(f"wrote {out_dir / 'summary.csv'}, tables.md and {out_dir / 'reward_recovery.png'}")
         return
     if cfg.threads:
         torch.set_num_threads(cfg.threads)  # studies of two domains side by side: 1 each
@@ -600,6 +692,7 @@ def main(cfg: DictConfig) -> None:
         distractor(cfg, data, out_dir / "distractor.csv")
     summary = summarise(rows, out_dir)
     plot(summary, out_dir, cfg.domain)
+    write_tables(summary, out_dir, out_dir / "distractor.csv", cfg.domain)
     print(f"done in {time.perf_counter() - start:.0f} s: {results}, {out_dir / 'summary.csv'}")
 
 

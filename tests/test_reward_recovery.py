@@ -70,6 +70,15 @@ def test_study_writes_every_run_and_the_summary(tmp_path):
     entry = next(s for s in summary if (s["variant"], s["budget"]) == ("none", "12"))
     assert math.isclose(float(entry["heldout_accuracy"]), sum(group) / 2, rel_tol=1e-9)
     assert (tmp_path / "out" / "reward_recovery.png").stat().st_size > 10_000
+    tables = (tmp_path / "out" / "tables.md").read_text().splitlines()
+    cells = [line for line in tables if line.startswith("| oracle |")]
+    assert len(cells) == 8 + 3  # every summary entry, then labels to baseline per variant
+    none_12 = next(line for line in cells if line.startswith("| oracle | none | 12 | 2 |"))
+    assert f"| {sum(group) / 2:.3f} [" in none_12
+    assert any(line.startswith("| oracle | none | 24 | ") for line in cells)  # the target
+    cue_rows = [line for line in tables if line.startswith("| none | 12 | 2 |")]
+    clean = sum(float(r["accuracy_clean"]) for r in cued if r["variant"] == "none") / 2
+    assert len(cue_rows) == 1 and f"| {clean:.3f} [" in cue_rows[0]
     again = run_study(
         tmp_path, "seeds=1", "variants=[none]", "ablations=[]", "teachers=[oracle,mistake]"
     )

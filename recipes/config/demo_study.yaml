@@ -1,4 +1,5 @@
-# The demo over seeds and arms, two jobs at a time on one machine (Hydra's joblib launcher):
+# The demo over seeds and arms, two jobs at a time on one machine (hydra/launcher=local, joblib;
+# hydra/launcher=ray_cluster or slurm for more machines: docs/scaling.md):
 #   python recipes/pebble_aug.py --config-name demo_study -m arm=aug_moving,pebble seed=0,1,2
 # Each run goes to runs/demo_study/<arm>_<teacher>/seed<S>; a finished run is skipped, so
 # the same command resumes a sweep. `make demo-study` runs every arm of docs/results.md,
@@ -6,7 +7,7 @@
 defaults:
   - demo
   - arm: aug_moving
-  - override hydra/launcher: joblib
+  - override hydra/launcher: local
   - _self_
 
 threads: 1                   # one torch thread per job: two jobs on two cores
@@ -16,8 +17,6 @@ logger:
   backend: csv
   exp_name: demo_study
 hydra:
-  launcher:
-    n_jobs: 2
   sweep:
     dir: runs/demo_study/hydra/${now:%Y-%m-%d_%H-%M-%S}
   job:

@@ -16,6 +16,7 @@ score_episodes: null       # held-out episodes for the per-step scores and invar
 out_dir: runs/reward_recovery/${domain}
 collect_only: false        # true: render the episodes into the cache (and returns.png), train nothing
 from_results: null         # a results.csv: rebuild summary.csv and the plot from it, train nothing
+from_distractor: null      # with from_results: its distractor.csv (null: the one beside it, if any)
 
 seeds: 5
 budgets: [50, 200]
