@@ -156,6 +156,8 @@ def validate_config(cfg: DictConfig) -> None:
         raise ValueError(
             f"collector.backend must be 'local' or 'ray', got {cfg.collector.backend!r}."
         )
+    if cfg.collector.backend == "ray":
+        require("ray", "ray")  # before any env is built
     workers = cfg.collector.num_workers
     if cfg.collector.frames_per_batch % workers:
         raise ValueError(
@@ -380,7 +382,9 @@ def make_ray_collector(
     reach every worker before each batch. Ray connects to ``collector.ray.address``
     (``null``: a local instance, started with ``collector.ray.init``); each worker asks
     for ``collector.ray.remote`` (Ray's actor resources: ``num_cpus``, ``num_gpus``, ...).
-    ``env`` only lends its action spec: it is never stepped.
+    ``env`` only lends its action spec: it is never stepped. With ``device=cuda`` the
+    workers' envs and policy copies live on that device too: give each worker a GPU share
+    (``collector.ray.remote.num_gpus``).
     """
     require("ray", "ray")
     from torchrl.collectors.distributed import RayCollector

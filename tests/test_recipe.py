@@ -121,6 +121,7 @@ def tiny_cfg(**changes):
         ("reward.frame", "during", r"reward\.frame"),
         ("reward.heldout_every", 1, r"reward\.heldout_every must be 0"),
         ("collector.num_workers", 0, r"collector\.num_workers"),
+        ("collector.backend", "spark", r"collector\.backend must be 'local' or 'ray'"),
         (
             "collector.num_workers",
             3,
