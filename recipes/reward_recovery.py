@@ -332,11 +332,14 @@ TABLE_METRICS = {
 }
 
 
-def write_tables(summary: list[dict], out_dir: Path, distractor_path: Path, domain: str) -> None:
+def write_tables(
+    rows: list[dict], summary: list[dict], out_dir: Path, distractor_path: Path, domain: str
+) -> None:
     """``out_dir/tables.md``, the study's tables in markdown (for docs/results.md): every
-    teacher, variant and budget (IQM [95% interval]), labels to reach the baseline
-    (``out_dir/labels_to_baseline.csv``), and the distractor test (``distractor_path``, if
-    it ran) aggregated the same way."""
+    teacher, variant and budget (IQM [95% interval]), each augmented variant against
+    ``none`` seed by seed (same seed: same pairs, initial weights and member orders),
+    labels to reach the baseline (``out_dir/labels_to_baseline.csv``), and the distractor
+    test (``distractor_path``, if it ran) aggregated like the first table."""
 
     def cell(entry: dict, metric: str) -> str:
         if math.isnan(entry[metric]):
@@ -358,6 +361,29 @@ def write_tables(summary: list[dict], out_dir: Path, distractor_path: Path, doma
         lines.append(
             f"| {e['teacher']} | {e['variant']} | {e['budget']} | {e['seeds']} | {values} |"
         )
+    accuracy = {
+        (r["teacher"], r["variant"], r["budget"], r["seed"]): r["heldout_accuracy"] for r in rows
+    }
+    lines += [
+        "",
+        f"**{domain}: against `none`, seed by seed** (held-out preference accuracy: "
+        "mean paired difference [smallest, largest], seeds where the variant is higher)",
+        "",
+    ]
+    lines += ["| teacher | labels | variant | difference | higher in |", "|---|---|---|---|---|"]
+    order = list(VARIANTS)
+    groups = {(t, b, v) for t, v, b, _ in accuracy if v != "none"}
+    for teacher, budget, variant in sorted(groups, key=lambda g: (g[0], g[1], order.index(g[2]))):
+        diff = np.array([
+            value - accuracy[teacher, "none", budget, seed]
+            for (t, v, b, seed), value in accuracy.items()
+            if (t, v, b) == (teacher, variant, budget) and (t, "none", b, seed) in accuracy
+        ])  # fmt: skip
+        if diff.size:
+            lines.append(
+                f"| {teacher} | {budget} | {variant} | {diff.mean():+.3f} "
+                f"[{diff.min():+.3f}, {diff.max():+.3f}] | {int((diff > 0).sum())} of {diff.size} |"
+            )
     reach_path = out_dir / "labels_to_baseline.csv"
     if reach_path.exists():
         lines += [
@@ -655,7 +681,7 @@ def main(cfg: DictConfig) -> None:
         distractor_path = results.parent / "distractor.csv"
         if cfg.from_distractor:
             distractor_path = Path(hydra.utils.to_absolute_path(cfg.from_distractor))
-        write_tables(summary, out_dir, distractor_path, rows[0]["domain"])
+        write_tables(rows, summary, out_dir, distractor_path, rows[0]["domain"])
         print(f"wrote {out_dir / 'summary.csv'}, tables.md and {out_dir / 'reward_recovery.png'}")
         return
     if cfg.threads:
@@ -692,7 +718,7 @@ def main(cfg: DictConfig) -> None:
         distractor(cfg, data, out_dir / "distractor.csv")
     summary = summarise(rows, out_dir)
     plot(summary, out_dir, cfg.domain)
-    write_tables(summary, out_dir, out_dir / "distractor.csv", cfg.domain)
+    write_tables(rows, summary, out_dir, out_dir / "distractor.csv", cfg.domain)
     print(f"done in {time.perf_counter() - start:.0f} s: {results}, {out_dir / 'summary.csv'}")
 
 

@@ -72,7 +72,12 @@ def test_study_writes_every_run_and_the_summary(tmp_path):
     assert (tmp_path / "out" / "reward_recovery.png").stat().st_size > 10_000
     tables = (tmp_path / "out" / "tables.md").read_text().splitlines()
     cells = [line for line in tables if line.startswith("| oracle |")]
-    assert len(cells) == 8 + 3  # every summary entry, then labels to baseline per variant
+    assert len(cells) == 8 + 6 + 3  # every summary entry, paired with none, labels to baseline
+    acc = {(r["variant"], r["budget"], r["seed"]): float(r["heldout_accuracy"]) for r in rows}
+    diff = [acc["moving", "24", s] - acc["none", "24", s] for s in "01"]
+    paired = next(line for line in cells if line.startswith("| oracle | 24 | moving |"))
+    assert f"| {sum(diff) / 2:+.3f} [{min(diff):+.3f}, {max(diff):+.3f}] |" in paired
+    assert paired.endswith(f"| {sum(d > 0 for d in diff)} of 2 |")
     none_12 = next(line for line in cells if line.startswith("| oracle | none | 12 | 2 |"))
     assert f"| {sum(group) / 2:.3f} [" in none_12
     assert any(line.startswith("| oracle | none | 24 | ") for line in cells)  # the target
