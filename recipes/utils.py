@@ -75,7 +75,8 @@ def make_training_environment(cfg: DictConfig):
     """The env the collector steps: one, or ``collector.num_workers`` in as many processes.
 
     With N > 1 it is TorchRL's ``ParallelEnv`` of N copies of :func:`make_environment`
-    (env ``i`` seeded ``seed + i``); its batches are ``[N, T]``, one stream per env.
+    (env ``i`` seeded ``seed + i``); its batches are ``[N, T]``, one stream per env. With
+    ``collector.backend=ray`` the remote workers build theirs: this one gives the specs.
     """
     workers = cfg.collector.num_workers
     if workers == 1 or cfg.collector.backend == "ray":  # Ray's workers build their own
@@ -364,10 +365,10 @@ def make_collector(
     ``collector.backend=ray`` runs :func:`make_ray_collector`'s remote collectors.
     """
     total = cfg.collector.total_frames if total_frames is None else total_frames
-    random = cfg.collector.init_random_frames if random_frames is None else random_frames
+    seed_frames = cfg.collector.init_random_frames if random_frames is None else random_frames
     if cfg.collector.backend == "ray":
-        return make_ray_collector(cfg, env, policy, total, random)
-    return SeededCollector(cfg, env, policy, total_frames=total, random_frames=random)
+        return make_ray_collector(cfg, env, policy, total, seed_frames)
+    return SeededCollector(cfg, env, policy, total_frames=total, random_frames=seed_frames)
 
 
 def make_ray_collector(
