@@ -38,12 +38,17 @@ docs: install
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
 
 # Issue 13's reward-recovery study on the three domains (episodes rendered once into
-# runs/recovery/cache; finished cells are kept), then its CSVs and figures into docs/.
+# runs/recovery/cache; finished cells are kept), then its CSVs and figures into docs/:
+# the oracle at every budget (and the distractor test), then on the two MuJoCo domains the
+# noisy teacher at the headline budgets (what fits this CPU: docs/results.md).
 RECOVERY_DOMAINS := mountaincar sweep_into quadruped_walk
+NOISY := teachers=[mistake] budgets=[200,1000] distractor.budgets=[]
 study: install
 	$(BIN)/python recipes/quadruped_behaviours.py
 	for d in $(RECOVERY_DOMAINS); do \
 		$(BIN)/python recipes/reward_recovery.py --config-name recovery_$$d || exit 1; \
+		if [ $$d != mountaincar ]; then \
+			$(BIN)/python recipes/reward_recovery.py --config-name recovery_$$d $(NOISY) || exit 1; fi; \
 		cp runs/recovery/$$d/results.csv docs/data/reward_recovery_$$d.csv; \
 		cp runs/recovery/$$d/summary.csv docs/data/reward_recovery_$${d}_summary.csv; \
 		cp runs/recovery/$$d/tables.md docs/data/reward_recovery_$${d}_tables.md; \

@@ -9,7 +9,7 @@ defaults:
 domain: mountaincar
 episodes: 24
 budgets: [50, 100, 200, 500, 1000]
-teachers: [oracle, mistake]
+teachers: [oracle]         # the noisy teacher runs on the MuJoCo domains only (make study)
 seeds: 5
 members: 1
 ablations: []

@@ -11,12 +11,12 @@ episodes: 32
 max_steps: 1000
 use_action: false
 budgets: [50, 100, 200, 500, 1000]
-teachers: [oracle, mistake]
+teachers: [oracle]         # the noisy teacher (mistake) at [200, 1000]: make study
 seeds: 5
 members: 1
 ablations: []
 score_episodes: 4
 distractor:
-  budgets: [200, 1000]
+  budgets: [50, 200]
 out_dir: runs/recovery/${domain}
 cache_dir: runs/recovery/cache
