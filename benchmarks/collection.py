@@ -28,7 +28,7 @@ from torchrl.envs import ParallelEnv
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
-from utils import cpu_model
+from utils import cpu_model, drop_env_dim
 
 from torchrl_pref.envs import make_env
 
@@ -42,7 +42,7 @@ def ray_frames_per_second(makers: list, frames: int, frames_per_batch: int) -> f
     from torchrl.collectors.distributed import RayCollector
 
     collector = RayCollector(
-        makers,
+        [partial(ParallelEnv, 1, maker) for maker in makers],  # as the recipe: one process each
         None,
         frames_per_batch=frames_per_batch,
         total_frames=frames + 2 * frames_per_batch,
@@ -50,6 +50,7 @@ def ray_frames_per_second(makers: list, frames: int, frames_per_batch: int) -> f
         num_collectors=len(makers),
         ray_init_config={"num_cpus": len(makers), "include_dashboard": False},
         remote_configs={"num_cpus": 1},
+        postproc=drop_env_dim,
     )
     return timed(collector, frames)
 

@@ -23,7 +23,7 @@ Every run is a row of ``results.csv``; ``summary.csv`` holds the IQM over seeds 
 plots; ``from_results=<results.csv>`` rebuilds both from a results file alone::
 
     python recipes/reward_recovery.py                      # CPU size, MountainCar
-    python recipes/reward_recovery.py from_results=docs/data/reward_recovery_mountaincar_members3.csv
+    python recipes/reward_recovery.py from_results=docs/data/reward_recovery_sweep_into.csv
     python recipes/reward_recovery.py domain=quadruped_walk device=cuda budgets=[100,500,1000]
 """
 

@@ -16,7 +16,7 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequ
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import ExplorationType, set_exploration_type
+from torchrl.envs import ExplorationType, ParallelEnv, set_exploration_type
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate, group_optimizers
 from torchrl.record.loggers import get_logger
@@ -81,8 +81,6 @@ def make_training_environment(cfg: DictConfig):
     workers = cfg.collector.num_workers
     if workers == 1 or cfg.collector.backend == "ray":  # Ray's workers build their own
         return make_environment(cfg)
-    from torchrl.envs import ParallelEnv
-
     makers = [partial(make_environment, cfg, seed_offset=i) for i in range(workers)]
     return ParallelEnv(workers, makers, device=cfg.device)
 
@@ -395,7 +393,13 @@ def make_ray_collector(
         env.action_spec_unbatched, repeat=cfg.collector.random_action_repeat
     )
     seeded = SeedStepsThenPolicy(seed_policy, policy, seed_steps=-(-random_frames // workers))
-    makers = [partial(make_env, **environment_kwargs(cfg, i)) for i in range(workers)]
+    # Each env steps in a process of its own (a one-env ParallelEnv inside the worker): Ray
+    # runs a collector's calls on a worker thread, and MuJoCo's EGL contexts only render on
+    # the thread that made them.
+    makers = [
+        partial(ParallelEnv, 1, partial(make_env, **environment_kwargs(cfg, i)))
+        for i in range(workers)
+    ]
     ray_cfg = OmegaConf.to_container(cfg.collector.ray, resolve=True)
     collector = RayCollector(
         makers,
@@ -407,9 +411,15 @@ def make_ray_collector(
         ray_init_config={"address": ray_cfg["address"], **ray_cfg["init"]},
         remote_configs=ray_cfg["remote"],
         update_after_each_batch=True,
+        postproc=drop_env_dim,
     )
     collector.update_policy_weights_()
     return collector
+
+
+def drop_env_dim(batch: TensorDictBase) -> TensorDictBase:
+    """``[workers, 1, T]`` (one one-env ``ParallelEnv`` per Ray worker) to ``[workers, T]``."""
+    return batch.squeeze(1)
 
 
 def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:

@@ -252,12 +252,17 @@ def ray_temp_dir():
     shutil.rmtree(path, ignore_errors=True)
 
 
-def test_ray_collectors_take_their_seed_steps_then_follow_the_learners_weights(ray_temp_dir):
+@pytest.mark.parametrize("domain", ["mountaincar", "quadruped_walk"])
+def test_ray_collectors_take_their_seed_steps_then_follow_the_learners_weights(
+    ray_temp_dir, domain
+):
     """Each remote env is seeded seed + i, takes frames/N seed steps, then acts with the
-    weights the learner has when the batch is asked for."""
+    weights the learner has when the batch is asked for. On a MuJoCo domain too: Ray calls
+    a collector on a worker thread, and EGL renders only on the thread that made it."""
     utils = recipe_module("utils")
     cfg = tiny_cfg(
         **{
+            "env.domain": domain,
             "collector.backend": "ray",
             "collector.num_workers": 2,
             "collector.frames_per_batch": 40,
@@ -275,7 +280,7 @@ def test_ray_collectors_take_their_seed_steps_then_follow_the_learners_weights(r
             with torch.no_grad():
                 last = policy.module[0].module[0][-1]
                 last.weight.zero_()
-                last.bias.copy_(torch.tensor([-20.0, -20.0]))
+                last.bias.fill_(-20.0)
     collector.shutdown()
     assert [b.batch_size for b in batches] == [torch.Size([2, 20])] * 3  # [envs, T]
     for i in range(2):  # env i is the env make_environment builds with seed_offset=i
@@ -283,9 +288,11 @@ def test_ray_collectors_take_their_seed_steps_then_follow_the_learners_weights(r
         assert torch.equal(batches[0][i, 0]["observation"], first)
     assert not torch.equal(batches[0][0]["observation"], batches[0][1]["observation"])
     seed_actions, first_policy, updated = (b["action"] for b in batches)
-    assert (seed_actions.abs() < 1).all() and seed_actions.std() > 0.3  # uniform in [-1, 1]
-    assert first_policy.abs().max() < 1 and not torch.allclose(first_policy, updated)
-    assert torch.allclose(updated, torch.full_like(updated, -1.0), atol=1e-4)  # new weights
+    low, high = env.action_spec_unbatched.space.low, env.action_spec_unbatched.space.high
+    assert ((seed_actions >= low) & (seed_actions <= high)).all()  # uniform in the bounds
+    assert seed_actions.std() > 0.25 * (high - low).min()
+    assert not torch.allclose(first_policy, updated)
+    assert torch.allclose(updated, low.expand_as(updated), atol=1e-4)  # the new weights
     env.close()
 
 
