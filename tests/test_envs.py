@@ -97,3 +97,14 @@ def test_an_env_without_pixels_renders_nothing_and_is_seeded(domain):
         make_env(domain, pixels=False, frame_stack=2)
     first.close()
     second.close()
+
+
+def test_episode_reward_is_the_return_so_far_and_restarts_with_the_episode():
+    env = make_env("mountaincar", seed=0, size=16, pixels=False, episode_reward=True)
+    check_env_specs(env)
+    rollout = env.rollout(1200, break_when_any_done=False)
+    reward, total = rollout["next", "reward"].squeeze(-1), rollout["next", "episode_reward"]
+    done = rollout["next", "done"].squeeze(-1).nonzero().squeeze(-1)
+    first = int(done[0]) + 1  # the first episode's steps
+    assert torch.allclose(total[:first].squeeze(-1), reward[:first].cumsum(0), atol=1e-3)
+    assert torch.allclose(total[first].squeeze(-1), reward[first], atol=1e-5)  # a new episode
