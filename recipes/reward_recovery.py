@@ -269,6 +269,16 @@ def evaluate(cfg, ensemble, heldout_pairs, heldout_episodes, generator) -> dict[
 # ----------------------------------------------------------------------- reports
 
 
+def iqm_entries(group: list[dict], metrics: list[str]) -> dict:
+    """``metric``, ``metric_low``, ``metric_high``: the IQM over ``group``'s runs and its
+    95% stratified bootstrap interval, for each metric."""
+    entries = {}
+    for metric in metrics:
+        iqm, low, high = iqm_interval([g[metric] for g in group], reps=5_000)
+        entries[metric], entries[f"{metric}_low"], entries[f"{metric}_high"] = iqm, low, high
+    return entries
+
+
 def summarise(rows: list[dict], out_dir: Path) -> list[dict]:
     skip = (*TEXT_COLUMNS, "budget", "seed", "epochs", "train_s")
     metrics = [k for k in rows[0] if k not in skip]
@@ -285,10 +295,7 @@ def summarise(rows: list[dict], out_dir: Path) -> list[dict]:
                     continue
                 entry = {"teacher": teacher, "variant": variant, "budget": budget}
                 entry["seeds"] = len(group)
-                for metric in metrics:
-                    iqm, low, high = iqm_interval([g[metric] for g in group], reps=5_000)
-                    entry[metric], entry[f"{metric}_low"], entry[f"{metric}_high"] = iqm, low, high
-                summary.append(entry)
+                summary.append({**entry, **iqm_entries(group, metrics)})
     write_results(out_dir / "summary.csv", summary)
     reach = labels_to_baseline(rows)
     if reach:
@@ -402,7 +409,7 @@ def write_tables(
                 f"{r['labels']:g} [{r['labels_low']:g}, {r['labels_high']:g}] |"
             )
     if distractor_path.exists():
-        rows = read_results(distractor_path)
+        cued = read_results(distractor_path)
         views = [
             "accuracy_clean",
             "accuracy_consistent",
@@ -420,15 +427,12 @@ def write_tables(
             "| variant | labels | seeds | clean | cue kept | cue absent | cue inverted | drop |",
             "|---|---|---|---|---|---|---|---|",
         ]
-        for budget in sorted({r["budget"] for r in rows}):
+        for budget in sorted({r["budget"] for r in cued}):
             for variant in VARIANTS:
-                group = [r for r in rows if (r["variant"], r["budget"]) == (variant, budget)]
+                group = [r for r in cued if (r["variant"], r["budget"]) == (variant, budget)]
                 if not group:
                     continue
-                entry = {}
-                for view in views:
-                    iqm, low, high = iqm_interval([g[view] for g in group], reps=5_000)
-                    entry[view], entry[f"{view}_low"], entry[f"{view}_high"] = iqm, low, high
+                entry = iqm_entries(group, views)
                 values = " | ".join(cell(entry, v) for v in views)
                 lines.append(f"| {variant} | {budget} | {len(group)} | {values} |")
     (out_dir / "tables.md").write_text("\n".join(lines) + "\n")
