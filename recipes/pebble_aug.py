@@ -45,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from utils import (
     TERMINATES_AT_GOAL,
-    cpu_model,
+    cpu_kind,
     describe_run,
     episode_length,
     evaluate,
@@ -241,6 +241,8 @@ def main(cfg: DictConfig) -> None:
     rb, store = make_replay_buffer(cfg), make_trajectory_store(cfg)
     frame = reward_frame(cfg)  # the frame r(s, a) reads; the store keeps it, slot for slot
     ensemble = make_reward_model(cfg, train_env)
+    precision = ensemble.compute_precision()
+    print(f"reward nets in {precision} (reward.precision={cfg.reward.precision}, {cpu_kind()})")
     trainer = make_reward_trainer(cfg, ensemble)
     buffer, teacher = make_preference_buffer(cfg), make_teacher(cfg)
     round_ = make_preference_round(cfg, store, buffer, teacher, trainer)
@@ -426,7 +428,8 @@ def main(cfg: DictConfig) -> None:
         "reward_train_s": round(state.reward_train_s, 1),
         "feedback_s": round(times.get("feedback", 0.0), 1),
         "sac_s": round(times.get("sac", 0.0), 1),
-        "cpu": cpu_model(),
+        **cpu_kind(),
+        "reward_precision": precision,
         "run_dir": str(run_dir.resolve()),
     }
     (run_dir / "summary.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(summary)))

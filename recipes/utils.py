@@ -38,6 +38,7 @@ from torchrl_pref._extras import require
 from torchrl_pref.checkpoints import RunCheckpoints
 from torchrl_pref.envs import EPISODE_LENGTHS, make_env
 from torchrl_pref.exploration import HeldRandomPolicy, SeedStepsThenPolicy
+from torchrl_pref.modules.precision import PRECISIONS, cpu_capability
 
 if TYPE_CHECKING:
     from torchrl.collectors.distributed import RayCollector
@@ -162,6 +163,10 @@ def validate_config(cfg: DictConfig) -> None:
         raise ValueError(
             f"collector.frames_per_batch={cfg.collector.frames_per_batch} must be a multiple of "
             f"collector.num_workers={workers} (each env steps the same number of times)."
+        )
+    if cfg.reward.precision not in PRECISIONS:
+        raise ValueError(
+            f"reward.precision must be one of {list(PRECISIONS)}, got {cfg.reward.precision!r}."
         )
     if cfg.reward.stop_accuracy is not None and not cfg.reward.stop_accuracy > 0:
         raise ValueError(
@@ -505,7 +510,12 @@ def reached_goal(data: TensorDictBase) -> torch.Tensor:
 def make_reward_model(cfg: DictConfig, env) -> RewardEnsemble:
     frame_shape = tuple(env.observation_spec["pixels"].shape[-3:])
     action_dim = env.action_spec_unbatched.shape[-1] if cfg.reward.use_action else 0
-    ensemble = RewardEnsemble(frame_shape, action_dim=action_dim, num_members=cfg.reward.members)
+    ensemble = RewardEnsemble(
+        frame_shape,
+        action_dim=action_dim,
+        num_members=cfg.reward.members,
+        precision=cfg.reward.precision,
+    )
     return ensemble.to(cfg.device)
 
 
@@ -633,6 +643,11 @@ def evaluate(env, actor, episodes: int, terminates_at_goal: bool = False) -> dic
     if successes:
         out["eval/success"] = sum(successes) / len(successes)
     return out
+
+
+def cpu_kind() -> dict[str, str]:
+    """The CPU model and ATen's kernel level, written beside every timing and result."""
+    return {"cpu": cpu_model(), "cpu_capability": cpu_capability()}
 
 
 def cpu_model() -> str:

@@ -76,6 +76,7 @@ reward:
   region: moving
   lambda_inv: 0.6
   members: 3
+  precision: auto            # auto (the faster on this device: float32 without native bf16) | float32 | bfloat16
   use_action: true
   frame: before              # r(s_t, a_t) reads the frame before the action (PEBBLE) | after
   lr: 3.0e-4

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Sequence
 from typing import Literal
 
@@ -12,10 +11,16 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
+from torchrl_pref.modules.dedupe import unique_rows
+from torchrl_pref.modules.precision import (
+    PRECISIONS,
+    Precision,
+    measure_precisions,
+    resolve_precision,
+)
+
 Encoder = Literal["nature", "drq"]
-Precision = Literal["float32", "bfloat16"]
 ENCODERS = ("nature", "drq")
-PRECISIONS = ("float32", "bfloat16")
 
 
 def nature_cnn(in_channels: int) -> nn.Sequential:
@@ -103,11 +108,18 @@ class PixelRewardNet(nn.Module):
         )
 
     def forward(self, frames: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
-        """Rewards ``[N]`` of already scaled float frames ``[N, C, H, W]``."""
+        """Rewards ``[N]`` (float32) of already scaled float frames ``[N, C, H, W]``.
+
+        Under a bf16 autocast only the convolutions and the feature layer run in bf16:
+        the head runs in float32, so rewards (and the losses on them) keep the small
+        differences bf16 would round away.
+        """
         features = self.features(self.convs(frames))
-        if self.action_dim:
-            features = torch.cat([features, action.to(features.dtype)], dim=-1)
-        return self.head(features).squeeze(-1)
+        with torch.autocast(device_type=features.device.type, enabled=False):
+            features = features.float()
+            if self.action_dim:
+                features = torch.cat([features, action.float()], dim=-1)
+            return self.head(features).squeeze(-1)
 
 
 class RewardEnsemble(nn.Module):
@@ -124,11 +136,16 @@ class RewardEnsemble(nn.Module):
             default use); 0 leaves it out.
         num_members: ensemble size ``E`` (PEBBLE: 3).
         encoder: ``"nature"`` or ``"drq"``.
-        precision: ``"bfloat16"`` (default: autocast for the convolutions and
-            linear layers, the parameters stay float32; 2.7x faster training than
-            fp32 NCHW on a 2-core CPU with the same held-out accuracy) or
-            ``"float32"``.
+        precision: ``"auto"`` (default: the faster of the two on the device the
+            ensemble runs on, :func:`~torchrl_pref.modules.precision.resolve_precision`),
+            ``"bfloat16"`` (autocast for the convolutions and the feature layer; the
+            parameters, the head and the rewards stay float32) or ``"float32"``.
+            bf16 trained 2.7x faster than float32 on an Intel CPU with AMX and 5-20x
+            slower on an AVX2-only AMD CPU (docs/reward_learning.md).
         channels_last: run the convolutions in NHWC memory format (default).
+        dedupe: score each distinct (frame, action) of a call once and share its
+            reward with the duplicates (:mod:`~torchrl_pref.modules.dedupe`; the
+            rewards and gradients are those of the full batch). Default True.
         feature_dim: see :class:`PixelRewardNet`.
         hidden_dim: see :class:`PixelRewardNet`.
 
@@ -147,10 +164,11 @@ class RewardEnsemble(nn.Module):
         action_dim: int = 0,
         num_members: int = 3,
         encoder: Encoder = "nature",
-        precision: Precision = "bfloat16",
+        precision: Precision = "auto",
         channels_last: bool = True,
         feature_dim: int = 512,
         hidden_dim: int = 256,
+        dedupe: bool = True,
     ) -> None:
         super().__init__()
         if num_members < 1:
@@ -160,7 +178,9 @@ class RewardEnsemble(nn.Module):
         self.frame_shape = tuple(frame_shape)
         self.action_dim = action_dim
         self.precision = precision
+        self.encoder = encoder
         self.channels_last = channels_last
+        self.dedupe = dedupe
         self.members = nn.ModuleList(
             PixelRewardNet(frame_shape, action_dim, encoder, feature_dim, hidden_dim)
             for _ in range(num_members)
@@ -172,28 +192,43 @@ class RewardEnsemble(nn.Module):
     def num_members(self) -> int:
         return len(self.members)
 
-    def _prepare(self, frames: torch.Tensor) -> torch.Tensor:
-        if frames.shape[-3:] != self.frame_shape:
-            raise ValueError(
-                f"frames must end with {self.frame_shape} (C, H, W), got {tuple(frames.shape)}."
-            )
-        if frames.dtype != torch.uint8 and not frames.is_floating_point():
-            raise TypeError(f"frames must be uint8 or floating point, got {frames.dtype}.")
-        flat = frames.reshape(-1, *self.frame_shape)
+    def compute_precision(self, device: str | torch.device | None = None) -> str:
+        """The precision the convolutions run in on ``device`` (default: the weights').
+
+        ``"auto"`` is resolved once per process and net shape (a micro-measurement
+        where the device has native bf16); ``"float32"``/``"bfloat16"`` are returned
+        as given.
+
+        Examples:
+            >>> RewardEnsemble((1, 36, 36), precision="float32").compute_precision()
+            'float32'
+            >>> RewardEnsemble((1, 36, 36)).compute_precision() in ("float32", "bfloat16")
+            True
+        """
+        if device is None:
+            device = next(self.parameters()).device
+        member = self.members[0]
+        extra = (torch.zeros(64, self.action_dim),) if self.action_dim else ()
+        return resolve_precision(
+            self.precision,
+            device,
+            measure=lambda: measure_precisions(
+                member, self.frame_shape, extra, device, channels_last=self.channels_last
+            ),
+            key=(self.frame_shape, self.action_dim, self.encoder, self.channels_last),
+        )
+
+    def _prepare(self, flat: torch.Tensor, precision: str) -> torch.Tensor:
+        """``[N, C, H, W]`` frames as the convolutions read them."""
         if self.channels_last:
             # Reorder while still uint8 (a quarter of the float bytes), then convert once.
             flat = flat.contiguous(memory_format=torch.channels_last)
         if flat.dtype == torch.uint8:
-            dtype = torch.bfloat16 if self.precision == "bfloat16" else torch.float32
+            dtype = torch.bfloat16 if precision == "bfloat16" else torch.float32
             return flat.to(dtype).mul_(1.0 / 255.0)
         if not torch.isfinite(flat).all():
             raise ValueError("frames hold non-finite values (NaN or inf): refused, not rewarded.")
         return flat.to(torch.float32)  # float64, float16 or bfloat16: the weights' dtype
-
-    def _autocast(self, device: torch.device):
-        if self.precision == "bfloat16":
-            return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
-        return contextlib.nullcontext()
 
     def forward(
         self,
@@ -209,6 +244,12 @@ class RewardEnsemble(nn.Module):
             action: ``[*B, A]``, required when ``action_dim > 0``.
             members: evaluate only these members (default: all).
         """
+        if frames.shape[-3:] != self.frame_shape:
+            raise ValueError(
+                f"frames must end with {self.frame_shape} (C, H, W), got {tuple(frames.shape)}."
+            )
+        if frames.dtype != torch.uint8 and not frames.is_floating_point():
+            raise TypeError(f"frames must be uint8 or floating point, got {frames.dtype}.")
         batch = frames.shape[:-3]
         if self.action_dim:
             if action is None:
@@ -222,11 +263,20 @@ class RewardEnsemble(nn.Module):
                     f"{tuple(frames.shape)}, got {tuple(action.shape)}."
                 )
             action = action.reshape(-1, self.action_dim)
-        flat = self._prepare(frames)
+        flat = frames.reshape(-1, *self.frame_shape)
+        distinct = unique_rows(flat, action) if self.dedupe and flat.shape[0] > 1 else None
+        if distinct is not None:
+            flat = flat[distinct[0]]
+            action = None if action is None else action[distinct[0]]
+        precision = self.compute_precision(frames.device)
+        flat = self._prepare(flat, precision)
         indices = range(self.num_members) if members is None else members
-        with self._autocast(flat.device):
-            outputs = [self.members[i](flat, action) for i in indices]
-        return torch.stack(outputs, dim=-1).float().view(*batch, len(outputs))
+        bf16 = precision == "bfloat16"
+        with torch.autocast(device_type=flat.device.type, dtype=torch.bfloat16, enabled=bf16):
+            rewards = torch.stack([self.members[i](flat, action) for i in indices], dim=-1)
+        if distinct is not None:
+            rewards = rewards[distinct[1]]
+        return rewards.view(*batch, len(indices))
 
     def forward_each(
         self, frames: torch.Tensor, action: torch.Tensor | None = None
