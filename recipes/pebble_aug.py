@@ -68,6 +68,7 @@ from utils import (
     make_trajectory_store,
     reset_critic,
     reward_frame,
+    reward_threads,
     rng_state,
     segment_steps,
     set_rng_state,
@@ -264,7 +265,7 @@ def main(cfg: DictConfig) -> None:
         stateful["encoder"] = encoder
     checkpoints = make_checkpoints(cfg, run_dir)
     if cfg.resume:
-        saved = checkpoints.load(rb, store)
+        saved = checkpoints.load(rb, store, trust_legacy=cfg.checkpoint.trust_legacy)
         for name, item in stateful.items():
             item.load_state_dict(saved[name])
         set_rng_state(saved["rng"])
@@ -334,7 +335,7 @@ def main(cfg: DictConfig) -> None:
         budget_left = cfg.reward.learned and teacher.counts.asked < cfg.pebble.max_feedback
         due = round_.rounds == 0 or frames - state.last_round >= cfg.pebble.num_interact
         if frames >= pretrain_end and budget_left and due:
-            with timeit("feedback"):
+            with timeit("feedback"), reward_threads(cfg):
                 k = min(
                     cfg.pebble.feedback_per_round, cfg.pebble.max_feedback - teacher.counts.asked
                 )

@@ -145,18 +145,30 @@ def test_load_refuses_a_pickle_even_with_a_matching_manifest(tmp_path):
     assert not marker.exists()
 
 
-def test_a_checkpoint_of_version_0_1_0_still_resumes(tmp_path):
+def legacy_checkpoint(run_dir, frames=30):
     """0.1.0 dumped both stores whole (``dumps``) under the checkpoint directory."""
     rb, store = stores(64)
-    extend(rb, store, 0, 30)
-    path = tmp_path / "checkpoint"
+    extend(rb, store, 0, frames)
+    path = run_dir / "checkpoint"
     path.mkdir()
-    torch.save({"frames": 30}, path / "state.pt")
+    torch.save({"frames": frames}, path / "state.pt")
     rb.dumps(path / "replay_buffer")
     store.dumps(path / "trajectories")
     write_manifest(path)
+    return path
+
+
+def test_a_checkpoint_of_version_0_1_0_is_refused_unless_trusted(tmp_path):
+    legacy_checkpoint(tmp_path)
+    with pytest.raises(IntegrityError, match="0.1.0.*unpickling.*trust_legacy=True"):
+        RunCheckpoints(tmp_path, capacity=64).load(*stores(64))
+
+
+def test_a_trusted_checkpoint_of_version_0_1_0_still_resumes(tmp_path):
+    legacy_checkpoint(tmp_path)
     resumed_rb, resumed_store = stores(64)
-    assert RunCheckpoints(tmp_path, capacity=64).load(resumed_rb, resumed_store) == {"frames": 30}
+    checkpoints = RunCheckpoints(tmp_path, capacity=64)
+    assert checkpoints.load(resumed_rb, resumed_store, trust_legacy=True) == {"frames": 30}
     assert resumed_rb.write_count == 30 and resumed_store.num_written == 30
     extend(resumed_rb, resumed_store, 30, 10)
     RunCheckpoints(tmp_path, capacity=64).save({"frames": 40}, resumed_rb, resumed_store)

@@ -10,6 +10,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage
 
 from torchrl_pref import RingCheckpointer
+from torchrl_pref.data.ring_checkpoint import INDEX
 from torchrl_pref.integrity import IntegrityError
 
 FRAME = (3, 8, 8)
@@ -213,9 +214,47 @@ def test_refusals_name_what_is_wrong(tmp_path):
         RingCheckpointer(tmp_path / "odd", 4).save(odd, 2, tmp_path / "odd_ckpt")
 
 
-def test_prune_removes_unfinished_and_unnamed_segments(tmp_path):
+def test_prune_removes_unfinished_and_unnamed_segments_only(tmp_path):
     rings, segments = saved(tmp_path)
     (tmp_path / "segments" / "000000000099-000000000100-deadbeef.tmp").mkdir()
-    (tmp_path / "segments" / "stale").mkdir()
+    (tmp_path / "segments" / "000000000100-000000000101-cafef00d").mkdir()
+    (tmp_path / "segments" / "notes").mkdir()  # not a segment's name: never deleted
     rings.prune([tmp_path / "ckpt"])
-    assert sorted((tmp_path / "segments").iterdir()) == segments
+    assert sorted((tmp_path / "segments").iterdir()) == sorted(
+        [*segments, tmp_path / "segments" / "notes"]
+    )
+
+
+def test_prune_never_follows_a_planted_link(tmp_path):
+    rings, segments = saved(tmp_path)
+    outside = tmp_path / "outside"
+    (outside / "keep").mkdir(parents=True)
+    link = tmp_path / "segments" / "000000000099-000000000100-deadbeef"
+    link.symlink_to(outside, target_is_directory=True)
+    rings.prune([tmp_path / "ckpt"])
+    assert (outside / "keep").is_dir()
+
+
+def test_a_linked_segments_directory_is_refused(tmp_path):
+    outside = tmp_path / "outside"
+    (outside / "000000000000-000000000001-00000000").mkdir(parents=True)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "segments").symlink_to(outside, target_is_directory=True)
+    storage = LazyTensorStorage(4)
+    storage.set(torch.arange(2), TensorDict(x=torch.zeros(2), batch_size=[2]))
+    rings = RingCheckpointer(run / "segments", 4, root=run)
+    with pytest.raises(IntegrityError, match="segments is a symbolic link"):
+        rings.save(storage, 2, run / "ckpt")
+    with pytest.raises(IntegrityError, match="symbolic link"):
+        rings.prune([])
+    assert sorted(p.name for p in outside.iterdir()) == ["000000000000-000000000001-00000000"]
+
+
+def test_an_index_cannot_name_a_path(tmp_path):
+    rings, _ = saved(tmp_path)
+    index = json.loads((tmp_path / "ckpt" / INDEX).read_text())
+    index["segments"][0]["name"] = ".."
+    (tmp_path / "ckpt" / INDEX).write_text(json.dumps(index))
+    with pytest.raises(IntegrityError, match="does not follow"):
+        rings.verify(tmp_path / "ckpt")

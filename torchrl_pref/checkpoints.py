@@ -30,7 +30,13 @@ from tensordict.utils import NestedKey
 from torchrl.data import ReplayBuffer
 
 from torchrl_pref.data import RingCheckpointer, TrajectoryStore
-from torchrl_pref.integrity import MANIFEST, IntegrityError, verify_manifest, write_manifest
+from torchrl_pref.integrity import (
+    MANIFEST,
+    IntegrityError,
+    refuse_symlinks,
+    verify_manifest,
+    write_manifest,
+)
 
 #: A run's checkpoint directories, newest first.
 CHECKPOINTS = ("checkpoint", "checkpoint.old")
@@ -83,9 +89,14 @@ class RunCheckpoints:
         stores = self.run_dir / "stores"
         self.rings = {
             "replay_buffer": RingCheckpointer(
-                stores / "replay_buffer", capacity, mutable_keys=replay_buffer_mutable
+                stores / "replay_buffer",
+                capacity,
+                mutable_keys=replay_buffer_mutable,
+                root=self.run_dir,
             ),
-            "trajectories": RingCheckpointer(stores / "trajectories", capacity),
+            "trajectories": RingCheckpointer(
+                stores / "trajectories", capacity, root=self.run_dir
+            ),
         }
         self._newest_is_bad = False  # set when resuming fell back past it
 
@@ -104,7 +115,7 @@ class RunCheckpoints:
         if "trajectory_store" in state:
             raise ValueError("state must not hold 'trajectory_store': the checkpoint adds it.")
         run = self.run_dir
-        tmp, final, old = run / "checkpoint.tmp", run / "checkpoint", run / "checkpoint.old"
+        tmp, final, old = (refuse_symlinks(run / n, run) for n in ("checkpoint.tmp", *CHECKPOINTS))
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         torch.save({**state, "trajectory_store": store.state_dict()}, tmp / "state.pt")
@@ -123,10 +134,21 @@ class RunCheckpoints:
         for name, ring in self.rings.items():
             ring.prune([final / name, old / name])
 
-    def _verify(self, path: Path) -> bool:
+    def _verify(self, path: Path, trust_legacy: bool) -> bool:
         """Whether ``path`` verifies; False for a checkpoint of torchrl_pref 0.1.0, which
-        dumped the stores whole and had no ring indexes (only its manifest is checked)."""
+        dumped the stores whole and had no ring indexes (only its manifest is checked).
+
+        TorchRL reads such dumps by unpickling their metadata, so they are refused
+        unless ``trust_legacy``: a crafted one would run code.
+        """
         legacy = (path / "trajectories" / "meta.pt").exists()
+        if legacy and not trust_legacy:
+            raise IntegrityError(
+                f"{path} is a checkpoint of torchrl_pref 0.1.0 (stores dumped whole), which "
+                "TorchRL can only read by unpickling, so it could run code: refused. If you "
+                "wrote it yourself, resume once with trust_legacy=True (the recipe's "
+                "checkpoint.trust_legacy=true); the next checkpoint is in the current layout."
+            )
         if legacy and not (path / MANIFEST).exists():  # written before manifests, too
             warnings.warn(f"{path} has no manifest: resuming from it unverified.", stacklevel=3)
         else:
@@ -137,8 +159,16 @@ class RunCheckpoints:
             ring.verify(path / name)
         return True
 
-    def load(self, replay_buffer: ReplayBuffer, store: TrajectoryStore) -> dict:
+    def load(
+        self, replay_buffer: ReplayBuffer, store: TrajectoryStore, trust_legacy: bool = False
+    ) -> dict:
         """Fill an empty buffer and store from the newest checkpoint that verifies.
+
+        Args:
+            replay_buffer: the empty SAC buffer.
+            store: the empty trajectory store.
+            trust_legacy: also read a checkpoint of torchrl_pref 0.1.0, whose stores
+                TorchRL unpickles (only for a directory you wrote yourself).
 
         Returns:
             The ``state`` saved.
@@ -151,10 +181,11 @@ class RunCheckpoints:
         faults = []
         for name in CHECKPOINTS:
             path = self.run_dir / name
-            if not path.is_dir():
+            if not path.is_dir() and not path.is_symlink():
                 continue
             try:
-                indexed = self._verify(path)
+                refuse_symlinks(path, self.run_dir)
+                indexed = self._verify(path, trust_legacy)
             except IntegrityError as err:
                 faults.append(str(err))
                 warnings.warn(f"not resuming from {path}: {err}", stacklevel=2)

@@ -77,6 +77,47 @@ def write_manifest(directory: str | os.PathLike) -> Path:
     return manifest
 
 
+def refuse_symlinks(path: str | os.PathLike, root: str | os.PathLike) -> Path:
+    """``path`` if neither it nor a directory between it and ``root`` is a symlink.
+
+    A run's files are written, pruned and read only inside its directory: a planted
+    link (``stores/replay_buffer -> /elsewhere``) would make the package write or
+    delete outside it. ``root`` itself may be a link (a run directory on another disk).
+
+    Raises:
+        IntegrityError: naming the link and where it points.
+        ValueError: when ``path`` is not inside ``root``.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from pathlib import Path
+        >>> run = Path(tempfile.mkdtemp())
+        >>> refuse_symlinks(run / "stores" / "ring", run) == run / "stores" / "ring"
+        True
+        >>> os.symlink(tempfile.mkdtemp(), run / "stores")
+        >>> refuse_symlinks(run / "stores" / "ring", run)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_pref.integrity.IntegrityError: .../stores is a symbolic link (to ...): ...
+    """
+    path, root = Path(path), Path(root)
+    try:
+        parts = path.relative_to(root).parts
+    except ValueError as err:
+        raise ValueError(f"{path} is not inside {root}.") from err
+    if ".." in parts:
+        raise ValueError(f"{path} climbs out of {root} ('..').")
+    current = root
+    for part in parts:
+        current = current / part
+        if current.is_symlink():
+            raise IntegrityError(
+                f"{current} is a symbolic link (to {os.readlink(current)}): refused, since "
+                f"writing or pruning through it would touch files outside {root}."
+            )
+    return path
+
+
 def verify_manifest(directory: str | os.PathLike) -> None:
     """Check every file ``manifest.json`` lists: present, same size, same SHA-256.
 

@@ -5,9 +5,10 @@ defaults:
   - pebble_aug
   - _self_
 
-# One torch thread, as each job of the documented sweep (demo_study): `make demo` is then
-# seed 0 of docs/results.md bit for bit on the same CPU (measured: 299.5 s alone). Both cores
-# were no faster at 20k frames (252 s against 246 s) and sum floats in another order.
+# One torch thread for collection and SAC (two made its small MLPs slower), both cores for
+# the reward nets' convolutions (1.8x faster training on a 2-core AMD EPYC, AVX2). The
+# documented sweep (demo_study) runs two jobs at a time with one thread each: its seed 0 sums
+# the reward nets' floats in another order than `make demo`.
 threads: 1
 
 env:
@@ -35,6 +36,7 @@ pebble:
   feedback_per_round: 50
   segment: 50
 reward:
+  threads: 2
   use_action: false          # r(s): a person sees the car, not the fuel
   normalise: true
   nonpositive: true          # every step costs: arriving at the flag beats hovering below it

@@ -11,6 +11,8 @@ defaults:
   - _self_
 
 threads: 1                   # one torch thread per job: two jobs on two cores
+reward:
+  threads: 1                 # the reward nets too (`make demo` alone gives them both cores)
 skip_finished: true
 run_dir: runs/demo_study/${arm_name}_${teacher.preset}/seed${seed}
 logger:

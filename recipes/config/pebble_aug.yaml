@@ -14,6 +14,7 @@ threads: null                # torch threads (null: torch's default); 1 per job 
 
 checkpoint:
   interval: 5000             # frames; also written on SIGINT/SIGTERM and at the end
+  trust_legacy: false        # resume a torchrl_pref 0.1.0 checkpoint (TorchRL unpickles it: only your own)
 
 env:
   domain: mountaincar        # mountaincar | quadruped_walk | sweep_into
@@ -76,6 +77,7 @@ reward:
   region: moving
   lambda_inv: 0.6
   members: 3
+  threads: null              # torch threads while the reward trains and scores (null: as `threads`)
   precision: auto            # auto (the faster on this device: float32 without native bf16) | float32 | bfloat16
   use_action: true
   frame: before              # r(s_t, a_t) reads the frame before the action (PEBBLE) | after

@@ -25,6 +25,8 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from torchrl_pref.integrity import IntegrityError
+
 _PARTIAL = ".partial-"
 
 
@@ -158,7 +160,13 @@ class EpisodeCache:
 
     def __getitem__(self, index: int) -> TensorDict:
         """Episode ``index``, memory-mapped (read without copying the frames)."""
-        return TensorDict.load_memmap(self.directory / self._names[index])
+        path = self.directory / self._names[index]
+        try:  # an episode holds tensors only: a pickled entry is refused, never unpickled
+            return TensorDict.load_memmap(path, allow_pickle=False)
+        except Exception as err:
+            raise IntegrityError(
+                f"{path} cannot be read as a cached episode ({type(err).__name__}: {err})."
+            ) from err
 
     def episodes(self) -> list[TensorDict]:
         return [self[i] for i in range(len(self))]

@@ -225,8 +225,9 @@ class PreferenceBuffer:
         self._check_sizes()
         directory = self.directory / _DATA
         try:
-            data = TensorDict.load_memmap(directory)
-        except Exception as err:  # tensordict's own metadata is missing or garbage
+            # a pair holds tensors only: a pickled entry is refused, never unpickled
+            data = TensorDict.load_memmap(directory, allow_pickle=False)
+        except Exception as err:  # tensordict's own metadata is missing, garbage or pickled
             raise IntegrityError(
                 f"{directory} cannot be read as the buffer's data files ({type(err).__name__}: "
                 f"{err})."

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
 import shutil
 from collections.abc import Iterable
@@ -35,9 +36,18 @@ from tensordict import TensorDict
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Storage
 
-from torchrl_pref.integrity import IntegrityError, tensor_bytes, verify_manifest, write_manifest
+from torchrl_pref.integrity import (
+    IntegrityError,
+    refuse_symlinks,
+    tensor_bytes,
+    verify_manifest,
+    write_manifest,
+)
 
 INDEX = "index.json"
+#: What a segment directory is called (``.tmp`` while it is written): first and last
+#: write, and a random tag. Nothing else in the directory is ever read or deleted.
+SEGMENT_NAME = re.compile(r"[0-9]{12}-[0-9]{12}-[0-9a-f]{8}")
 SCHEMA = "schema.json"
 #: The dtypes a segment may hold, by the name written in its schema.
 DTYPES = {
@@ -125,6 +135,9 @@ class RingCheckpointer:
         mutable_keys: entries rewritten in place after they were appended (e.g.
             relabelled rewards); saved whole with every checkpoint.
         chunk: steps copied at a time (bounds the memory a save or load takes).
+        root: the run directory ``directory`` lies in (default: its parent); no
+            symbolic link between the two is followed (writing or pruning through
+            one would touch files outside the run).
 
     Examples:
         >>> import tempfile
@@ -153,12 +166,14 @@ class RingCheckpointer:
         capacity: int,
         mutable_keys: Iterable[NestedKey] = (),
         chunk: int = 4096,
+        root: str | os.PathLike | None = None,
     ) -> None:
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}.")
         if chunk < 1:
             raise ValueError(f"chunk must be >= 1, got {chunk}.")
         self.directory = Path(directory)
+        self.root = Path(root) if root is not None else self.directory.parent
         self.capacity = capacity
         self.mutable_keys = [unravel_key(key) for key in mutable_keys]
         self.chunk = chunk
@@ -203,7 +218,11 @@ class RingCheckpointer:
         (path / INDEX).write_text(json.dumps(index, indent=1))
         self._written, self._segments = written, segments
 
+    def _segments_dir(self) -> Path:
+        return refuse_symlinks(self.directory, self.root)
+
     def _write_segment(self, storage: Storage, first: int, last: int) -> dict:
+        self._segments_dir()
         name = f"{first:012d}-{last:012d}-{secrets.token_hex(4)}"
         tmp = self.directory / f"{name}.tmp"
         tmp.mkdir(parents=True)
@@ -251,10 +270,11 @@ class RingCheckpointer:
                 }
             except (OSError, ValueError, KeyError, TypeError):
                 continue
-        if not self.directory.is_dir():
+        if not self._segments_dir().is_dir():
             return
         for entry in self.directory.iterdir():
-            if entry.name not in named:
+            ours = SEGMENT_NAME.fullmatch(entry.name.removesuffix(".tmp"))
+            if ours and entry.name not in named and not entry.is_symlink():
                 shutil.rmtree(entry, ignore_errors=True)
 
     # ----------------------------------------------------------------- loading
@@ -277,7 +297,8 @@ class RingCheckpointer:
         # the segments must cover the live window exactly, oldest first
         expect = written - min(written, capacity)
         for s in segments:
-            if s["first"] > expect or s["last"] <= s["first"] or "/" in s["name"]:
+            bad_name = not SEGMENT_NAME.fullmatch(s["name"])  # no path can be named
+            if s["first"] > expect or s["last"] <= s["first"] or bad_name:
                 raise IntegrityError(f"{where}: segment {s} does not follow the previous one.")
             expect = s["last"]
         if expect != written:
@@ -292,8 +313,11 @@ class RingCheckpointer:
         """
         path = Path(path)
         index = self._read_index(path)
+        self._segments_dir()
         for s in index["segments"]:
             segment = self.directory / s["name"]
+            if segment.is_symlink():
+                raise IntegrityError(f"{segment} is a symbolic link, not a segment it wrote.")
             if not segment.is_dir():
                 raise IntegrityError(f"{segment} is missing; {path / INDEX} names it.")
             verify_manifest(segment)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -122,10 +123,11 @@ class PreferenceLoss(LossModule):
             )
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"Unknown reduction={reduction!r}; expected 'mean', 'sum' or 'none'.")
-        if lambda_ce < 0 or lambda_inv < 0:
-            raise ValueError(
-                f"lambda_ce and lambda_inv must be >= 0, got {lambda_ce}, {lambda_inv}."
-            )
+        for name, value in (("lambda_ce", lambda_ce), ("lambda_inv", lambda_inv)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise TypeError(f"{name} must be a number, got {type(value).__name__} {value!r}.")
+            if not math.isfinite(value) or value < 0:
+                raise ValueError(f"{name} must be finite and >= 0, got {value}.")
         if augment is not None and augment.time_dim not in (-1, 2):
             raise ValueError(
                 f"augment must treat the segment's time as its last batch dim (time_dim=-1), "

@@ -307,6 +307,8 @@ class MotionMaskAugment(Transform):
     def _episode_starts(self, tensordict: TensorDictBase, time_dim: int) -> torch.Tensor:
         """Boolean ``batch_size`` tensor: True where a frame has no predecessor."""
         starts = torch.zeros(tensordict.batch_size, dtype=torch.bool, device=tensordict.device)
+        if tensordict.batch_size[time_dim] == 0:  # segments of no step: nothing to mark
+            return starts
         starts.narrow(time_dim, 0, 1).fill_(True)  # a segment's first frame
         init = self._get_flag(tensordict, self.init_key)
         if init is not None:
@@ -344,6 +346,11 @@ class MotionMaskAugment(Transform):
         if frames.dtype != torch.uint8 and not frames.is_floating_point():
             raise TypeError(
                 f"'{key}' must hold images as uint8 or floating point, got dtype {frames.dtype}."
+            )
+        if frames.requires_grad:
+            raise ValueError(
+                f"'{key}' requires grad, but the augmentation passes no gradient to its input "
+                "(the mask is a step function): augment frames.detach(), or raw frames."
             )
         if frames.ndim != batch_dims + 3:
             raise ValueError(
