@@ -155,8 +155,10 @@ def validate_config(cfg: DictConfig) -> None:
         if value is None and nullable:
             continue
         rule = "> 0" if low is None else f">= {low:g}"
-        if not _is_number(value) or not math.isfinite(value) or not (
-            value > 0 if low is None else value >= low
+        if (
+            not _is_number(value)
+            or not math.isfinite(value)
+            or not (value > 0 if low is None else value >= low)
         ):
             null = " or null" if nullable else ""
             raise ValueError(f"{key} must be a finite number {rule}{null}, got {value!r}.")

@@ -160,7 +160,7 @@ def legacy_checkpoint(run_dir, frames=30):
 
 def test_a_checkpoint_of_version_0_1_0_is_refused_unless_trusted(tmp_path):
     legacy_checkpoint(tmp_path)
-    with pytest.raises(IntegrityError, match="0.1.0.*unpickling.*trust_legacy=True"):
+    with pytest.raises(IntegrityError, match=r"0\.1\.0.*unpickling.*trust_legacy=True"):
         RunCheckpoints(tmp_path, capacity=64).load(*stores(64))
 
 

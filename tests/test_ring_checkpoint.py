@@ -226,7 +226,7 @@ def test_prune_removes_unfinished_and_unnamed_segments_only(tmp_path):
 
 
 def test_prune_never_follows_a_planted_link(tmp_path):
-    rings, segments = saved(tmp_path)
+    rings, _ = saved(tmp_path)
     outside = tmp_path / "outside"
     (outside / "keep").mkdir(parents=True)
     link = tmp_path / "segments" / "000000000099-000000000100-deadbeef"

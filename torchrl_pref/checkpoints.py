@@ -94,9 +94,7 @@ class RunCheckpoints:
                 mutable_keys=replay_buffer_mutable,
                 root=self.run_dir,
             ),
-            "trajectories": RingCheckpointer(
-                stores / "trajectories", capacity, root=self.run_dir
-            ),
+            "trajectories": RingCheckpointer(stores / "trajectories", capacity, root=self.run_dir),
         }
         self._newest_is_bad = False  # set when resuming fell back past it
 

@@ -264,7 +264,9 @@ class RewardEnsemble(nn.Module):
                 )
             action = action.reshape(-1, self.action_dim)
             if action.is_floating_point() and not torch.isfinite(action).all():
-                raise ValueError("action holds non-finite values (NaN or inf): refused, not rewarded.")
+                raise ValueError(
+                    "action holds non-finite values (NaN or inf): refused, not rewarded."
+                )
         flat = frames.reshape(-1, *self.frame_shape)
         distinct = unique_rows(flat, action) if self.dedupe and flat.shape[0] > 1 else None
         if distinct is not None:
