@@ -11,7 +11,7 @@ export PYOPENGL_PLATFORM ?= egl
 export SDL_VIDEODRIVER ?= dummy
 export WANDB_MODE ?= offline
 
-.PHONY: install demo picture test docs study demo-study curves lint format bench bench-reward bench-checkpoint bench-render bench-collection check-core clean
+.PHONY: install demo picture test docs study demo-study curves lint format bench bench-reward bench-checkpoint bench-render bench-collection check-core check-precision clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -91,6 +91,11 @@ bench: install
 
 bench-reward: install
 	$(BIN)/python benchmarks/reward.py
+
+# precision="auto" under the kernels of an AVX2-only CPU (oneDNN and ATen limited to AVX2):
+# exits 1 if auto picks a precision 1.5x slower than the other (CI runs it).
+check-precision: install
+	ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2 $(BIN)/python benchmarks/reward.py --quick --check
 
 bench-collection: install
 	$(BIN)/python benchmarks/collection.py --csv docs/data/collection_bench.csv \

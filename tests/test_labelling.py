@@ -227,6 +227,67 @@ def test_made_up_names_and_sessions_cannot_hold_every_query(setup):
     assert seen == {q.id for q in queries}
 
 
+def test_sessions_that_answer_and_undo_hold_no_query_from_others(setup):
+    """Measured before: six such sessions kept a real labeller from every query for 300 s."""
+    db, archive, _ = setup
+    queries, _ = publish_round(db, archive, n=3)
+    app = make_app(db, archive)
+    for i in range(6):
+        bot = TestClient(app, base_url="http://localhost")
+        shown = bot.get("/api/next", params={"annotator": f"bot{i}"}).json()["query"]
+        assert answer(bot, shown["id"], annotator=f"bot{i}").status_code == 200
+        assert bot.post("/api/undo", json={"annotator": f"bot{i}"}).status_code == 200
+    real = TestClient(app, base_url="http://localhost")
+    seen = set()
+    for _ in range(3):
+        query = real.get("/api/next", params={"annotator": "ada"}).json()["query"]
+        assert query is not None
+        seen.add(query["id"])
+        assert answer(real, query["id"], "right").status_code == 200
+    assert seen == {q.id for q in queries}
+
+
+@pytest.mark.parametrize(
+    "name, route",
+    [
+        *((n, r) for n in ("\ud800", "a\udfffb") for r in ("/api/answer", "/api/undo")),
+        # a URL carries UTF-8 only: in /api/next the control characters
+        *(
+            (n, r)
+            for n in ("tab\there", "nul\x00")
+            for r in ("/api/answer", "/api/undo", "/api/next")
+        ),
+    ],
+)
+def test_names_that_cannot_be_stored_are_400_with_the_headers(setup, name, route):
+    """Measured before: a lone surrogate gave SQLite's UnicodeEncodeError, a 500 without them."""
+    db, archive, client = setup
+    queries, _ = publish_round(db, archive, n=1)
+    if route == "/api/next":
+        reply = client.get(route, params={"annotator": name})
+    else:  # valid JSON: json.dumps escapes the surrogate as \ud800
+        body = json.dumps({"query_id": queries[0].id, "choice": "left", "annotator": name})
+        reply = client.post(route, content=body, headers={"Content-Type": "application/json"})
+    assert reply.status_code == 400 and "annotator" in reply.json()["error"]
+    assert reply.headers["X-Content-Type-Options"] == "nosniff"
+    assert "default-src 'none'" in reply.headers["Content-Security-Policy"]
+    assert db.round_labels(0)[0] == []
+
+
+def test_a_fault_of_the_server_is_a_500_with_the_headers(setup, monkeypatch):
+    db, archive, client = setup
+    publish_round(db, archive, n=1)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr(db, "next_query", broken)
+    reply = client.get("/api/next", params={"annotator": "ada"})
+    assert reply.status_code == 500 and "not saved" in reply.json()["error"]
+    assert reply.headers["X-Content-Type-Options"] == "nosniff"
+    assert reply.headers["Cache-Control"] == "no-store"
+
+
 def test_a_labeller_who_answered_keeps_the_query_they_are_shown(setup):
     db, archive, _ = setup
     publish_round(db, archive, n=2)

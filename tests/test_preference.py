@@ -12,6 +12,7 @@ from torch import nn
 
 from tests._synthetic import labelled_square_pairs
 from torchrl_pref import MotionMaskAugment, PreferenceLoss, RewardEnsemble, RewardModel
+from torchrl_pref.modules.precision import native_bf16
 
 
 class LinearMeanReward(nn.Module):
@@ -283,6 +284,13 @@ class TestPreferenceLoss:
             PreferenceLoss(as_module(LinearMeanReward()), reduction="max")
         with pytest.raises(ValueError, match="lambda"):
             PreferenceLoss(as_module(LinearMeanReward()), lambda_inv=-1)
+        for bad in (float("nan"), float("inf")):
+            with pytest.raises(ValueError, match="lambda_inv must be finite"):
+                PreferenceLoss(as_module(LinearMeanReward()), lambda_inv=bad)
+            with pytest.raises(ValueError, match="lambda_ce must be finite"):
+                PreferenceLoss(as_module(LinearMeanReward()), lambda_ce=bad)
+        with pytest.raises(TypeError, match="lambda_inv must be a number, got str"):
+            PreferenceLoss(as_module(LinearMeanReward()), lambda_inv="abc")
         with pytest.raises(ValueError, match="time_dim"):
             PreferenceLoss(as_module(LinearMeanReward()), augment=MotionMaskAugment(time_dim=None))
 
@@ -310,8 +318,20 @@ def ensemble_accuracy(ensemble, pairs):
     return (predicted == pairs["label"])[decided].float().mean().item()
 
 
+EMULATED_BF16 = pytest.mark.skipif(
+    not native_bf16("cpu"),
+    reason="this CPU emulates bf16 (5-20x slower than float32); tested where it is native",
+)
+
+
 @pytest.mark.parametrize(
-    "precision, augmented", [("bfloat16", False), ("float32", False), ("bfloat16", True)]
+    "precision, augmented",
+    [
+        pytest.param("bfloat16", False, marks=EMULATED_BF16),
+        ("float32", False),
+        pytest.param("bfloat16", True, marks=EMULATED_BF16),
+        ("float32", True),
+    ],
 )
 def test_learns_object_position_reward(precision, augmented):
     """<= 200 labelled pairs of a square over a textured background -> >= 90% held out."""

@@ -115,6 +115,14 @@ class TestRewardEnsemble:
         with pytest.raises(ValueError, match="non-finite"):
             ens(x)
 
+    @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+    def test_non_finite_actions_are_refused(self, bad):
+        ens = RewardEnsemble((3, 48, 48), action_dim=1, num_members=1, precision="float32")
+        action = torch.zeros(2, 1)
+        action[1] = bad
+        with pytest.raises(ValueError, match="action holds non-finite"):
+            ens(frames(2), action)
+
     @pytest.mark.parametrize("dtype", [torch.float64, torch.float16, torch.bfloat16])
     def test_float_frames_of_any_precision_are_computed_in_float32(self, dtype):
         ens = RewardEnsemble((3, 48, 48), num_members=1, precision="float32")

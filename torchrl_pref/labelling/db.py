@@ -64,6 +64,33 @@ class AnswerError(ValueError):
 MAX_ID = 2**63 - 1
 
 
+def check_annotator(name: object) -> str:
+    """``name`` if it is a labeller's name SQLite can store; :class:`AnswerError` (400) if not.
+
+    1 to 64 characters, valid Unicode (a lone surrogate such as ``"\\ud800"`` is valid
+    JSON but not UTF-8), no control characters.
+
+    Examples:
+        >>> check_annotator("ada")
+        'ada'
+        >>> check_annotator("ada" + chr(0xD800))  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_pref.labelling.db.AnswerError: annotator must be valid Unicode text ...
+    """
+    if not isinstance(name, str) or not 1 <= len(name) <= 64:
+        raise AnswerError("annotator must be a name of 1 to 64 characters.", 400)
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        raise AnswerError(
+            "annotator must be valid Unicode text (no lone surrogates).", 400
+        ) from None
+    if any(ord(c) < 32 or ord(c) == 127 for c in name):
+        raise AnswerError("annotator must not hold control characters.", 400)
+    return name
+
+
 def session_key(session: str | None) -> str:
     """What the database keeps of a browser session: a hash, never the cookie itself."""
     return hashlib.sha256(session.encode()).hexdigest()[:32] if session else ""
@@ -214,14 +241,15 @@ class LabelDB:
     # ------------------------------------------------------------------- answering
 
     # A lease is the requester's own, or another's that holds the query: unexpired and
-    # from a caller without sessions or a session that has answered something.
+    # from a caller without sessions or a session with an answer it has not undone (a
+    # session that answers and undoes holds nothing from others).
     _MINE = (
         "(CASE WHEN :session = '' THEN l.session = '' AND l.annotator = :who "
         "ELSE l.session = :session END)"
     )
     _HOLDS = (
         "l.expires > :now AND NOT " + _MINE + " AND (l.session = '' OR EXISTS "
-        "(SELECT 1 FROM answers s WHERE s.session = l.session))"
+        "(SELECT 1 FROM answers s WHERE s.session = l.session AND s.undone_at IS NULL))"
     )
     _OPEN_FOR = (
         "SELECT q.id, q.round, q.position, q.length FROM queries q WHERE q.closed = 0 "
@@ -279,8 +307,7 @@ class LabelDB:
         """
         if choice not in CHOICES:
             raise AnswerError(f"choice must be one of {sorted(CHOICES)}, got {choice!r}.", 400)
-        if not annotator or len(annotator) > 64:
-            raise AnswerError("annotator must be a name of 1 to 64 characters.", 400)
+        check_annotator(annotator)
         if not 0 <= query_id <= MAX_ID:
             raise AnswerError(f"unknown query {query_id}.", 404)
         now, key = time.time(), session_key(session)
@@ -323,6 +350,7 @@ class LabelDB:
 
         With a ``session``, only an answer given in that session can be taken back.
         """
+        check_annotator(annotator)
         now, key = time.time(), session_key(session)
         with self._lock:
             self._conn.execute("BEGIN IMMEDIATE")

@@ -6,6 +6,7 @@ import base64
 import hashlib
 import hmac
 import json
+import logging
 import re
 import secrets
 import socket
@@ -22,7 +23,9 @@ from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Respon
 from starlette.routing import Route
 
 from torchrl_pref.labelling.clips import QueryArchive
-from torchrl_pref.labelling.db import MAX_ID, AnswerError, LabelDB
+from torchrl_pref.labelling.db import MAX_ID, AnswerError, LabelDB, check_annotator
+
+log = logging.getLogger(__name__)
 
 #: Largest request body accepted (an answer is ~100 bytes).
 MAX_BODY_BYTES = 4096
@@ -117,7 +120,11 @@ class _Guard(BaseHTTPMiddleware):
             if issued:
                 session = secrets.token_urlsafe(24)
             request.state.session = session
-            response = await call_next(request)
+            try:
+                response = await call_next(request)
+            except Exception:  # a fault of ours: still a JSON reply with the headers below
+                log.exception("labelling server fault on %s %s", request.method, request.url.path)
+                response = _error("internal error: the answer was not saved.", 500)
             if issued:
                 response.set_cookie(
                     SESSION_COOKIE, session, httponly=True, samesite="strict", path="/"
@@ -156,9 +163,9 @@ def _query_id(value) -> int:
 
 
 def _annotator(value) -> str:
-    if not isinstance(value, str) or not 1 <= len(value.strip()) <= 64:
+    if not isinstance(value, str):
         raise AnswerError("annotator must be a name of 1 to 64 characters.", 400)
-    return value.strip()
+    return check_annotator(value.strip())
 
 
 def make_app(
