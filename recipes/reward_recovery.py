@@ -184,7 +184,9 @@ def make_store(episodes: list[TensorDict]) -> TrajectoryStore:
 def train(cfg: DictConfig, variant: str, pairs: TensorDict, frame_shape, action_dim, seed: int):
     """The package's reward training: RewardTrainer, B-Pref's per-member orders and stop rule."""
     torch.manual_seed(seed)
-    ensemble = RewardEnsemble(frame_shape, action_dim=action_dim, num_members=cfg.members)
+    ensemble = RewardEnsemble(
+        frame_shape, action_dim=action_dim, num_members=cfg.members, precision=cfg.precision
+    )
     ensemble = ensemble.to(cfg.device)
     if variant not in VARIANTS:
         raise ValueError(f"Unknown variant {variant!r}; expected one of {list(VARIANTS)}.")

@@ -98,6 +98,7 @@ def tiny_cfg(**changes):
     from omegaconf import OmegaConf
 
     cfg = OmegaConf.load(REPO / "recipes" / "config" / "pebble_aug.yaml")
+    cfg.teacher = OmegaConf.load(REPO / "recipes" / "config" / "teacher" / "simulated.yaml")
     for key, value in changes.items():
         OmegaConf.update(cfg, key, value)
     return cfg
@@ -134,6 +135,103 @@ def test_bad_config_values_are_refused_naming_the_key(key, value, match):
     cfg = tiny_cfg(**{key: value})
     with pytest.raises(ValueError, match=match):
         utils.validate_config(cfg)
+
+
+#: Keys by rule, as validate_config states them (the rule's words are in the error).
+INTEGER_KEYS = {
+    "collector.total_frames": 1,
+    "pebble.segment": 1,
+    "reward.members": 1,
+    "pebble.max_feedback": 0,
+    "optim.reset_updates": 0,
+    "eval.final_episodes": 1,
+}
+UNIT_KEYS = ["optim.lr", "reward.lr", "optim.tau", "optim.gamma"]
+FINITE_KEYS = {
+    "reward.lambda_inv": 0.0,
+    "optim.min_alpha": 0.0,
+    "optim.alpha_init": None,
+    "reward.stop_accuracy": None,
+    "teacher.equal_threshold": 0.0,
+}
+CHOICE_KEYS = ["pebble.selector", "reward.region", "reward.sampling", "reward.precision",
+               "policy.obs", "logger.backend", "teacher.preset", "env.domain",
+               "collector.backend"]  # fmt: skip
+
+
+def _not_a_number():
+    from hypothesis import strategies as st
+
+    return st.one_of(st.text(max_size=4), st.booleans(), st.lists(st.integers(), max_size=2))
+
+
+def _bad_value(key):
+    from hypothesis import strategies as st
+
+    if key in INTEGER_KEYS:
+        low = INTEGER_KEYS[key]
+        return st.one_of(st.integers(max_value=low - 1), st.floats(), _not_a_number())
+    if key in UNIT_KEYS:
+        outside = st.floats().filter(lambda v: not 0 < v <= 1)
+        return st.one_of(outside, st.integers(max_value=0), _not_a_number())
+    low = FINITE_KEYS[key]
+    below = st.floats(max_value=0.0 if low is None else -1e-9, allow_nan=False)
+    return st.one_of(st.sampled_from([math.nan, math.inf, -math.inf]), below, st.text(max_size=4))
+
+
+@pytest.mark.parametrize("key", [*INTEGER_KEYS, *UNIT_KEYS, *FINITE_KEYS, *CHOICE_KEYS])
+def test_random_bad_values_are_refused_naming_the_key(key):
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    utils = recipe_module("utils")
+    values = (
+        st.text(max_size=8).filter(lambda v: v not in _choices(key))
+        if key in CHOICE_KEYS
+        else _bad_value(key)
+    )
+
+    @settings(max_examples=25, deadline=None)
+    @given(values)
+    def refused(value):
+        with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+            utils.validate_config(tiny_cfg(**{key: value}))
+
+    refused()
+
+
+def _choices(key):
+    from torchrl_pref.envs import EPISODE_LENGTHS
+    from torchrl_pref.modules.precision import PRECISIONS
+    from torchrl_pref.objectives.trainer import SAMPLINGS
+    from torchrl_pref.queries import SELECTORS
+    from torchrl_pref.teachers.simulated import PRESETS
+    from torchrl_pref.transforms.motion_mask import REGIONS
+
+    return {
+        "pebble.selector": SELECTORS, "reward.region": REGIONS, "reward.sampling": SAMPLINGS,
+        "reward.precision": PRECISIONS, "policy.obs": ("state", "pixels"),
+        "logger.backend": ("csv", "wandb", "tensorboard", "none"), "teacher.preset": PRESETS,
+        "env.domain": EPISODE_LENGTHS, "collector.backend": ("local", "ray"),
+    }[key]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "override",
+    ["reward.lambda_inv=nan", "reward.lambda_inv=abc", "pebble.selector=bogus",
+     "teacher.preset=bogus", "reward.sigmas=[-1.0]", "reward.region=left"],
+)  # fmt: skip
+def test_bad_overrides_are_refused_before_the_run_dir_exists(tmp_path, override):
+    """Measured before: these made the run dir (and preferences/meta.json) or ran with NaNs."""
+    run_dir = tmp_path / "run"
+    result = subprocess.run(
+        [sys.executable, str(REPO / "recipes" / "pebble_aug.py"), f"run_dir={run_dir}", override],
+        capture_output=True, text=True, cwd=tmp_path, timeout=300,
+    )  # fmt: skip
+    assert result.returncode != 0
+    key = override.split("=")[0]
+    assert key in result.stderr + result.stdout
+    assert not run_dir.exists()
 
 
 def test_resume_of_a_directory_without_a_run_writes_nothing(tmp_path):

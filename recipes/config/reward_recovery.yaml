@@ -27,6 +27,7 @@ teachers: [oracle]         # presets of SimulatedTeacher: oracle, mistake (eps_m
 segment: 25
 use_action: true           # r(s, a): MountainCar's true reward charges the action
 members: 3
+precision: auto            # the reward nets': auto (float32 without native bf16) | float32 | bfloat16
 lr: 3.0e-4
 epochs: 4                  # the cap; training stops past stop_accuracy (B-Pref)
 stop_accuracy: 0.97
