@@ -270,6 +270,20 @@ def main(cfg: DictConfig) -> None:
             item.load_state_dict(saved[name])
         set_rng_state(saved["rng"])
         print(f"resumed {run_dir} at frame {state.frames} ({len(buffer)} labels on disk)")
+        kept = round_.catch_up()
+        if kept:  # labels committed after the checkpoint: kept, counted, never asked again
+            print(f"{kept} labels committed after the checkpoint count towards the budget")
+            with reward_threads(cfg):
+                trainer.train(buffer)
+                _, state.reward_stats = relabel(
+                    rb,
+                    store,
+                    ensemble,
+                    pixels_key="pixels",
+                    normalise=cfg.reward.normalise,
+                    nonpositive=cfg.reward.nonpositive,
+                )
+            state.last_round = state.frames
     # written once the run is known to start (a refused resume leaves the old one)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -232,6 +233,27 @@ def test_bad_overrides_are_refused_before_the_run_dir_exists(tmp_path, override)
     key = override.split("=")[0]
     assert key in result.stderr + result.stdout
     assert not run_dir.exists()
+
+
+def test_a_resume_after_labels_outlived_their_checkpoint_asks_for_none_again(tmp_path):
+    """Killed between round 2's commit and the next checkpoint: the resume starts from the
+    checkpoint of round 1, the buffer already holds round 2's labels. Measured before: the
+    round was asked again (24 appends into a 16-label buffer, 8 committed labels evicted)."""
+    run_dir = run_recipe(tmp_path, "collector.total_frames=300", "checkpoint.interval=200")
+    before = PreferenceBuffer(run_dir / "preferences")
+    labels, observations = before.entry("label"), before.entry(("segments", "observation"))
+    assert before.state()["end"] == 16  # both rounds committed
+    # the kill: the checkpoint written after round 2 never happened
+    shutil.rmtree(run_dir / "checkpoint")
+    (run_dir / "checkpoint.old").rename(run_dir / "checkpoint")
+    (run_dir / "summary.yaml").unlink()
+    run_recipe(tmp_path, f"resume={run_dir}", "collector.total_frames=400")
+    after = PreferenceBuffer(run_dir / "preferences")
+    assert after.state()["end"] == 16  # no query asked again
+    assert torch.equal(after.entry("label"), labels)  # no committed label evicted
+    assert torch.equal(after.entry(("segments", "observation")), observations)
+    summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
+    assert summary["asked"] == summary["labels"] == 16 and summary["frames"] == 400
 
 
 def test_resume_of_a_directory_without_a_run_writes_nothing(tmp_path):

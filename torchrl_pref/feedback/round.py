@@ -101,6 +101,7 @@ class PreferenceRound:
         self.segment_length = segment_length
         self.features_key = features_key
         self.rounds = 0
+        self._restored_end: int | None = None  # the buffer's appends when the state was saved
 
     @property
     def ensemble(self):
@@ -166,8 +167,35 @@ class PreferenceRound:
         self.rounds += 1
         return RoundResult(queries=queries, metrics=metrics, recovered=recovered)
 
+    def catch_up(self) -> int:
+        """Count the labels committed after the state this round was restored from.
+
+        A run killed between a round's commit and the next checkpoint resumes from the
+        older checkpoint, while the preference buffer (committed label by label) holds
+        the newer labels. They are counted as asked and labelled, and as a round, so the
+        budget is what the buffer says and no query is asked twice (nor a committed label
+        evicted by a repeated round). Call once after :meth:`load_state_dict`.
+
+        Returns:
+            How many labels the buffer holds beyond the restored state (0 if none).
+        """
+        restored, self._restored_end = self._restored_end, None
+        if restored is None:
+            return 0
+        extra = self.buffer.state()["end"] - restored
+        if extra <= 0:
+            return 0
+        newest = self.buffer.entry("label")[-min(extra, len(self.buffer)) :]
+        self.teacher.counts.add(asked=extra, labelled=extra, equal=int((newest == 0.5).sum()))
+        self.rounds += 1
+        return extra
+
     def state_dict(self) -> dict:
-        state = {"rounds": self.rounds, "trainer": self.trainer.state_dict()}
+        state = {
+            "rounds": self.rounds,
+            "trainer": self.trainer.state_dict(),
+            "buffer_end": self.buffer.state()["end"],
+        }
         for name in ("first_selector", "selector"):
             generator = getattr(getattr(self, name), "generator", None)
             if generator is not None:
@@ -176,6 +204,7 @@ class PreferenceRound:
 
     def load_state_dict(self, state: dict) -> None:
         self.rounds = state["rounds"]
+        self._restored_end = state.get("buffer_end")  # absent in checkpoints before it
         self.trainer.load_state_dict(state["trainer"])
         for name in ("first_selector", "selector"):
             if f"{name}_generator" in state:
