@@ -42,6 +42,8 @@ RUN_COLUMNS = (
     "equal_labels",
     "wall_s",
     "cpu",
+    "cpu_capability",
+    "reward_precision",
 )
 _RUN_DIR = re.compile(r"(?P<arm>[a-z0-9]+(?:_[a-z0-9]+)*?)_(?P<teacher>[a-z]+)$")
 
@@ -73,6 +75,8 @@ def read_runs(root: Path, max_seed: int = 100) -> list[dict]:
                 "equal_labels": summary.get("equal_labels", last_logged(run_dir, "feedback/equal")),
                 "wall_s": summary.get("wall_s"),
                 "cpu": summary.get("cpu", ""),
+                "cpu_capability": summary.get("cpu_capability", ""),
+                "reward_precision": summary.get("reward_precision", ""),
                 "evaluations": read_evaluations(run_dir),
             }
         )
@@ -328,9 +332,15 @@ def markdown_tables(runs: list[dict], aggregates: list[dict]) -> str:
             f"{run['final_eval_return']:.1f} | {_cell(run['final_eval_success'], '{:.0%}')} | "
             f"{_cell(run['eval_return_after_pretraining'], '{:.1f}')} | "
             f"{_cell(run['heldout_accuracy'])} | {_cell(run['heldout_flag_accuracy'])} | "
-            f"{ties(run)} | {run['wall_s']:.0f} s | {run['cpu']} |"
+            f"{ties(run)} | {run['wall_s']:.0f} s | {run['cpu']} {_capability(run)}|"
         )
     return "\n".join(lines) + "\n"
+
+
+def _capability(run: dict) -> str:
+    """``(AVX2, float32) `` beside the CPU model, where the run wrote its kind."""
+    kind = [str(run[k]) for k in ("cpu_capability", "reward_precision") if run.get(k)]
+    return f"({', '.join(kind)}) " if kind else ""
 
 
 def write_csv(path: Path, rows: list[dict], columns=None) -> None:

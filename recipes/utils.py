@@ -736,7 +736,11 @@ def describe_run(summary: dict, cfg: DictConfig) -> str:
     """What a run reached, in plain words, beside what to compare it with."""
     final, after = summary["final_eval_return"], summary["eval_return_after_pretraining"]
     minutes = summary["wall_s"] / 60
-    lines = [f"Finished {summary['frames']} frames in {minutes:.1f} min on {summary['cpu']}."]
+    cpu = f"{summary['cpu']} ({summary.get('cpu_capability', '?')})"
+    lines = [
+        f"Finished {summary['frames']} frames in {minutes:.1f} min on {cpu}; reward nets in "
+        f"{summary.get('reward_precision', '?')}."
+    ]
     if final is not None:
         success = summary.get("final_eval_success")
         reached = "" if success is None else f", reaching the goal in {success:.0%} of them"
