@@ -4,7 +4,8 @@ What docs/recipe.md says of `make demo` (`--config-name demo`): 200 labels, its 
 after pre-training reported, the learned reward ranking flag-reaching segments first on
 held-out pairs, and, on a CPU model a documented sweep ran on, the very final eval that
 sweep lists for the seed. The runs here take the sweep's one thread for the reward nets
-(`reward.threads=1`; `make demo` alone gives them two, which sums floats in another order).
+(`reward.threads=1`; `make demo` alone gives them two, which may sum floats in another order:
+on the AMD EPYC (AVX2) of the documented sweep both gave seed 0's final eval bit for bit).
 Its time is a benchmark's matter (docs/recipe.md gives it per CPU kind), not a test's.
 """
 

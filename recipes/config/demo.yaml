@@ -7,8 +7,8 @@ defaults:
 
 # One torch thread for collection and SAC (two made its small MLPs slower), both cores for
 # the reward nets' convolutions (1.8x faster training on a 2-core AMD EPYC, AVX2). The
-# documented sweep (demo_study) runs two jobs at a time with one thread each: its seed 0 sums
-# the reward nets' floats in another order than `make demo`.
+# documented sweep (demo_study) runs two jobs at a time with one thread each; on that CPU its
+# seed 0 gave `make demo`'s final eval bit for bit (93.8427864074707), which other CPUs need not.
 threads: 1
 
 env:
