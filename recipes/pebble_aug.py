@@ -124,6 +124,18 @@ def heldout_scores(cfg, store, ensemble, round_index: int) -> dict[str, float]:
     return {f"reward/heldout_{k}": v for k, v in scores.items() if not math.isnan(v)}
 
 
+def relabel_replay_buffer(cfg, rb, store, ensemble) -> tuple[float, tuple[float, float]]:
+    """``torchrl_pref.relabel`` of the SAC buffer with the run's normalisation: seconds, stats."""
+    return relabel(
+        rb,
+        store,
+        ensemble,
+        pixels_key="pixels",
+        normalise=cfg.reward.normalise,
+        nonpositive=cfg.reward.nonpositive,
+    )
+
+
 def save_query_clips(cfg, queries, round_index: int, logger) -> list[Path]:
     """The round's first ``logger.query_videos`` queries as side-by-side mp4 clips.
 
@@ -275,14 +287,7 @@ def main(cfg: DictConfig) -> None:
             print(f"{kept} labels committed after the checkpoint count towards the budget")
             with reward_threads(cfg):
                 trainer.train(buffer)
-                _, state.reward_stats = relabel(
-                    rb,
-                    store,
-                    ensemble,
-                    pixels_key="pixels",
-                    normalise=cfg.reward.normalise,
-                    nonpositive=cfg.reward.nonpositive,
-                )
+                _, state.reward_stats = relabel_replay_buffer(cfg, rb, store, ensemble)
             state.last_round = state.frames
     # written once the run is known to start (a refused resume leaves the old one)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
@@ -365,14 +370,7 @@ def main(cfg: DictConfig) -> None:
                 if len(buffer):
                     state.reward_heldout = heldout_scores(cfg, store, ensemble, round_.rounds)
                     metrics.update(state.reward_heldout)
-                    seconds, state.reward_stats = relabel(
-                        rb,
-                        store,
-                        ensemble,
-                        pixels_key="pixels",
-                        normalise=cfg.reward.normalise,
-                        nonpositive=cfg.reward.nonpositive,
-                    )
+                    seconds, state.reward_stats = relabel_replay_buffer(cfg, rb, store, ensemble)
                     metrics["time/relabel"] = seconds
                 state.last_round = frames
             teacher.set_budget(teacher.counts.asked, cfg.pebble.max_feedback)

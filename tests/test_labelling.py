@@ -208,6 +208,17 @@ def test_undo_only_takes_back_this_browser_s_answers(setup):
     assert cookie and cookie not in db.export("csv") + db.export("jsonl")  # kept hashed
 
 
+def assert_a_real_labeller_gets_every_query(app, queries):
+    real = TestClient(app, base_url="http://localhost")
+    seen = set()
+    for _ in queries:
+        query = real.get("/api/next", params={"annotator": "ada"}).json()["query"]
+        assert query is not None
+        seen.add(query["id"])
+        assert answer(real, query["id"], "right").status_code == 200
+    assert seen == {q.id for q in queries}
+
+
 def test_made_up_names_and_sessions_cannot_hold_every_query(setup):
     """Measured before: 66 /api/next calls with made-up names blocked a labeller for 300 s."""
     db, archive, client = setup
@@ -217,14 +228,7 @@ def test_made_up_names_and_sessions_cannot_hold_every_query(setup):
     for i in range(66):  # new cookie-less sessions that never answer hold nothing firmly
         fresh = TestClient(make_app(db, archive), base_url="http://localhost")
         fresh.get("/api/next", params={"annotator": f"ghost{i}"})
-    real = TestClient(make_app(db, archive), base_url="http://localhost")
-    seen = set()
-    for _ in range(3):
-        query = real.get("/api/next", params={"annotator": "ada"}).json()["query"]
-        assert query is not None
-        seen.add(query["id"])
-        assert answer(real, query["id"], "right").status_code == 200
-    assert seen == {q.id for q in queries}
+    assert_a_real_labeller_gets_every_query(make_app(db, archive), queries)
 
 
 def test_sessions_that_answer_and_undo_hold_no_query_from_others(setup):
@@ -237,14 +241,7 @@ def test_sessions_that_answer_and_undo_hold_no_query_from_others(setup):
         shown = bot.get("/api/next", params={"annotator": f"bot{i}"}).json()["query"]
         assert answer(bot, shown["id"], annotator=f"bot{i}").status_code == 200
         assert bot.post("/api/undo", json={"annotator": f"bot{i}"}).status_code == 200
-    real = TestClient(app, base_url="http://localhost")
-    seen = set()
-    for _ in range(3):
-        query = real.get("/api/next", params={"annotator": "ada"}).json()["query"]
-        assert query is not None
-        seen.add(query["id"])
-        assert answer(real, query["id"], "right").status_code == 200
-    assert seen == {q.id for q in queries}
+    assert_a_real_labeller_gets_every_query(app, queries)
 
 
 @pytest.mark.parametrize(
