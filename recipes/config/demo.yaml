@@ -1,6 +1,6 @@
 # The CPU demo: PEBBLE + augmentation on MountainCar from a pixel reward model, a state
 # policy, 200 simulated labels. A run alone on 2 CPU cores: 5.0 min on an Intel Xeon with AMX
-# (299.5 s), 6.9-8.8 min on an AMD EPYC with AVX2 only (docs/recipe.md, per CPU kind).
+# (299.5 s), 7.1-8.8 min on an AMD EPYC with AVX2 only (docs/recipe.md, per CPU kind).
 #   python recipes/pebble_aug.py --config-name demo [teacher=human] [reward.augment=false]
 defaults:
   - pebble_aug
