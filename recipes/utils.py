@@ -175,6 +175,7 @@ def validate_config(cfg: DictConfig) -> None:
         ("pebble.selector", SELECTORS),
         ("reward.region", REGIONS),
         ("reward.sampling", SAMPLINGS),
+        ("reward.precision", PRECISIONS),
         ("policy.obs", ("state", "pixels")),
         ("logger.backend", ("csv", "wandb", "tensorboard", "none")),
         ("teacher.kind", ("simulated", "human")),
@@ -218,10 +219,6 @@ def validate_config(cfg: DictConfig) -> None:
         raise ValueError(
             f"collector.frames_per_batch={cfg.collector.frames_per_batch} must be a multiple of "
             f"collector.num_workers={workers} (each env steps the same number of times)."
-        )
-    if cfg.reward.precision not in PRECISIONS:
-        raise ValueError(
-            f"reward.precision must be one of {list(PRECISIONS)}, got {cfg.reward.precision!r}."
         )
     for key in ("threads", "reward.threads"):
         threads = OmegaConf.select(cfg, key)

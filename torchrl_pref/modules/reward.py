@@ -205,15 +205,16 @@ class RewardEnsemble(nn.Module):
             >>> RewardEnsemble((1, 36, 36)).compute_precision() in ("float32", "bfloat16")
             True
         """
+        if self.precision != "auto":  # every forward asks: no work where nothing is to pick
+            return self.precision
         if device is None:
             device = next(self.parameters()).device
-        member = self.members[0]
         extra = (torch.zeros(64, self.action_dim),) if self.action_dim else ()
         return resolve_precision(
             self.precision,
             device,
             measure=lambda: measure_precisions(
-                member, self.frame_shape, extra, device, channels_last=self.channels_last
+                self.members[0], self.frame_shape, extra, device, channels_last=self.channels_last
             ),
             key=(self.frame_shape, self.action_dim, self.encoder, self.channels_last),
         )
