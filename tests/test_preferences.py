@@ -279,9 +279,9 @@ def test_damaged_tensordict_metadata_or_checksums_are_named(tmp_path):
         PreferenceBuffer(tmp_path)
     (tmp_path / "checksums").write_bytes(b"\0" * 4 * 16)  # right size, wrong sums: later
     meta = tmp_path / "data" / "meta.json"
-    garbage = b"{" * meta.stat().st_size  # same size: only the parse can tell
+    garbage = b"{" * meta.stat().st_size  # same size: the digest tells
     meta.write_bytes(garbage)
-    with pytest.raises(IntegrityError, match="cannot be read as the buffer's data files"):
+    with pytest.raises(IntegrityError, match=r"data/meta\.json differs from what was written"):
         PreferenceBuffer(tmp_path)
     meta.write_text("{}")
     with pytest.raises(IntegrityError, match=r"data/meta\.json has 2 bytes"):

@@ -77,6 +77,31 @@ def write_manifest(directory: str | os.PathLike) -> Path:
     return manifest
 
 
+def read_json(path: str | os.PathLike) -> object:
+    """The JSON in ``path``, or an :class:`IntegrityError` naming the file.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> path = Path(tempfile.mkdtemp()) / "config.json"
+        >>> _ = path.write_text('{"domain": "toy"}')
+        >>> read_json(path)
+        {'domain': 'toy'}
+        >>> _ = path.write_text('{"domain": "to')
+        >>> read_json(path)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_pref.integrity.IntegrityError: .../config.json is not valid JSON (...).
+    """
+    path = Path(path)
+    try:
+        return json.loads(path.read_bytes().decode("utf-8"))
+    except FileNotFoundError as err:
+        raise IntegrityError(f"{path} is missing.") from err
+    except (OSError, ValueError) as err:  # a directory, unreadable bytes, broken JSON
+        raise IntegrityError(f"{path} is not valid JSON ({err}).") from err
+
+
 def refuse_symlinks(path: str | os.PathLike, root: str | os.PathLike) -> Path:
     """``path`` if neither it nor a directory between it and ``root`` is a symlink.
 
@@ -134,7 +159,11 @@ def verify_manifest(directory: str | os.PathLike) -> None:
     except (ValueError, KeyError, TypeError, AttributeError) as err:
         raise IntegrityError(f"{manifest} is not a valid manifest ({err}).") from err
     for name, size, digest in entries:
+        if Path(name).is_absolute() or ".." in Path(name).parts:
+            raise IntegrityError(f"{manifest} lists {name!r}, which is not inside {directory}.")
         path = directory / name
+        if path.is_symlink():
+            raise IntegrityError(f"{path} is a symbolic link; the manifest lists a file.")
         if not path.is_file():
             raise IntegrityError(f"{path} is missing; the manifest lists it.")
         if path.stat().st_size != size:

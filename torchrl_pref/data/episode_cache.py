@@ -9,9 +9,11 @@ keeps every episode it finished and the next run collects only the rest.
 Layout: ``directory/config.json`` (what the episodes are: domain, frame size,
 behaviours, ...; a cache opened with another config is refused, naming the key),
 ``directory/<index:06d>/`` one episode (``TensorDict.memmap``: raw tensors + JSON
-metadata, no pickle) and ``directory/<index:06d>/info.json`` (behaviour, steps,
-return). An episode directory is written under a temporary name and renamed when
-complete, so a crash leaves whole episodes or none.
+metadata, no pickle), ``directory/<index:06d>/info.json`` (behaviour, steps,
+return) and ``directory/<index:06d>/manifest.json`` (size and SHA-256 of each file,
+checked before the episode is first read). An episode directory is written under a
+temporary name and renamed when complete, so a crash leaves whole episodes or none.
+The cache directory may itself be a link (a data disk); links inside it are refused.
 """
 
 from __future__ import annotations
@@ -19,13 +21,21 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from torchrl_pref.integrity import IntegrityError
+from torchrl_pref.integrity import (
+    MANIFEST,
+    IntegrityError,
+    read_json,
+    refuse_symlinks,
+    verify_manifest,
+    write_manifest,
+)
 
 _PARTIAL = ".partial-"
 
@@ -94,9 +104,9 @@ class EpisodeCache:
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.config = dict(config or {})
-        path = self.directory / "config.json"
+        path = refuse_symlinks(self.directory / "config.json", self.directory)
         if path.exists():
-            stored = json.loads(path.read_text())
+            stored = read_json(path)
             wanted = json.loads(json.dumps(self.config))  # as JSON reads it back (tuples: lists)
             if stored != wanted:
                 diffs = [
@@ -113,7 +123,7 @@ class EpisodeCache:
             tmp.write_text(json.dumps(self.config, indent=1, sort_keys=True))
             os.replace(tmp, path)
         for leftover in self.directory.glob(f"{_PARTIAL}*"):  # a crash mid-episode
-            shutil.rmtree(leftover)
+            shutil.rmtree(refuse_symlinks(leftover, self.directory))
         self._names = sorted(p.name for p in self.directory.iterdir() if p.name.isdigit())
         expected = [f"{i:06d}" for i in range(len(self._names))]
         if self._names != expected:
@@ -121,9 +131,10 @@ class EpisodeCache:
                 f"The episode cache {self.directory} has a gap: episodes {self._names[:5]}... "
                 f"are not numbered 0..{len(self._names) - 1}."
             )
-        self.infos = [
-            json.loads((self.directory / n / "info.json").read_text()) for n in self._names
-        ]
+        for name in self._names:
+            refuse_symlinks(self.directory / name / "info.json", self.directory)
+        self.infos = [read_json(self.directory / n / "info.json") for n in self._names]
+        self._verified: set[int] = set()
 
     def __len__(self) -> int:
         return len(self._names)
@@ -154,19 +165,35 @@ class EpisodeCache:
         if "goal" in episode:
             info["goal"] = bool(episode["goal"].any())
         (partial / "info.json").write_text(json.dumps(info))
+        write_manifest(partial)
         os.replace(partial, self.directory / name)
+        self._verified.add(len(self._names))
         self._names.append(name)
         self.infos.append(info)
 
     def __getitem__(self, index: int) -> TensorDict:
         """Episode ``index``, memory-mapped (read without copying the frames)."""
         path = self.directory / self._names[index]
+        if index not in self._verified:
+            self._verify(path)
+            self._verified.add(index)
         try:  # an episode holds tensors only: a pickled entry is refused, never unpickled
             return TensorDict.load_memmap(path, allow_pickle=False)
         except Exception as err:
             raise IntegrityError(
                 f"{path} cannot be read as a cached episode ({type(err).__name__}: {err})."
             ) from err
+
+    def _verify(self, path: Path) -> None:
+        # Before mapping: a truncated memmap would be read (and regrown) as zeros.
+        for child in path.rglob("*"):
+            refuse_symlinks(child, self.directory)
+        if not (path / MANIFEST).exists():  # cached by an older version: trusted once
+            warnings.warn(
+                f"{path} has no {MANIFEST} (an older version's); recording one.", stacklevel=3
+            )
+            write_manifest(path)
+        verify_manifest(path)
 
     def episodes(self) -> list[TensorDict]:
         return [self[i] for i in range(len(self))]

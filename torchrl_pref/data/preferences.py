@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorStorage
 
-from torchrl_pref.integrity import IntegrityError, pair_checksums
+from torchrl_pref.integrity import IntegrityError, file_digest, pair_checksums
 
 _META = "meta.json"
 _DATA = "data"
@@ -120,6 +120,7 @@ class PreferenceBuffer:
         self._storage: TensorStorage | None = None
         self._data_id: str | None = None
         self._files: dict[str, int] = {}  # data file -> size, as allocated
+        self._digests: dict[str, str] = {}  # tensordict's metadata file -> SHA-256
         self._start = self._end = 0
         if not (self.directory / _META).exists():
             if not _is_count(capacity) or capacity < 1:
@@ -207,6 +208,7 @@ class PreferenceBuffer:
         self.num_slots = meta["slots"]
         if self._end > 0 and meta["data"] != self._data_id:
             self._files = meta.get("files", {})
+            self._digests = meta.get("digests", {})
             self._storage = TensorStorage(self._load_data(), max_size=self.num_slots)
             self._data_id = meta["data"]
 
@@ -219,6 +221,13 @@ class PreferenceBuffer:
             if path.stat().st_size != size:
                 raise IntegrityError(
                     f"{path} has {path.stat().st_size} bytes, {size} were written."
+                )
+        # tensordict's metadata gives each file its shape: an edited shape maps the same
+        # bytes as other pairs (or grows the file), which sizes alone would not show
+        for name, digest in self._digests.items():
+            if file_digest(self.directory / name) != digest:
+                raise IntegrityError(
+                    f"{self.directory / name} differs from what was written (SHA-256 mismatch)."
                 )
 
     def _load_data(self) -> TensorDictBase:
@@ -249,6 +258,7 @@ class PreferenceBuffer:
         }
         if self._data_id is not None:
             meta["data"], meta["files"] = self._data_id, self._files
+            meta["digests"] = self._digests
         tmp = self.directory / (_META + ".tmp")
         with open(tmp, "w") as f:
             json.dump(meta, f)
@@ -274,6 +284,10 @@ class PreferenceBuffer:
             path.relative_to(self.directory).as_posix(): path.stat().st_size
             for path in [*sorted((self.directory / _DATA).rglob("*")), self.directory / _CHECKSUMS]
             if path.is_file()
+        }
+        self._digests = {
+            path.relative_to(self.directory).as_posix(): file_digest(path)
+            for path in sorted((self.directory / _DATA).rglob("*.json"))
         }
 
     def _sync_data(self) -> None:

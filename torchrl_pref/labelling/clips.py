@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import os
 import threading
+import warnings
 from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_pref.integrity import IntegrityError, file_digest, read_json, refuse_symlinks
 from torchrl_pref.video import write_query_clip
 
 
@@ -16,6 +19,8 @@ class QueryArchive:
     """Each round's query pairs saved whole, and an mp4 clip per query made when first asked.
 
     Paths come from the integer round and query ids only, never from request text.
+    Each round's file has a digest beside it (``round_XXXXX.json``: size and SHA-256),
+    checked before it is read; links inside ``root`` are refused.
 
     Args:
         root: directory holding ``round_XXXXX.pt`` and ``clips/``.
@@ -35,10 +40,14 @@ class QueryArchive:
     def __init__(self, root: str | Path, fps: int = 15, scale: int = 4) -> None:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
-        (self.root / "clips").mkdir(exist_ok=True)
+        refuse_symlinks(self.root / "clips", self.root).mkdir(exist_ok=True)
         self.fps, self.scale = fps, scale
         self._lock = threading.Lock()
         self._cache: dict[int, TensorDictBase] = {}
+
+    def rounds(self) -> list[int]:
+        """The rounds whose queries are archived."""
+        return sorted(int(p.stem[len("round_") :]) for p in self.root.glob("round_*.pt"))
 
     def _round_path(self, round_index: int) -> Path:
         return self.root / f"round_{int(round_index):05d}.pt"
@@ -52,22 +61,51 @@ class QueryArchive:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+        self._write_digest(path)
+
+    def _write_digest(self, path: Path) -> None:
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps({"size": path.stat().st_size, "sha256": file_digest(path)}))
+        os.replace(tmp, path.with_suffix(".json"))
+
+    def _verify(self, path: Path) -> None:
+        refuse_symlinks(path, self.root)
+        digest_path = refuse_symlinks(path.with_suffix(".json"), self.root)
+        if not path.is_file():
+            raise IntegrityError(f"{path} is missing: the round's queries cannot be shown.")
+        if not digest_path.exists():  # archived by an older version: trusted once
+            warnings.warn(
+                f"{path} has no digest (an older version's); recording one.", stacklevel=3
+            )
+            self._write_digest(path)
+        digest = read_json(digest_path)
+        if not isinstance(digest, dict) or {"size", "sha256"} - digest.keys():
+            raise IntegrityError(f"{digest_path} is not a digest of {path.name}.")
+        if path.stat().st_size != digest["size"] or file_digest(path) != digest["sha256"]:
+            raise IntegrityError(f"{path} differs from what was written ({digest_path.name}).")
 
     def load_round(self, round_index: int) -> TensorDictBase:
         from tensordict import TensorDict
 
         if round_index not in self._cache:
-            state = torch.load(self._round_path(round_index), weights_only=True)
-            first = next(iter(state["segments"].values()))
-            pairs = TensorDict(state, batch_size=first.shape[:1])
-            # the segments keep their [B, 2, T] batch, as when they were saved
-            pairs["segments"] = TensorDict(state["segments"], batch_size=first.shape[:3])
+            path = self._round_path(round_index)
+            self._verify(path)
+            try:  # tensors only (weights_only): a pickle in the file is refused
+                state = torch.load(path, weights_only=True)
+                first = next(iter(state["segments"].values()))
+                pairs = TensorDict(state, batch_size=first.shape[:1])
+                # the segments keep their [B, 2, T] batch, as when they were saved
+                pairs["segments"] = TensorDict(state["segments"], batch_size=first.shape[:3])
+            except Exception as err:
+                raise IntegrityError(
+                    f"{path} cannot be read as a round of queries ({type(err).__name__}: {err})."
+                ) from err
             self._cache = {round_index: pairs}
         return self._cache[round_index]
 
     def clip(self, query_id: int, round_index: int, position: int) -> Path:
         """The query's side-by-side clip, rendered the first time it is asked for."""
-        path = self.root / "clips" / f"{int(query_id)}.mp4"
+        path = refuse_symlinks(self.root / "clips" / f"{int(query_id)}.mp4", self.root)
         with self._lock:
             if not path.exists():
                 pixels = self.load_round(round_index)["segments", "pixels"][int(position)]

@@ -13,6 +13,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from torchrl_pref.integrity import IntegrityError
+
 #: The answers a labeller can give and the label each one means (P[segment 1 preferred]).
 CHOICES: dict[str, float | None] = {"left": 0.0, "right": 1.0, "equal": 0.5, "skip": None}
 
@@ -157,13 +159,25 @@ class LabelDB:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.lease_s = lease_s
         self._lock = threading.Lock()
+        if self.path.is_symlink():
+            raise IntegrityError(f"{self.path} is a symbolic link: the answers stay in the run.")
         self._conn = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
-        self._conn.execute("PRAGMA journal_mode=WAL")
-        self._conn.execute("PRAGMA synchronous=FULL")
-        self._conn.execute("PRAGMA busy_timeout=10000")
-        self._conn.execute("PRAGMA foreign_keys=ON")
-        self._migrate()
-        self._conn.executescript(_SCHEMA)
+        try:
+            (check,) = self._conn.execute("PRAGMA quick_check").fetchone()
+            if check != "ok":
+                raise sqlite3.DatabaseError(check)
+            self._conn.execute("PRAGMA journal_mode=WAL")
+            self._conn.execute("PRAGMA synchronous=FULL")
+            self._conn.execute("PRAGMA busy_timeout=10000")
+            self._conn.execute("PRAGMA foreign_keys=ON")
+            self._migrate()
+            self._conn.executescript(_SCHEMA)
+        except sqlite3.Error as err:
+            self._conn.close()
+            raise IntegrityError(
+                f"{self.path} is not a readable label database ({err}); it holds the answers "
+                "given so far, so it is left as it is."
+            ) from err
 
     def _migrate(self) -> None:
         """Databases written before sessions: add the column, recreate the (transient) leases."""

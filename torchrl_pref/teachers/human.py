@@ -8,6 +8,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_pref.integrity import IntegrityError, refuse_symlinks
 from torchrl_pref.labelling.clips import QueryArchive
 from torchrl_pref.labelling.db import LabelDB
 from torchrl_pref.labelling.server import LabelServer
@@ -75,8 +76,20 @@ class HumanTeacher(Teacher):
         if answers_per_query < 1:
             raise ValueError(f"answers_per_query must be >= 1, got {answers_per_query}.")
         self.root = Path(root)
-        self.db = LabelDB(self.root / "labels.sqlite")
-        self.archive = QueryArchive(self.root / "queries")
+        if self.root.is_symlink():
+            raise IntegrityError(
+                f"{self.root} is a symbolic link: the labelling writes only in a directory of "
+                "its own."
+            )
+        database = self.root / "labels.sqlite"
+        if not database.exists() and any(self.root.glob("queries/round_*.pt")):
+            raise IntegrityError(
+                f"{database} is missing but {self.root / 'queries'} holds published rounds: "
+                "their answers would be asked for again. Restore the file, or start the run "
+                "in a new directory."
+            )
+        self.db = LabelDB(database)
+        self.archive = QueryArchive(refuse_symlinks(self.root / "queries", self.root))
         self.timeout_s, self.answers_per_query, self.poll_s = timeout_s, answers_per_query, poll_s
         self.segment_id_key = segment_id_key
         self.counts = FeedbackCounts()

@@ -1,0 +1,287 @@
+"""A hostile run directory: every file the package reads from a run, damaged five ways.
+
+A run directory (checkpoints and their stores, the preference buffer, the labelling
+database and query archive, an episode cache) is built once with the package's own
+writers. Then, for every file and directory in it, one at a time: truncated, one byte
+flipped, replaced by a pickle that would create a marker file, replaced by a symlink
+to a directory outside the run, moved outside and linked back (the bytes intact),
+deleted. Each damaged copy is opened as a resume opens
+it (and written once more, as the next checkpoint writes and prunes). Every case must
+leave no marker, change nothing outside the run (hashed), and give either what was
+saved (the newest or the previous checkpoint: a verified fallback) or an error that
+names the damaged file.
+"""
+
+from __future__ import annotations
+
+import atexit
+import hashlib
+import os
+import pickle
+import shutil
+import tempfile
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_pref import EpisodeCache, PreferenceBuffer, TrajectoryStore
+from torchrl_pref.checkpoints import RunCheckpoints
+from torchrl_pref.labelling.clips import QueryArchive
+from torchrl_pref.labelling.db import LabelDB
+
+# a fallback to the previous checkpoint warns, as it should: the outcome is what is checked
+pytestmark = pytest.mark.filterwarnings("ignore:not resuming from:UserWarning")
+
+CAPACITY = 32
+FRAME = (1, 8, 8)
+MARKER = "pwned"
+
+
+def steps(first: int, n: int) -> TensorDict:
+    ids = torch.arange(first, first + n)
+    return TensorDict(
+        {
+            "pixels": (ids % 251).to(torch.uint8).view(-1, 1, 1, 1).expand(-1, *FRAME).clone(),
+            "observation": ids.float().unsqueeze(-1),
+            "is_init": (ids % 5 == 0).unsqueeze(-1),
+            ("next", "reward"): ids.float().unsqueeze(-1) / 10,
+        },
+        batch_size=[n],
+    )
+
+
+def stores() -> tuple[TensorDictReplayBuffer, TrajectoryStore]:
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(CAPACITY)), TrajectoryStore(CAPACITY)
+
+
+def extend(rb, store, first: int, n: int) -> None:
+    data = steps(first, n)
+    store.extend(data.select("pixels", "is_init"))
+    rb.extend(data.select("observation", ("next", "reward")))
+
+
+def pairs(first: int, n: int) -> TensorDict:
+    seq = torch.arange(first, first + n)
+    pixels = (seq.view(n, 1, 1, 1, 1, 1) % 251).expand(n, 2, 3, *FRAME).to(torch.uint8)
+    return TensorDict(
+        segments=TensorDict(pixels=pixels.clone(), batch_size=[n, 2, 3]),
+        label=(seq % 3).float() / 2,
+        batch_size=[n],
+    )
+
+
+def build_run(run: Path) -> None:
+    """A run as the package writes it: two checkpoints, labels, a human round, episodes."""
+    rb, store = stores()
+    checkpoints = RunCheckpoints(run, capacity=CAPACITY)
+    for frames in (20, 45):  # the second wraps the rings; checkpoint.old holds the first
+        extend(rb, store, rb.write_count, frames - rb.write_count)
+        checkpoints.save({"frames": torch.tensor(frames)}, rb, store)
+    PreferenceBuffer(run / "preferences", capacity=8).extend(pairs(0, 5))
+    db = LabelDB(run / "human" / "labels.sqlite")
+    db.publish(round_index=0, segment_ids=[(0, 10), (5, 15)], length=3)
+    db.answer(db.next_query("ada").id, "ada", "left")
+    db.close()
+    QueryArchive(run / "human" / "queries").save_round(0, pairs(0, 2).select("segments"))
+    cache = EpisodeCache(run / "episodes", {"domain": "toy"})
+    for first in (0, 4):
+        episode = TensorDict(true_reward=torch.arange(first, first + 4.0), batch_size=[4])
+        cache.append(episode, behaviour="random")
+
+
+def open_checkpoints(run: Path):
+    rb, store = stores()
+    checkpoints = RunCheckpoints(run, capacity=CAPACITY)
+    state = checkpoints.load(rb, store)
+    frames = int(state["frames"])
+    seen = rb[:]["observation"].squeeze(-1)
+    # what a resume writes next: one more checkpoint, which prunes the stores' segments
+    extend(rb, store, frames, 3)
+    checkpoints.save({"frames": torch.tensor(frames + 3)}, rb, store)
+    return frames, seen.tolist(), store.storage.get(torch.arange(len(store)))["pixels"].sum().item()
+
+
+def open_preferences(run: Path):
+    buffer = PreferenceBuffer(run / "preferences")
+    return len(buffer), buffer[:]["label"].tolist(), buffer[:]["segments", "pixels"].sum().item()
+
+
+def open_human(run: Path):
+    from torchrl_pref import HumanTeacher
+
+    teacher = HumanTeacher(run / "human", serve=False)
+    try:
+        pixels = teacher.archive.load_round(0)["segments", "pixels"].sum().item()
+        return teacher.db.round_labels(0), pixels
+    finally:
+        teacher.close()
+
+
+def open_episodes(run: Path):
+    cache = EpisodeCache(run / "episodes", {"domain": "toy"})
+    return [episode["true_reward"].tolist() for episode in cache.episodes()]
+
+
+READERS = {
+    "checkpoint": open_checkpoints,
+    "preferences": open_preferences,
+    "human": open_human,
+    "episodes": open_episodes,
+}
+
+
+def reader_of(relative: Path) -> str:
+    top = relative.parts[0]
+    if top in ("checkpoint", "checkpoint.old", "stores"):
+        return "checkpoint"
+    return top
+
+
+def digest(root: Path, skip: Path) -> str:
+    """Names, link targets and bytes of everything under ``root`` except ``skip``."""
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*")):
+        if path == skip or skip in path.parents:
+            continue
+        h.update(str(path.relative_to(root)).encode())
+        if path.is_symlink():
+            h.update(os.readlink(path).encode())
+        elif path.is_file():
+            h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+class Payload:
+    """Unpickling it creates the marker file."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
+def damage(path: Path, how: str, outside: Path, marker: Path) -> None:
+    if how == "truncated":
+        if path.is_dir():
+            for child in path.iterdir():
+                if child.is_dir() and not child.is_symlink():
+                    shutil.rmtree(child)
+                else:
+                    child.unlink()
+        else:
+            os.truncate(path, path.stat().st_size // 2)
+    elif how == "flipped":
+        if path.is_dir():
+            (path / "other.pickle").write_bytes(pickle.dumps(Payload(marker)))
+        else:
+            data = bytearray(path.read_bytes())
+            if not data:
+                data = bytearray(b"\0")
+            data[len(data) // 2] ^= 0x01
+            path.write_bytes(bytes(data))
+    elif how == "pickle":
+        if path.is_dir():
+            shutil.rmtree(path)
+            path.mkdir()
+            (path / "other.pickle").write_bytes(pickle.dumps(Payload(marker)))
+            (path / "meta.json").write_bytes(pickle.dumps(Payload(marker)))
+        else:
+            path.write_bytes(pickle.dumps({"frames": Payload(marker)}))
+    elif how == "symlink":
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+        path.symlink_to(outside, target_is_directory=True)
+    elif how == "relinked":  # the run's own bytes, moved outside and linked back
+        moved = outside / "moved"
+        shutil.move(path, moved)
+        path.symlink_to(moved, target_is_directory=moved.is_dir())
+    elif how == "deleted":
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+    else:
+        raise AssertionError(how)
+
+
+DAMAGES = ("truncated", "flipped", "pickle", "symlink", "relinked", "deleted")
+
+
+def without_transient_files(run: Path) -> None:
+    """SQLite's WAL and shared-memory files come and go with connections: not part of a run."""
+    for extra in (run / "human").glob("labels.sqlite-*"):
+        extra.unlink()
+
+
+# Built once at collection: the segments' names carry a random suffix, so the cases
+# (one per path) must come from the very run the tests damage copies of.
+TEMPLATE = Path(tempfile.mkdtemp(prefix="torchrl_pref-hostile-")) / "run"
+atexit.register(shutil.rmtree, TEMPLATE.parent, ignore_errors=True)
+build_run(TEMPLATE)
+without_transient_files(TEMPLATE)
+# The cache's own directory, like a run's, may be a link (a data disk): not a case.
+CASES = [
+    (str(p.relative_to(TEMPLATE)), how)
+    for p in sorted(TEMPLATE.rglob("*"))
+    for how in DAMAGES
+    if not (p.relative_to(TEMPLATE).as_posix() == "episodes" and how in ("symlink", "relinked"))
+]
+
+
+@pytest.fixture(scope="module")
+def template(tmp_path_factory):
+    """The saved run, what each reader gets from it, and what a fallback gets."""
+    probe = tmp_path_factory.mktemp("probe") / "run"
+    shutil.copytree(TEMPLATE, probe, symlinks=True)
+    clean = {name: read(probe) for name, read in READERS.items()}
+    shutil.rmtree(probe)
+    shutil.copytree(TEMPLATE, probe, symlinks=True)
+    shutil.rmtree(probe / "checkpoint")
+    previous = open_checkpoints(probe)
+    yield TEMPLATE, clean, previous
+    shutil.rmtree(TEMPLATE.parent, ignore_errors=True)
+
+
+def names(relative: Path) -> list[str]:
+    """What an error about ``relative`` may name: the file, or a directory holding it."""
+    return [relative.name, *(p.name for p in relative.parents if p.name)]
+
+
+@pytest.mark.parametrize(("relative", "how"), CASES, ids=[f"{r}:{h}" for r, h in CASES])
+def test_a_damaged_run_file_gives_what_was_saved_or_an_error_naming_it(
+    template, tmp_path, relative, how
+):
+    source, clean, previous = template
+    root = tmp_path
+    run, outside = root / "run", root / "outside"
+    shutil.copytree(source, run, symlinks=True)
+    outside.mkdir()
+    (outside / "keep.txt").write_text("not the run's")
+    (outside / "000000000000-000000000020-00000000").mkdir()  # named like a segment
+    marker = root / MARKER
+    relative = Path(relative)
+    damage(run / relative, how, outside, marker)
+    before = digest(root, skip=run)
+    outcomes = {}
+    for name, read in READERS.items():
+        try:
+            outcomes[name] = read(run)
+        except Exception as err:  # the message is what is checked
+            outcomes[name] = err
+    assert not marker.exists(), "a file of the run ran code"
+    assert digest(root, skip=run) == before, "something outside the run changed"
+    damaged = reader_of(relative)
+    for name, outcome in outcomes.items():
+        if name != damaged:
+            assert not isinstance(outcome, Exception), f"{name} failed: {outcome!r}"
+            assert outcome == clean[name], name
+        elif isinstance(outcome, Exception):
+            message = str(outcome)
+            assert any(n in message for n in names(relative)), (
+                f"{type(outcome).__name__} does not name {relative}: {message}"
+            )
+        else:
+            # the previous checkpoint, whole; a cache that lost its last episodes renders them again
+            fallback = name == "checkpoint" and outcome == previous
+            shorter = name == "episodes" and outcome == clean[name][: len(outcome)]
+            assert outcome == clean[name] or fallback or shorter, outcome
