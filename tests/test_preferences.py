@@ -301,6 +301,25 @@ def test_a_buffer_written_before_checksums_gets_them_once(tmp_path):
     assert len(PreferenceBuffer(tmp_path)) == 5  # verified against the recorded sums
 
 
+@pytest.mark.parametrize("verify", [True, False])
+def test_a_0_1_0_buffer_with_a_truncated_file_is_named_before_it_is_mapped(tmp_path, verify):
+    """Measured before: the pixels read as zeros, the file regrew on disk, and the legacy
+    migration recorded checksums over the zeros."""
+    PreferenceBuffer(tmp_path, capacity=8, spare=1).extend(make_pairs(0, 5))
+    meta = json.loads((tmp_path / "meta.json").read_text())
+    (tmp_path / "meta.json").write_text(
+        json.dumps({k: meta[k] for k in ("capacity", "start", "end")})
+    )
+    (tmp_path / "checksums").unlink()
+    pixels = tmp_path / "data" / "segments" / "pixels.memmap"
+    size = pixels.stat().st_size
+    os.truncate(pixels, size // 2)
+    with pytest.raises(IntegrityError, match=rf"pixels\.memmap has {size // 2} bytes, {size}"):
+        PreferenceBuffer(tmp_path, verify=verify)
+    assert pixels.stat().st_size == size // 2  # not regrown
+    assert not (tmp_path / "checksums").exists()  # no sums over zeros
+
+
 @pytest.mark.parametrize("spare", [1, 2, 3, 8])
 def test_appends_wrap_and_evict_with_any_number_of_spare_slots(tmp_path, spare):
     buffer = PreferenceBuffer(tmp_path, capacity=4, spare=spare)

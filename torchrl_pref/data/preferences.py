@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import json
+import math
 import os
 import shutil
 import time
@@ -18,7 +19,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorStorage
 
-from torchrl_pref.integrity import IntegrityError, file_digest, pair_checksums
+from torchrl_pref.integrity import IntegrityError, file_digest, pair_checksums, read_json
 
 _META = "meta.json"
 _DATA = "data"
@@ -212,9 +213,27 @@ class PreferenceBuffer:
             self._storage = TensorStorage(self._load_data(), max_size=self.num_slots)
             self._data_id = meta["data"]
 
+    def _legacy_sizes(self) -> dict[str, int]:
+        """Each data file's size as tensordict's metadata implies it (0.1.0 kept no sizes)."""
+        sizes = {}
+        for meta_path in sorted((self.directory / _DATA).rglob("meta.json")):
+            meta = read_json(meta_path)
+            entries = meta.items() if isinstance(meta, dict) else ()
+            for key, leaf in entries:
+                if not (isinstance(leaf, dict) and "dtype" in leaf and "shape" in leaf):
+                    continue
+                try:
+                    dtype = getattr(torch, str(leaf["dtype"]).removeprefix("torch."))
+                    size = math.prod(int(d) for d in leaf["shape"]) * dtype.itemsize
+                except (AttributeError, TypeError, ValueError) as err:
+                    raise IntegrityError(f"{meta_path}: {key!r} has no valid shape/dtype.") from err
+                path = (meta_path.parent / f"{key}.memmap").relative_to(self.directory)
+                sizes[path.as_posix()] = size
+        return sizes
+
     def _check_sizes(self) -> None:
         # Before anything maps the files: mapping a truncated file grows it with zeros.
-        for name, size in self._files.items():
+        for name, size in (self._files or self._legacy_sizes()).items():
             path = self.directory / name
             if not path.is_file():
                 raise IntegrityError(f"{path} is missing; the buffer's {_META} lists it.")
