@@ -24,9 +24,10 @@ nav:
       - Objectives: api/objectives.md
       - Data: api/data.md
       - Teachers: api/teachers.md
-      - Query selection and exploration: api/queries.md
+      - The preference round: api/feedback.md
       - Environments: api/envs.md
       - Labelling: api/labelling.md
+      - Study tooling: api/studies.md
 plugins:
   - search
   - mkdocstrings:

@@ -38,7 +38,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage
 
 from torchrl_pref import RingCheckpointer
-from torchrl_pref.integrity import write_manifest
+from torchrl_pref.data.integrity import write_manifest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 from utils import cpu_model  # the recipe's: every timing names its CPU alike

@@ -27,6 +27,7 @@ from omegaconf import OmegaConf
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_pref import ensemble_rewards
+from torchrl_pref.data.steps import segment_steps, transitions
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "recipes"))
@@ -41,8 +42,6 @@ from utils import (  # noqa: E402
     make_sac_agent,
     make_sac_optimizer,
     make_trajectory_store,
-    segment_steps,
-    transitions,
 )
 
 

@@ -4,7 +4,7 @@ Run: ``make bench-render`` (``python benchmarks/render.py --csv docs/data/render
 
 Side by side in one process, one torch thread, random actions: ``make_env("mountaincar",
 size, grayscale=True)`` with ``fast_render=False`` (pygame draws 400x600, OpenCV shrinks
-it) and ``fast_render=True`` (``torchrl_pref.mountaincar_render`` draws at ``size``),
+it) and ``fast_render=True`` (``torchrl_pref.envs.mountaincar_render`` draws at ``size``),
 and the state-only env (``pixels=False``: what no frame costs). Also the two renderers'
 frames at the same states: mean and largest absolute difference in grey levels.
 """
@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 from utils import cpu_model
 
 from torchrl_pref.envs import make_env
-from torchrl_pref.mountaincar_render import draw_mountaincar
+from torchrl_pref.envs.mountaincar_render import draw_mountaincar
 from torchrl_pref.transforms.frames import PrepareFrames
 
 

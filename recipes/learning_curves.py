@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from torchrl_pref.aggregate import iqm_interval, probability_of_improvement
+from torchrl_pref.studies.aggregate import iqm_interval, probability_of_improvement
 
 #: The columns of the one-row-per-run CSV.
 RUN_COLUMNS = (

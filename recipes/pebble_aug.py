@@ -69,18 +69,15 @@ from utils import (
     reset_critic,
     reward_frame,
     reward_threads,
-    rng_state,
-    segment_steps,
-    set_rng_state,
-    streams_and_steps,
-    transitions,
     validate_config,
 )
 
 from torchrl_pref import ensemble_rewards, random_shift, relabel, reward_scores
+from torchrl_pref.checkpoints import rng_state, set_rng_state
+from torchrl_pref.data.steps import segment_steps, streams_and_steps, transitions
 from torchrl_pref.envs import seed_everything
-from torchrl_pref.exploration import StateEntropyReward
-from torchrl_pref.video import write_query_clip
+from torchrl_pref.record.video import write_query_clip
+from torchrl_pref.transforms.state_entropy import StateEntropyReward
 
 
 @dataclass

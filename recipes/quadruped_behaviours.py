@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from utils import cpu_model
 
-from torchrl_pref.random_search import augmented_random_search
+from torchrl_pref.studies.random_search import augmented_random_search
 
 
 @hydra.main(config_path="config", config_name="quadruped_behaviours", version_base="1.3")

@@ -7,7 +7,7 @@ motion-mask augmentation blurring the moving or the unchanged pixels), label uni
 drawn pairs with the simulated teacher, train the ensemble and measure on held-out data:
 
 * ``heldout_accuracy``, ``goal_accuracy``, ``*_segment``, ``*_step``: the package's
-  definitions (``torchrl_pref.evaluation``, the recipe's ``reward/heldout_*`` metrics):
+  definitions (``torchrl_pref.feedback.scores``, the recipe's ``reward/heldout_*`` metrics):
   agreement with the true return on pairs it decides; on pairs where exactly one
   segment reaches the goal, the goal segment ranked first;
 * ``pearson_step`` / ``spearman_step``: learned vs true per-step rewards;
@@ -19,7 +19,7 @@ drawn pairs with the simulated teacher, train the ensemble and measure on held-o
   ignores) is perturbed, in units of the predicted reward's std (lower is better).
 
 Every run is a row of ``results.csv``; ``summary.csv`` holds the IQM over seeds and its
-95% stratified bootstrap interval (rliable, ``torchrl_pref.aggregate``), and ``*.png`` the
+95% stratified bootstrap interval (rliable, ``torchrl_pref.studies.aggregate``), and ``*.png`` the
 plots; ``from_results=<results.csv>`` rebuilds both from a results file alone::
 
     python recipes/reward_recovery.py                      # CPU size, MountainCar
@@ -51,7 +51,6 @@ from tensordict import TensorDict
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from torchrl_pref import (
-    EpisodeCache,
     MotionMaskAugment,
     PreferenceLoss,
     RewardEnsemble,
@@ -62,18 +61,13 @@ from torchrl_pref import (
     reward_scores,
     step_scores,
 )
-from torchrl_pref.aggregate import iqm_interval, labels_to_reach
-from torchrl_pref.backgrounds import (
-    colour_background,
-    cue_textures,
-    rollout_with_background,
-    textures,
-    with_backgrounds,
-)
-from torchrl_pref.behaviours import EnergyPolicy, LinearPolicy, MetaWorldScriptedPolicy
-from torchrl_pref.data import episode_record
 from torchrl_pref.envs import make_env, seed_everything
-from torchrl_pref.exploration import HeldRandomPolicy
+from torchrl_pref.envs.scenery import colour_background, rollout_with_background
+from torchrl_pref.modules.exploration import HeldRandomPolicy
+from torchrl_pref.studies import EpisodeCache, episode_record
+from torchrl_pref.studies.aggregate import iqm_interval, labels_to_reach
+from torchrl_pref.studies.behaviours import EnergyPolicy, LinearPolicy, MetaWorldScriptedPolicy
+from torchrl_pref.studies.textures import cue_textures, textures, with_backgrounds
 
 #: variant -> (region or None for no augmentation, sigmas or None for cfg.sigmas, gradient
 #: of L_I through R(tau)); the last two are ablations of choices the paper leaves open.
@@ -308,7 +302,7 @@ def summarise(rows: list[dict], out_dir: Path) -> list[dict]:
 def labels_to_baseline(rows: list[dict], metric: str = "heldout_accuracy") -> list[dict]:
     """Per teacher and variant: the labels at which it reaches the baseline's (``none``)
     accuracy at the largest budget, with a 95% stratified bootstrap interval
-    (``torchrl_pref.aggregate.labels_to_reach``; ``inf``: not within the budgets).
+    (``torchrl_pref.studies.aggregate.labels_to_reach``; ``inf``: not within the budgets).
     Only where every seed has every budget."""
     out = []
     for teacher in sorted({r["teacher"] for r in rows}):

@@ -5,13 +5,11 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-import random
 from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
@@ -40,10 +38,10 @@ from torchrl_pref import (
 from torchrl_pref._extras import require
 from torchrl_pref.checkpoints import RunCheckpoints
 from torchrl_pref.envs import EPISODE_LENGTHS, make_env
-from torchrl_pref.exploration import HeldRandomPolicy, SeedStepsThenPolicy
+from torchrl_pref.feedback.queries import SELECTORS
+from torchrl_pref.feedback.reward_trainer import SAMPLINGS
+from torchrl_pref.modules.exploration import HeldRandomPolicy, SeedStepsThenPolicy
 from torchrl_pref.modules.precision import PRECISIONS, cpu_capability
-from torchrl_pref.objectives.trainer import SAMPLINGS
-from torchrl_pref.queries import SELECTORS
 from torchrl_pref.teachers.simulated import PRESETS
 from torchrl_pref.transforms.motion_mask import REGIONS
 
@@ -91,13 +89,6 @@ def make_training_environment(cfg: DictConfig):
         return make_environment(cfg)
     makers = [partial(make_environment, cfg, seed_offset=i) for i in range(workers)]
     return ParallelEnv(workers, makers, device=cfg.device)
-
-
-def streams_and_steps(batch: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
-    """A collector's batch as ``[envs, T]`` streams and as steps ``[envs * T]`` in the order
-    the trajectory store writes them (time-major), so the SAC buffer stays slot for slot."""
-    streams = batch if batch.ndim == 2 else batch.unsqueeze(0)
-    return streams, streams.transpose(0, 1).reshape(-1)
 
 
 def episode_length(cfg: DictConfig) -> int:
@@ -492,67 +483,6 @@ def reward_frame(cfg: DictConfig) -> tuple[str, ...]:
     return ("pixels",) if cfg.reward.frame == "before" else ("next", "pixels")
 
 
-def transitions(
-    data: TensorDictBase,
-    store_frame: tuple[str, ...] = ("pixels",),
-    pixels: bool = False,
-    entropy_encoder: PixelEncoder | None = None,
-) -> TensorDictBase:
-    """What the SAC buffer keeps of collected steps: state, action, flags, true reward.
-
-    The frame the reward model reads (``store_frame``) stays in the trajectory store,
-    slot for slot (see ``torchrl_pref.relabel``); a pixel policy also keeps the other
-    frame of the transition here and, for the state entropy, the random encoder's
-    features of the frame after the action. The learned reward goes to
-    ``("next", "reward")``.
-    """
-    out = data.select(
-        "observation",
-        "action",
-        ("next", "observation"),
-        ("next", "done"),
-        ("next", "terminated"),
-        ("next", "truncated"),
-    )
-    out["true_reward"] = data["next", "reward"]
-    out["next", "reward"] = torch.zeros_like(data["next", "reward"])
-    if pixels:
-        other = ("next", "pixels") if store_frame == ("pixels",) else ("pixels",)
-        out[other] = data[other]
-    if entropy_encoder is not None:
-        with torch.no_grad():
-            out["next", "entropy_features"] = entropy_encoder(data["next", "pixels"])
-    return out
-
-
-def segment_steps(
-    data: TensorDictBase, first_step: int, store_frame: tuple[str, ...] = ("pixels",)
-) -> TensorDictBase:
-    """What the trajectory store keeps for queries: the reward model's frame, the action,
-    the state at the same time, the true reward and whether the step reached the goal.
-
-    ``step_id`` numbers the run's steps from ``first_step`` (names segments in exports);
-    ``data`` is ``[T]`` or ``[envs, T]`` (numbered in the store's time-major order).
-    """
-    out = data.select("action", "is_init", ("next", "done"))
-    ids = torch.arange(first_step, first_step + data.numel())
-    # the store writes [envs, T] time-major: ids follow the write order
-    out["step_id"] = ids.reshape(data.shape[::-1]).transpose(0, -1) if data.ndim == 2 else ids
-    out["pixels"] = data[store_frame]
-    out["observation"] = data[(*store_frame[:-1], "observation")]
-    out["true_reward"] = data["next", "reward"].squeeze(-1)
-    out["goal"] = reached_goal(data)
-    return out
-
-
-def reached_goal(data: TensorDictBase) -> torch.Tensor:
-    """Per step: the task was achieved (Meta-World's ``success``; else termination, which
-    in MountainCar means the flag). All False for tasks without a goal (quadruped-walk)."""
-    if ("next", "success") in data.keys(True):
-        return data["next", "success"].reshape(data.shape).bool()
-    return data["next", "terminated"].reshape(data.shape).bool()
-
-
 # ---------------------------------------------------------------------- reward learning
 
 
@@ -808,39 +738,6 @@ def documented_results(cfg: DictConfig, path: Path = DEMO_AGGREGATES) -> list[st
 
 
 # ---------------------------------------------------------------------- checkpoints
-
-
-def rng_state() -> dict:
-    """Every RNG's state as tensors and plain numbers (``torch.load(weights_only=True)``)."""
-    kind, keys, pos, has_gauss, cached = np.random.get_state()  # noqa: NPY002  (envs draw)
-    version, internal, gauss = random.getstate()
-    return {
-        "torch": torch.get_rng_state(),
-        "numpy": {
-            "kind": kind,
-            "keys": torch.from_numpy(keys.astype(np.int64)),
-            "pos": int(pos),
-            "has_gauss": int(has_gauss),
-            "cached_gaussian": float(cached),
-        },
-        "python": {"version": version, "internal": list(internal), "gauss": gauss},
-    }
-
-
-def set_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
-    numpy = state["numpy"]
-    np.random.set_state(  # noqa: NPY002
-        (
-            numpy["kind"],
-            numpy["keys"].numpy().astype(np.uint32),
-            numpy["pos"],
-            numpy["has_gauss"],
-            numpy["cached_gaussian"],
-        )
-    )
-    python = state["python"]
-    random.setstate((python["version"], tuple(python["internal"]), python["gauss"]))
 
 
 def make_checkpoints(cfg: DictConfig, run_dir: Path) -> RunCheckpoints:

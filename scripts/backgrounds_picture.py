@@ -12,8 +12,9 @@ import cv2
 import numpy as np
 import torch
 
-from torchrl_pref.backgrounds import composite, rollout_with_background, textures
 from torchrl_pref.envs import make_env
+from torchrl_pref.envs.scenery import rollout_with_background
+from torchrl_pref.studies.textures import composite, textures
 
 
 def main() -> None:

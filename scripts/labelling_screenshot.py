@@ -20,7 +20,7 @@ from tensordict import TensorDict
 
 from torchrl_pref import HumanTeacher
 from torchrl_pref.envs import make_env
-from torchrl_pref.exploration import HeldRandomPolicy
+from torchrl_pref.modules.exploration import HeldRandomPolicy
 
 
 def mountaincar_pairs(n: int, length: int, size: int) -> TensorDict:

@@ -1,4 +1,4 @@
-"""torchrl_pref.aggregate: rliable's IQM, intervals and probability of improvement."""
+"""torchrl_pref.studies.aggregate: rliable's IQM, intervals and probability of improvement."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from torchrl_pref.aggregate import iqm_interval, probability_of_improvement
+from torchrl_pref.studies.aggregate import iqm_interval, probability_of_improvement
 
 
 def test_iqm_is_the_mean_of_the_middle_half_with_a_reproducible_interval():
@@ -37,7 +37,7 @@ def test_probability_of_improvement_counts_pairs_and_ties_half():
 
 
 def test_labels_to_reach_finds_the_first_budget_at_the_target_and_says_when_none_does():
-    from torchrl_pref.aggregate import labels_to_reach
+    from torchrl_pref.studies.aggregate import labels_to_reach
 
     rng = np.random.default_rng(0)
     budgets = [50, 100, 200, 500, 1000]

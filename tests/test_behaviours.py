@@ -6,8 +6,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_pref.behaviours import EnergyPolicy, MetaWorldScriptedPolicy
 from torchrl_pref.envs import make_env
+from torchrl_pref.studies.behaviours import EnergyPolicy, MetaWorldScriptedPolicy
 
 
 def test_the_energy_pump_reaches_the_flag_and_noise_makes_it_slower():
@@ -44,7 +44,7 @@ def test_refusals_name_the_task_or_the_noise():
 
 
 def test_the_linear_policy_normalises_clips_and_round_trips_through_weights_only(tmp_path):
-    from torchrl_pref.behaviours import LinearPolicy
+    from torchrl_pref.studies.behaviours import LinearPolicy
 
     policy = LinearPolicy(
         torch.tensor([[1.0, 0.0], [0.0, -3.0]]), mean=[1.0, 0.0], std=[2.0, 1.0], low=-1, high=1

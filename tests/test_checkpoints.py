@@ -18,7 +18,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_pref import TrajectoryStore
 from torchrl_pref.checkpoints import RunCheckpoints
-from torchrl_pref.integrity import IntegrityError, write_manifest
+from torchrl_pref.data.integrity import IntegrityError, write_manifest
 
 FRAME = (3, 16, 16)
 

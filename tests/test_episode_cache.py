@@ -14,9 +14,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_pref import EpisodeCache
-from torchrl_pref.data import episode_record
 from torchrl_pref.envs import make_env
+from torchrl_pref.studies import EpisodeCache, episode_record
 
 
 def toy_episode(index: int) -> TensorDict:
@@ -96,7 +95,7 @@ CHILD = """
 import sys, time
 sys.path.insert(0, {root!r})
 from tests.test_episode_cache import toy_episode
-from torchrl_pref import EpisodeCache
+from torchrl_pref.studies import EpisodeCache
 
 def slow(index):
     time.sleep(0.02)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torchrl_pref.exploration import StateEntropyReward
+from torchrl_pref.transforms.state_entropy import StateEntropyReward
 
 
 def brute_force_kth(states, reference, k):
@@ -71,7 +71,7 @@ def make_seeded(seed_steps: int, repeat: int = 1):
     from tensordict.nn import TensorDictModule
     from torchrl.data import Bounded
 
-    from torchrl_pref.exploration import HeldRandomPolicy, SeedStepsThenPolicy
+    from torchrl_pref.modules.exploration import HeldRandomPolicy, SeedStepsThenPolicy
 
     torch.manual_seed(0)
     net = TensorDictModule(torch.nn.Linear(3, 2), ["observation"], ["action"])
@@ -94,7 +94,7 @@ def step(batch: int = 4, start: bool = False):
 def test_seed_steps_come_first_then_the_policy_with_the_same_keys():
     from torchrl.data import Bounded
 
-    from torchrl_pref.exploration import HeldRandomPolicy
+    from torchrl_pref.modules.exploration import HeldRandomPolicy
 
     seeded, net = make_seeded(seed_steps=3, repeat=2)
     reference = HeldRandomPolicy(

@@ -27,10 +27,11 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from torchrl_pref import EpisodeCache, PreferenceBuffer, TrajectoryStore
+from torchrl_pref import PreferenceBuffer, TrajectoryStore
 from torchrl_pref.checkpoints import RunCheckpoints
 from torchrl_pref.labelling.clips import QueryArchive
 from torchrl_pref.labelling.db import LabelDB
+from torchrl_pref.studies import EpisodeCache
 
 # a fallback to the previous checkpoint warns, as it should: the outcome is what is checked
 pytestmark = pytest.mark.filterwarnings("ignore:not resuming from:UserWarning")

@@ -1,4 +1,4 @@
-"""Tests of torchrl_pref.mountaincar_render: MountainCar's scene drawn at the frame size."""
+"""Tests of torchrl_pref.envs.mountaincar_render: MountainCar's scene drawn at the frame size."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from torchrl_pref.envs import make_env
-from torchrl_pref.mountaincar_render import DrawnMountainCar, draw_mountaincar
+from torchrl_pref.envs.mountaincar_render import DrawnMountainCar, draw_mountaincar
 from torchrl_pref.transforms.frames import PrepareFrames
 
 

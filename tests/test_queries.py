@@ -1,4 +1,4 @@
-"""Tests of torchrl_pref.queries: each selector picks what it claims."""
+"""Tests of torchrl_pref.feedback.queries: each selector picks what it claims."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from torchrl_pref import (
     member_preference_probs,
     pair_features,
 )
-from torchrl_pref.queries import SELECTORS, k_center_greedy
+from torchrl_pref.feedback.queries import SELECTORS, k_center_greedy
 
 
 def clustered(n_per=10, centers=((0, 0), (10, 0), (0, 10), (10, 10)), seed=0):

@@ -7,9 +7,9 @@ import json
 import pytest
 import torch
 
-from torchrl_pref.behaviours import LinearPolicy
 from torchrl_pref.envs import make_env
-from torchrl_pref.random_search import augmented_random_search, flat_observation
+from torchrl_pref.studies.behaviours import LinearPolicy
+from torchrl_pref.studies.random_search import augmented_random_search, flat_observation
 
 
 def test_ars_improves_cartpole_and_writes_loadable_snapshots(tmp_path):
@@ -51,7 +51,7 @@ def test_the_quadruped_recipe_writes_snapshots_the_study_renders(tmp_path):
     import subprocess
     import sys
 
-    from torchrl_pref import EpisodeCache
+    from torchrl_pref.studies import EpisodeCache
 
     from .test_recipe import REPO
 

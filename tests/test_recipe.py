@@ -15,6 +15,7 @@ import torch
 import yaml
 
 from torchrl_pref import PreferenceBuffer
+from torchrl_pref.data.steps import segment_steps, transitions
 from torchrl_pref.envs import DOMAINS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -203,9 +204,9 @@ def test_random_bad_values_are_refused_naming_the_key(key):
 
 def _choices(key):
     from torchrl_pref.envs import EPISODE_LENGTHS
+    from torchrl_pref.feedback.queries import SELECTORS
+    from torchrl_pref.feedback.reward_trainer import SAMPLINGS
     from torchrl_pref.modules.precision import PRECISIONS
-    from torchrl_pref.objectives.trainer import SAMPLINGS
-    from torchrl_pref.queries import SELECTORS
     from torchrl_pref.teachers.simulated import PRESETS
     from torchrl_pref.transforms.motion_mask import REGIONS
 
@@ -319,13 +320,13 @@ def test_reward_frame_before_is_the_frame_the_action_was_taken_on():
     utils = recipe_module("utils")
     env = utils.make_environment(tiny_cfg())
     data = env.rollout(5, break_when_any_done=False)
-    before = utils.segment_steps(data, 0, utils.reward_frame(tiny_cfg()))
-    after = utils.segment_steps(data, 0, utils.reward_frame(tiny_cfg(**{"reward.frame": "after"})))
+    before = segment_steps(data, 0, utils.reward_frame(tiny_cfg()))
+    after = segment_steps(data, 0, utils.reward_frame(tiny_cfg(**{"reward.frame": "after"})))
     assert (before["pixels"] == data["pixels"]).all()
     assert (before["observation"] == data["observation"]).all()
     assert (after["pixels"] == data["next", "pixels"]).all()
     assert (after["observation"] == data["next", "observation"]).all()
-    steps = utils.transitions(data, ("pixels",), pixels=True)
+    steps = transitions(data, ("pixels",), pixels=True)
     assert ("next", "pixels") in steps.keys(True) and "pixels" not in steps
     with pytest.raises(ValueError, match=r"reward\.frame"):
         utils.reward_frame(tiny_cfg(**{"reward.frame": "during"}))
@@ -476,7 +477,7 @@ def test_resume_never_runs_code_from_a_checkpoint(tmp_path):
         def __reduce__(self):
             return (os.system, (f"touch {marker}",))
 
-    from torchrl_pref.integrity import write_manifest
+    from torchrl_pref.data.integrity import write_manifest
 
     for name in ("checkpoint", "checkpoint.old"):  # both, with manifests that match
         if (run_dir / name).exists():

@@ -10,8 +10,8 @@ from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage
 
 from torchrl_pref import RingCheckpointer
+from torchrl_pref.data.integrity import IntegrityError
 from torchrl_pref.data.ring_checkpoint import INDEX
-from torchrl_pref.integrity import IntegrityError
 
 FRAME = (3, 8, 8)
 STEP_BYTES = 3 * 8 * 8 + 8 + 4  # pixels (uint8) + write id (int64) + reward (float32)

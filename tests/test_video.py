@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchrl_pref.video import pair_frames, write_mp4, write_query_clip
+from torchrl_pref.record.video import pair_frames, write_mp4, write_query_clip
 
 
 def test_pair_frames_scales_by_repetition_and_places_the_segments_side_by_side():

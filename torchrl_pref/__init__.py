@@ -3,12 +3,30 @@
 ``import torchrl_pref`` loads only the core components (torch, torchrl, tensordict,
 numpy, OpenCV, Numba). :class:`HumanTeacher` needs the ``human`` extra (Starlette,
 uvicorn) and is imported when first used; the environment factories
-(``torchrl_pref.envs``) need the ``envs`` extra.
+(``torchrl_pref.envs``) need the ``envs`` extra. The tooling of the package's own
+studies is apart, in ``torchrl_pref.studies``.
 """
 
-from torchrl_pref.data import EpisodeCache, PreferenceBuffer, RingCheckpointer, TrajectoryStore
-from torchrl_pref.evaluation import pair_scores, reward_scores, step_scores
-from torchrl_pref.feedback import PreferenceRound, RoundResult, relabel
+from torchrl_pref.data import PreferenceBuffer, RingCheckpointer, TrajectoryStore
+from torchrl_pref.feedback import (
+    DisagreementSelector,
+    EntropySelector,
+    KCenterDisagreementSelector,
+    KCenterEntropySelector,
+    KCenterSelector,
+    PreferenceRound,
+    QuerySelector,
+    RewardTrainer,
+    RoundResult,
+    UniformSelector,
+    make_selector,
+    member_preference_probs,
+    pair_features,
+    pair_scores,
+    relabel,
+    reward_scores,
+    step_scores,
+)
 from torchrl_pref.modules import (
     PixelEncoder,
     PixelRewardNet,
@@ -17,19 +35,7 @@ from torchrl_pref.modules import (
     ensemble_rewards,
     random_shift,
 )
-from torchrl_pref.objectives import PreferenceLoss, RewardTrainer
-from torchrl_pref.queries import (
-    DisagreementSelector,
-    EntropySelector,
-    KCenterDisagreementSelector,
-    KCenterEntropySelector,
-    KCenterSelector,
-    QuerySelector,
-    UniformSelector,
-    make_selector,
-    member_preference_probs,
-    pair_features,
-)
+from torchrl_pref.objectives import PreferenceLoss
 from torchrl_pref.teachers import FeedbackCounts, SimulatedTeacher, Teacher
 from torchrl_pref.transforms import MotionMaskAugment
 
@@ -38,7 +44,6 @@ __version__ = "0.1.0"
 __all__ = [
     "DisagreementSelector",
     "EntropySelector",
-    "EpisodeCache",
     "FeedbackCounts",
     "HumanTeacher",
     "KCenterDisagreementSelector",
@@ -78,4 +83,15 @@ def __getattr__(name: str):
         from torchrl_pref.teachers import HumanTeacher
 
         return HumanTeacher
+    if name == "EpisodeCache":  # study tooling, exported here before 0.2.0
+        import warnings
+
+        from torchrl_pref.studies import EpisodeCache
+
+        warnings.warn(
+            "torchrl_pref.EpisodeCache moved to torchrl_pref.studies.EpisodeCache.",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return EpisodeCache
     raise AttributeError(f"module 'torchrl_pref' has no attribute {name!r}")

@@ -11,7 +11,7 @@ capacity, and the disk never holds two copies of them.
 
 On resume the newest checkpoint whose files all verify (the segments it names
 included) is loaded; falling back to the previous one is said, and when none
-verifies an :class:`~torchrl_pref.integrity.IntegrityError` lists each fault.
+verifies an :class:`~torchrl_pref.data.integrity.IntegrityError` lists each fault.
 The preference labels are not part of a checkpoint: the
 :class:`~torchrl_pref.PreferenceBuffer` commits every label to disk as it comes.
 """
@@ -20,17 +20,19 @@ from __future__ import annotations
 
 import os
 import pickle
+import random
 import shutil
 import warnings
 from collections.abc import Iterable
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict.utils import NestedKey
 from torchrl.data import ReplayBuffer
 
 from torchrl_pref.data import RingCheckpointer, TrajectoryStore
-from torchrl_pref.integrity import (
+from torchrl_pref.data.integrity import (
     MANIFEST,
     IntegrityError,
     refuse_symlinks,
@@ -223,3 +225,37 @@ def _load_state(path: Path) -> dict:
             "containers, which torch.load(weights_only=True) will not unpickle (a checkpoint "
             "torchrl_pref wrote never does)."
         ) from err
+
+
+def rng_state() -> dict:
+    """Every RNG's state as tensors and plain numbers (``torch.load(weights_only=True)``)."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()  # noqa: NPY002  (envs draw)
+    version, internal, gauss = random.getstate()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "kind": kind,
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
+        "python": {"version": version, "internal": list(internal), "gauss": gauss},
+    }
+
+
+def set_rng_state(state: dict) -> None:
+    """Restore what :func:`rng_state` saved."""
+    torch.set_rng_state(state["torch"])
+    numpy = state["numpy"]
+    np.random.set_state(  # noqa: NPY002
+        (
+            numpy["kind"],
+            numpy["keys"].numpy().astype(np.uint32),
+            numpy["pos"],
+            numpy["has_gauss"],
+            numpy["cached_gaussian"],
+        )
+    )
+    python = state["python"]
+    random.setstate((python["version"], tuple(python["internal"]), python["gauss"]))

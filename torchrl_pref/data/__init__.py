@@ -1,15 +1,8 @@
-"""Preference data: the trajectory store, the persistent preference buffer, ring checkpoints,
-the episode cache of the offline studies."""
+"""Preference data: the trajectory store, the persistent preference buffer, ring checkpoints
+and the integrity checks of what they write."""
 
-from torchrl_pref.data.episode_cache import EpisodeCache, episode_record
-from torchrl_pref.data.preferences import PreferenceBuffer
+from torchrl_pref.data.preference_buffer import PreferenceBuffer
 from torchrl_pref.data.ring_checkpoint import RingCheckpointer
-from torchrl_pref.data.segments import TrajectoryStore
+from torchrl_pref.data.trajectory_store import TrajectoryStore
 
-__all__ = [
-    "EpisodeCache",
-    "PreferenceBuffer",
-    "RingCheckpointer",
-    "TrajectoryStore",
-    "episode_record",
-]
+__all__ = ["PreferenceBuffer", "RingCheckpointer", "TrajectoryStore"]

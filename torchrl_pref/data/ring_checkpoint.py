@@ -36,7 +36,7 @@ from tensordict import TensorDict
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Storage
 
-from torchrl_pref.integrity import (
+from torchrl_pref.data.integrity import (
     IntegrityError,
     refuse_symlinks,
     tensor_bytes,

@@ -8,7 +8,7 @@ import torch
 from tensordict.utils import NestedKey
 from torchrl.data import ReplayBuffer
 
-from torchrl_pref.data.segments import TrajectoryStore
+from torchrl_pref.data.trajectory_store import TrajectoryStore
 from torchrl_pref.modules.inference import ensemble_rewards
 from torchrl_pref.modules.reward import RewardEnsemble
 

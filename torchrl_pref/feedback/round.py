@@ -7,10 +7,10 @@ from dataclasses import dataclass, field
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
-from torchrl_pref.data.preferences import PreferenceBuffer
-from torchrl_pref.data.segments import TrajectoryStore
-from torchrl_pref.objectives.trainer import RewardTrainer
-from torchrl_pref.queries import QuerySelector, member_preference_probs, pair_features
+from torchrl_pref.data.preference_buffer import PreferenceBuffer
+from torchrl_pref.data.trajectory_store import TrajectoryStore
+from torchrl_pref.feedback.queries import QuerySelector, member_preference_probs, pair_features
+from torchrl_pref.feedback.reward_trainer import RewardTrainer
 from torchrl_pref.teachers.base import Teacher
 
 

@@ -11,8 +11,8 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_pref.integrity import IntegrityError, file_digest, read_json, refuse_symlinks
-from torchrl_pref.video import write_query_clip
+from torchrl_pref.data.integrity import IntegrityError, file_digest, read_json, refuse_symlinks
+from torchrl_pref.record.video import write_query_clip
 
 
 class QueryArchive:

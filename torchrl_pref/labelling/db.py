@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from torchrl_pref.integrity import IntegrityError
+from torchrl_pref.data.integrity import IntegrityError
 
 #: The answers a labeller can give and the label each one means (P[segment 1 preferred]).
 CHOICES: dict[str, float | None] = {"left": 0.0, "right": 1.0, "equal": 0.5, "skip": None}

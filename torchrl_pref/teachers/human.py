@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_pref.integrity import IntegrityError, refuse_symlinks
+from torchrl_pref.data.integrity import IntegrityError, refuse_symlinks
 from torchrl_pref.labelling.clips import QueryArchive
 from torchrl_pref.labelling.db import LabelDB
 from torchrl_pref.labelling.server import LabelServer

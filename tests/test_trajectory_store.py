@@ -1,4 +1,4 @@
-"""Tests of torchrl_pref.data.segments (TrajectoryStore)."""
+"""Tests of torchrl_pref.data.trajectory_store (TrajectoryStore)."""
 
 from __future__ import annotations
 

@@ -62,7 +62,7 @@ def write_manifest(directory: str | os.PathLike) -> Path:
         >>> verify_manifest(run)
         Traceback (most recent call last):
         ...
-        torchrl_pref.integrity.IntegrityError: ...state.pt has 5 bytes, 7 were written.
+        torchrl_pref.data.integrity.IntegrityError: ...state.pt has 5 bytes, 7 were written.
     """
     directory = Path(directory)
     files = {}
@@ -91,7 +91,7 @@ def read_json(path: str | os.PathLike) -> object:
         >>> read_json(path)  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        torchrl_pref.integrity.IntegrityError: .../config.json is not valid JSON (...).
+        torchrl_pref.data.integrity.IntegrityError: .../config.json is not valid JSON (...).
     """
     path = Path(path)
     try:
@@ -123,7 +123,7 @@ def refuse_symlinks(path: str | os.PathLike, root: str | os.PathLike) -> Path:
         >>> refuse_symlinks(run / "stores" / "ring", run)  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        torchrl_pref.integrity.IntegrityError: .../stores is a symbolic link (to ...): ...
+        torchrl_pref.data.integrity.IntegrityError: .../stores is a symbolic link (to ...): ...
     """
     path, root = Path(path), Path(root)
     try:

@@ -1,4 +1,4 @@
-"""Tests of torchrl_pref.evaluation: one definition of each reward score."""
+"""Tests of torchrl_pref.feedback.scores: one definition of each reward score."""
 
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorStorage
 
-from torchrl_pref.integrity import IntegrityError, file_digest, pair_checksums, read_json
+from torchrl_pref.data.integrity import IntegrityError, file_digest, pair_checksums, read_json
 
 _META = "meta.json"
 _DATA = "data"

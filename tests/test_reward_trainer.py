@@ -1,4 +1,4 @@
-"""Tests of torchrl_pref.objectives.trainer: B-Pref's reward-training semantics."""
+"""Tests of torchrl_pref.feedback.reward_trainer: B-Pref's reward-training semantics."""
 
 from __future__ import annotations
 

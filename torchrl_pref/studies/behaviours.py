@@ -103,7 +103,7 @@ def _float64(value) -> torch.Tensor:
 class LinearPolicy(TensorDictModuleBase):
     """``action = clip(W (observation - mean) / std, low, high)``: what ARS trains.
 
-    Made by :func:`torchrl_pref.random_search.augmented_random_search`; its
+    Made by :func:`torchrl_pref.studies.random_search.augmented_random_search`; its
     ``state_dict`` holds tensors only (``torch.load(weights_only=True)`` reads it).
 
     Args:

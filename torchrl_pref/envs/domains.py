@@ -13,7 +13,7 @@ Every factory returns a TorchRL env with:
 
 ``fast_render`` (default on) turns MuJoCo's shadows and anti-aliasing off
 before the first render (later it has no effect), and draws MountainCar's scene
-with OpenCV at the frame size (``torchrl_pref.mountaincar_render``) instead of
+with OpenCV at the frame size (``torchrl_pref.envs.mountaincar_render``) instead of
 gymnasium's 400x600 pygame render; it applies to training and evaluation alike,
 so the reward model sees one style. Measured with random actions on a 2-core CPU
 (Mesa EGL), whole env steps including the frame: quadruped-walk 22 -> 91 steps/s,
@@ -79,7 +79,7 @@ def _mountaincar(seed: int, size: int, fast_render: bool, pixels: bool = True) -
     if fast_render and pixels:
         import gymnasium as gym
 
-        from torchrl_pref.mountaincar_render import DrawnMountainCar
+        from torchrl_pref.envs.mountaincar_render import DrawnMountainCar
 
         raw = gym.make("MountainCarContinuous-v0", render_mode="rgb_array")
         env = GymWrapper(DrawnMountainCar(raw, size), from_pixels=True, pixels_only=False)
@@ -176,8 +176,8 @@ def _metaworld_fixes(env, size: int, camera: str = "corner", info_keys=("success
                 return self.renderer.render()
 
         def segmentation(self) -> np.ndarray:
-            """The scenery pixels of the current frame (``torchrl_pref.backgrounds``)."""
-            from torchrl_pref.backgrounds import _scenery, _static_geoms
+            """The scenery pixels of the current frame (``torchrl_pref.envs.scenery``)."""
+            from torchrl_pref.envs.scenery import scenery_mask, static_geoms
 
             base = self.env.unwrapped
             with _restore_egl_context():
@@ -187,7 +187,7 @@ def _metaworld_fixes(env, size: int, camera: str = "corner", info_keys=("success
                     self.segmentation_renderer = renderer
                 self.segmentation_renderer.update_scene(base.data, camera=camera)
                 segmentation = self.segmentation_renderer.render()
-            return _scenery(segmentation, _static_geoms(base.model))
+            return scenery_mask(segmentation, static_geoms(base.model))
 
         def close(self):
             with _restore_egl_context():

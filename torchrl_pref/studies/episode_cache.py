@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from torchrl_pref.integrity import (
+from torchrl_pref.data.integrity import (
     MANIFEST,
     IntegrityError,
     read_json,

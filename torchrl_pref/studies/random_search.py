@@ -5,7 +5,7 @@ the task: random actions stand the robot up or tip it over (returns ~100-500: th
 walk reward pays 0.5 a step for standing upright), a good walker earns ~1000. ARS
 improves a linear policy on the true reward from the state, without rendering,
 within a wall-clock budget, and keeps snapshots along the way (each a
-:class:`torchrl_pref.behaviours.LinearPolicy`), so the data hold every level.
+:class:`torchrl_pref.studies.behaviours.LinearPolicy`), so the data hold every level.
 
 It steps dm_control directly with NumPy: measured on a 2-core Xeon, a 1000-step
 episode of a linear policy takes 0.25 s there against 1.36 s through TorchRL's
@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchrl_pref.behaviours import LinearPolicy
+from torchrl_pref.studies.behaviours import LinearPolicy
 
 
 def flat_observation(observation: dict) -> np.ndarray:

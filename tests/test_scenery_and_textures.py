@@ -5,17 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torchrl_pref.backgrounds import (
-    colour_background,
-    composite,
-    cue_textures,
-    rollout_with_background,
-    scene_background,
-    textures,
-    with_backgrounds,
-)
 from torchrl_pref.envs import make_env
-from torchrl_pref.mountaincar_render import draw_mountaincar
+from torchrl_pref.envs.mountaincar_render import draw_mountaincar
+from torchrl_pref.envs.scenery import colour_background, rollout_with_background, scene_background
+from torchrl_pref.studies.textures import composite, cue_textures, textures, with_backgrounds
 
 
 def redness(frames: torch.Tensor, mask: torch.Tensor) -> float:

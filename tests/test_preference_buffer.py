@@ -1,4 +1,4 @@
-"""Tests of torchrl_pref.data.preferences (PreferenceBuffer)."""
+"""Tests of torchrl_pref.data.preference_buffer (PreferenceBuffer)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import torch
 from tensordict import MemoryMappedTensor, TensorDict
 
 from torchrl_pref import PreferenceBuffer
-from torchrl_pref.integrity import IntegrityError
+from torchrl_pref.data.integrity import IntegrityError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -118,7 +118,7 @@ WRITER = textwrap.dedent(
     """
     import os, sys, torch
     sys.path.insert(0, {repo!r})
-    from tests.test_preferences import make_pairs
+    from tests.test_preference_buffer import make_pairs
     from torchrl_pref import PreferenceBuffer
     buffer = PreferenceBuffer({path!r}, capacity=40)
     seq = len(buffer) and int(buffer[-1:]["seq"][0]) + 1
@@ -165,7 +165,7 @@ CONCURRENT_WRITER = textwrap.dedent(
     import sys, time
     from pathlib import Path
     sys.path.insert(0, {repo!r})
-    from tests.test_preferences import make_pairs
+    from tests.test_preference_buffer import make_pairs
     from torchrl_pref import PreferenceBuffer
     go = Path({go!r})
     while not go.exists():

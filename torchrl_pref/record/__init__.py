@@ -1,0 +1,1 @@
+"""Recording: query clips and rollout videos."""
