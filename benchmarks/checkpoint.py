@@ -41,7 +41,7 @@ from torchrl_pref import RingCheckpointer
 from torchrl_pref.data.integrity import write_manifest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-from utils import cpu_model  # the recipe's: every timing names its CPU alike
+from torchrl_pref.modules.precision import cpu_model
 
 FRAME = (3, 84, 84)
 

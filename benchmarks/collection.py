@@ -28,9 +28,10 @@ from torchrl.envs import ParallelEnv
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
-from utils import cpu_model, drop_env_dim
+from utils import drop_env_dim
 
 from torchrl_pref.envs import make_env
+from torchrl_pref.modules.precision import cpu_model
 
 
 def frames_per_second(env, frames: int, frames_per_batch: int) -> float:

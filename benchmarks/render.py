@@ -25,10 +25,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
-from utils import cpu_model
-
 from torchrl_pref.envs import make_env
 from torchrl_pref.envs.mountaincar_render import draw_mountaincar
+from torchrl_pref.modules.precision import cpu_model
 from torchrl_pref.transforms.frames import PrepareFrames
 
 

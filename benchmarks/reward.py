@@ -39,7 +39,7 @@ from torchrl_pref import MotionMaskAugment, PreferenceLoss, RewardEnsemble
 from torchrl_pref.modules.precision import cpu_capability, native_bf16
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-from utils import cpu_model  # the recipe's: every timing names its CPU alike
+from torchrl_pref.modules.precision import cpu_model
 
 
 def timed(fn, repeats: int) -> float:

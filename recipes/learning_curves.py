@@ -18,13 +18,13 @@ performance profiles (the fraction of runs above each score).
 from __future__ import annotations
 
 import argparse
-import csv
 import re
 import sys
 from pathlib import Path
 
 import numpy as np
 import yaml
+from report import ARM_NAMES, read_csv, read_evaluations, write_csv
 
 from torchrl_pref.studies.aggregate import iqm_interval, probability_of_improvement
 
@@ -45,6 +45,8 @@ RUN_COLUMNS = (
     "cpu_capability",
     "reward_precision",
 )
+#: Columns that stay text when the CSVs are read back.
+TEXT_COLUMNS = ("arm", "teacher", "kind", "cpu", "cpu_capability", "reward_precision")
 _RUN_DIR = re.compile(r"(?P<arm>[a-z0-9]+(?:_[a-z0-9]+)*?)_(?P<teacher>[a-z]+)$")
 
 
@@ -91,50 +93,34 @@ def last_logged(run_dir: Path, name: str) -> float | None:
     return None
 
 
-def read_evaluations(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
-    """``kind -> [(frames, return), ...]`` of one run."""
-    out: dict[str, list[tuple[int, float]]] = {}
-    with open(run_dir / "evaluations.csv") as f:
-        for row in csv.DictReader(f):
-            out.setdefault(row["kind"], []).append((int(row["frames"]), float(row["return"])))
-    return out
-
-
 def write_evaluations(path: Path, runs: list[dict]) -> None:
-    with open(path, "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["arm", "teacher", "seed", "frames", "kind", "return"])
-        for run in runs:
-            for kind, points in run["evaluations"].items():
-                for frames, value in points:
-                    writer.writerow([run["arm"], run["teacher"], run["seed"], frames, kind, value])
+    rows = [
+        {
+            "arm": r["arm"],
+            "teacher": r["teacher"],
+            "seed": r["seed"],
+            "frames": f,
+            "kind": k,
+            "return": v,
+        }
+        for r in runs
+        for k, points in r["evaluations"].items()
+        for f, v in points
+    ]
+    write_csv(path, rows, ["arm", "teacher", "seed", "frames", "kind", "return"])
 
 
 def read_collected(data: Path, prefix: str) -> list[dict]:
     """The runs as :func:`read_runs` gives them, from the CSVs a collection wrote."""
     runs, by_key = [], {}
-    with open(data / f"{prefix}_runs.csv") as f:
-        for row in csv.DictReader(f):
-            run = {k: _number(v) for k, v in row.items()}
-            run["evaluations"] = {}
-            runs.append(run)
-            by_key[(run["arm"], run["teacher"], run["seed"])] = run
-    with open(data / f"{prefix}_evaluations.csv") as f:
-        for row in csv.DictReader(f):
-            run = by_key[(row["arm"], row["teacher"], int(row["seed"]))]
-            run["evaluations"].setdefault(row["kind"], []).append(
-                (int(row["frames"]), float(row["return"]))
-            )
+    for run in read_csv(data / f"{prefix}_runs.csv", text_columns=TEXT_COLUMNS):
+        run["evaluations"] = {}
+        runs.append(run)
+        by_key[(run["arm"], run["teacher"], run["seed"])] = run
+    for row in read_csv(data / f"{prefix}_evaluations.csv", text_columns=TEXT_COLUMNS):
+        run = by_key[(row["arm"], row["teacher"], row["seed"])]
+        run["evaluations"].setdefault(row["kind"], []).append((row["frames"], float(row["return"])))
     return runs
-
-
-def _number(text: str):
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return None if text == "" else text
 
 
 def group_name(run: dict) -> str:
@@ -268,13 +254,6 @@ def plot_profiles(groups: dict[str, list[dict]], path: Path, reps: int) -> None:
     plt.close(fig)
 
 
-#: How the tables name each arm.
-ARM_NAMES = {
-    "aug_moving": "PEBBLE + augmentation (moving)",
-    "aug_static": "PEBBLE + augmentation (static)",
-    "pebble": "PEBBLE",
-    "sac_true": "SAC, true reward (ceiling)",
-}
 #: The comparisons made when none is given: P(first > second) of the final returns.
 COMPARISONS = (
     ("aug_moving/goal", "pebble/goal"),
@@ -341,14 +320,6 @@ def _capability(run: dict) -> str:
     """``(AVX2, float32) `` beside the CPU model, where the run wrote its kind."""
     kind = [str(run[k]) for k in ("cpu_capability", "reward_precision") if run.get(k)]
     return f"({', '.join(kind)}) " if kind else ""
-
-
-def write_csv(path: Path, rows: list[dict], columns=None) -> None:
-    columns = list(columns or rows[0])
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows(rows)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -43,10 +43,10 @@ from torchrl._utils import timeit
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from report import describe_run, record_evaluation
+from schema import validate_config
 from utils import (
     TERMINATES_AT_GOAL,
-    cpu_kind,
-    describe_run,
     episode_length,
     evaluate,
     log_metrics,
@@ -69,13 +69,13 @@ from utils import (
     reset_critic,
     reward_frame,
     reward_threads,
-    validate_config,
 )
 
 from torchrl_pref import ensemble_rewards, random_shift, relabel, reward_scores
 from torchrl_pref.checkpoints import rng_state, set_rng_state
 from torchrl_pref.data.steps import segment_steps, streams_and_steps, transitions
 from torchrl_pref.envs import seed_everything
+from torchrl_pref.modules.precision import cpu_kind
 from torchrl_pref.record.video import write_query_clip
 from torchrl_pref.transforms.state_entropy import StateEntropyReward
 
@@ -194,20 +194,6 @@ def finished(run_dir: Path, cfg: DictConfig) -> bool:
         summary.get("final_eval_return") is not None
         and summary.frames >= cfg.collector.total_frames
     )
-
-
-def record_evaluation(run_dir: Path, frames: int, kind: str, evaluation: dict) -> None:
-    """Append an evaluation to ``run_dir/evaluations.csv``, whatever the logger backend.
-
-    The learning-curve plots read this file (``recipes/learning_curves.py``).
-    """
-    path = run_dir / "evaluations.csv"
-    new = not path.exists()
-    with open(path, "a") as f:
-        if new:
-            f.write("frames,kind,return,success\n")
-        success = evaluation.get("eval/success", "")
-        f.write(f"{frames},{kind},{evaluation['eval/return']},{success}\n")
 
 
 class StopRequest:

@@ -24,8 +24,7 @@ from omegaconf import DictConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from utils import cpu_model
-
+from torchrl_pref.modules.precision import cpu_model
 from torchrl_pref.studies.random_search import augmented_random_search
 
 

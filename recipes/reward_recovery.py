@@ -29,7 +29,6 @@ plots; ``from_results=<results.csv>`` rebuilds both from a results file alone::
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
@@ -49,6 +48,8 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from report import read_csv, write_csv
 
 from torchrl_pref import (
     MotionMaskAugment,
@@ -608,30 +609,15 @@ def plot_returns(infos: list[dict], path: Path, domain: str) -> None:
 TEXT_COLUMNS = ("domain", "teacher", "variant")
 
 
-def _number(key: str, text: str) -> float | int:
-    return int(float(text)) if key in ("budget", "seed", "epochs") else float(text)
-
-
 def read_results(path: Path) -> list[dict]:
     """The rows of a results.csv; files written before the teacher column are the oracle's."""
-    with open(path) as f:
-        rows = [
-            {k: v if k in TEXT_COLUMNS else _number(k, v) for k, v in row.items()}
-            for row in csv.DictReader(f)
-        ]
+    rows = read_csv(path, text_columns=TEXT_COLUMNS)
     for row in rows:
         row.setdefault("teacher", "oracle")
     return rows
 
 
-def write_results(path: Path, rows: list[dict]) -> None:
-    """All rows, atomically: a kill mid-write leaves the previous file."""
-    tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
+write_results = write_csv
 
 
 #: What a study writes per cell, in its out_dir.

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 from collections.abc import Iterator
 from functools import partial
@@ -38,12 +37,7 @@ from torchrl_pref import (
 from torchrl_pref._extras import require
 from torchrl_pref.checkpoints import RunCheckpoints
 from torchrl_pref.envs import EPISODE_LENGTHS, make_env
-from torchrl_pref.feedback.queries import SELECTORS
-from torchrl_pref.feedback.reward_trainer import SAMPLINGS
 from torchrl_pref.modules.exploration import HeldRandomPolicy, SeedStepsThenPolicy
-from torchrl_pref.modules.precision import PRECISIONS, cpu_capability
-from torchrl_pref.teachers.simulated import PRESETS
-from torchrl_pref.transforms.motion_mask import REGIONS
 
 if TYPE_CHECKING:
     from torchrl.collectors.distributed import RayCollector
@@ -93,139 +87,6 @@ def make_training_environment(cfg: DictConfig):
 
 def episode_length(cfg: DictConfig) -> int:
     return EPISODE_LENGTHS[cfg.env.domain]
-
-
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def validate_config(cfg: DictConfig) -> None:
-    """Refuse a bad configuration before any work, naming the key (and the rule it breaks)."""
-    at_least = {
-        "collector.total_frames": 1,
-        "collector.frames_per_batch": 1,
-        "collector.num_workers": 1,
-        "collector.init_random_frames": 0,
-        "collector.random_action_repeat": 1,
-        "replay_buffer.size": 1,
-        "replay_buffer.batch_size": 1,
-        "pebble.unsupervised_frames": 0,
-        "pebble.num_interact": 1,
-        "pebble.max_feedback": 0,
-        "pebble.feedback_per_round": 1,
-        "pebble.segment": 1,
-        "pebble.large_batch": 1,
-        "pebble.knn_k": 1,
-        "reward.members": 1,
-        "reward.epochs": 1,
-        "reward.batch_pairs": 1,
-        "reward.heldout_pairs": 1,
-        "eval.interval": 1,
-        "eval.episodes": 1,
-        "eval.final_episodes": 1,
-        "checkpoint.interval": 1,
-        "optim.reset_updates": 0,
-    }
-    for key, low in at_least.items():
-        value = OmegaConf.select(cfg, key)
-        if not isinstance(value, int) or isinstance(value, bool) or value < low:
-            raise ValueError(f"{key} must be an integer >= {low}, got {value!r}.")
-    for key in ("optim.lr", "reward.lr", "optim.tau", "optim.gamma"):
-        value = OmegaConf.select(cfg, key)
-        if not _is_number(value) or not 0 < value <= 1:
-            raise ValueError(f"{key} must be a number in (0, 1], got {value!r}.")
-    # finite numbers (NaN fails every comparison, so each rule asks for what it accepts)
-    for key, low, nullable in (
-        ("reward.lambda_inv", 0.0, False),
-        ("optim.alpha_init", None, False),
-        ("optim.min_alpha", 0.0, False),
-        ("reward.stop_accuracy", None, True),
-        ("teacher.equal_threshold", 0.0, True),
-    ):
-        value = OmegaConf.select(cfg, key, default=None)
-        if value is None and nullable:
-            continue
-        rule = "> 0" if low is None else f">= {low:g}"
-        if (
-            not _is_number(value)
-            or not math.isfinite(value)
-            or not (value > 0 if low is None else value >= low)
-        ):
-            null = " or null" if nullable else ""
-            raise ValueError(f"{key} must be a finite number {rule}{null}, got {value!r}.")
-    sigmas = cfg.reward.sigmas
-    if (
-        not OmegaConf.is_list(sigmas)
-        or not sigmas
-        or not all(_is_number(s) and math.isfinite(s) and s > 0 for s in sigmas)
-    ):
-        raise ValueError(
-            f"reward.sigmas must be a non-empty list of finite numbers > 0, got {sigmas!r}."
-        )
-    for key, choices in (
-        ("pebble.selector", SELECTORS),
-        ("reward.region", REGIONS),
-        ("reward.sampling", SAMPLINGS),
-        ("reward.precision", PRECISIONS),
-        ("policy.obs", ("state", "pixels")),
-        ("logger.backend", ("csv", "wandb", "tensorboard", "none")),
-        ("teacher.kind", ("simulated", "human")),
-    ):
-        if OmegaConf.select(cfg, key) not in choices:
-            raise ValueError(
-                f"{key} must be one of {list(choices)}, got {OmegaConf.select(cfg, key)!r}."
-            )
-    if cfg.teacher.kind == "simulated" and cfg.teacher.preset not in PRESETS:
-        raise ValueError(
-            f"teacher.preset must be one of {list(PRESETS)}, got {cfg.teacher.preset!r}."
-        )
-    if cfg.env.domain not in EPISODE_LENGTHS:
-        raise ValueError(
-            f"env.domain must be one of {list(EPISODE_LENGTHS)}, got {cfg.env.domain!r}."
-        )
-    length = EPISODE_LENGTHS[cfg.env.domain]
-    if cfg.pebble.segment > length:
-        raise ValueError(
-            f"pebble.segment={cfg.pebble.segment} is longer than an episode of {cfg.env.domain} "
-            f"({length} steps)."
-        )
-    if cfg.replay_buffer.size < cfg.pebble.segment:
-        raise ValueError(
-            f"replay_buffer.size={cfg.replay_buffer.size} must hold at least one segment "
-            f"(pebble.segment={cfg.pebble.segment})."
-        )
-    if cfg.collector.total_frames < cfg.collector.frames_per_batch:
-        raise ValueError(
-            f"collector.total_frames={cfg.collector.total_frames} is less than one batch "
-            f"(collector.frames_per_batch={cfg.collector.frames_per_batch})."
-        )
-    if cfg.collector.backend not in ("local", "ray"):
-        raise ValueError(
-            f"collector.backend must be 'local' or 'ray', got {cfg.collector.backend!r}."
-        )
-    if cfg.collector.backend == "ray":
-        require("ray", "ray")  # before any env is built
-    workers = cfg.collector.num_workers
-    if cfg.collector.frames_per_batch % workers:
-        raise ValueError(
-            f"collector.frames_per_batch={cfg.collector.frames_per_batch} must be a multiple of "
-            f"collector.num_workers={workers} (each env steps the same number of times)."
-        )
-    for key in ("threads", "reward.threads"):
-        threads = OmegaConf.select(cfg, key)
-        if threads is not None and (
-            not isinstance(threads, int) or isinstance(threads, bool) or threads < 1
-        ):
-            raise ValueError(
-                f"{key} must be null (torch's default) or an integer >= 1, got {threads!r}."
-            )
-    every = cfg.reward.heldout_every
-    if not isinstance(every, int) or isinstance(every, bool) or every < 0 or every == 1:
-        raise ValueError(
-            f"reward.heldout_every must be 0 (no held-out episodes) or an integer >= 2, "
-            f"got {every!r}."
-        )
-    reward_frame(cfg)
 
 
 # ---------------------------------------------------------------------------- agent
@@ -639,102 +500,6 @@ def evaluate(env, actor, episodes: int, terminates_at_goal: bool = False) -> dic
     if successes:
         out["eval/success"] = sum(successes) / len(successes)
     return out
-
-
-def cpu_kind() -> dict[str, str]:
-    """The CPU model and ATen's kernel level, written beside every timing and result."""
-    return {"cpu": cpu_model(), "cpu_capability": cpu_capability()}
-
-
-def cpu_model() -> str:
-    """``lscpu``'s model name, written beside every timing and result."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or platform.machine()
-
-
-def describe_run(summary: dict, cfg: DictConfig) -> str:
-    """What a run reached, in plain words, beside what to compare it with."""
-    final, after = summary["final_eval_return"], summary["eval_return_after_pretraining"]
-    minutes = summary["wall_s"] / 60
-    cpu = f"{summary['cpu']} ({summary.get('cpu_capability', '?')})"
-    lines = [
-        f"Finished {summary['frames']} frames in {minutes:.1f} min on {cpu}; reward nets in "
-        f"{summary.get('reward_precision', '?')}."
-    ]
-    if final is not None:
-        success = summary.get("final_eval_success")
-        reached = "" if success is None else f", reaching the goal in {success:.0%} of them"
-        teacher = cfg.teacher.get("preset", cfg.teacher.kind)
-        reward = (
-            f"the reward learned from {summary['labels']} labels (teacher '{teacher}')"
-            if cfg.reward.learned
-            else "the true reward"
-        )
-        lines.append(
-            f"The final policy, trained on {reward}, scored {final:.1f} on average over "
-            f"{cfg.eval.final_episodes} evaluation episodes{reached}."
-        )
-    if after is not None:
-        lines.append(f"Right after unsupervised pre-training it scored {after:.1f}.")
-    accuracy = summary.get("reward_heldout_accuracy")
-    if accuracy is not None:
-        goal = summary.get("reward_heldout_goal_accuracy")
-        goal_text = "" if goal is None else f" and {goal:.0%} of those where one reaches the goal"
-        lines.append(
-            f"On episodes that never gave a query, the learned reward orders {accuracy:.0%} of "
-            f"the pairs as the true return does{goal_text}."
-        )
-    lines += documented_results(cfg)
-    lines.append(f"Files: {summary['run_dir']} (summary.yaml, evaluations.csv, queries/, logs/).")
-    return "\n".join(lines)
-
-
-#: The demo sweep's aggregates (``recipes/learning_curves.py``), committed with the docs.
-DEMO_AGGREGATES = Path(__file__).resolve().parents[1] / "docs" / "data" / "demo_aggregates.csv"
-_ARMS = {
-    "aug_moving": "PEBBLE + augmentation",
-    "pebble": "PEBBLE",
-    "aug_static": "augmentation (static)",
-    "sac_true": "SAC on the true reward",
-}
-
-
-def documented_results(cfg: DictConfig, path: Path = DEMO_AGGREGATES) -> list[str]:
-    """What docs/results.md measured at the demo's scale, for the same teacher, in one line."""
-    demo = OmegaConf.load(Path(__file__).resolve().parent / "config" / "demo.yaml")
-    demo_scale = (
-        cfg.env.domain == demo.env.domain
-        and cfg.collector.total_frames == demo.collector.total_frames
-    )
-    if not demo_scale or not path.exists():
-        return ["Compare with docs/results.md (every arm, several seeds, rliable aggregates)."]
-    import csv
-
-    teacher = cfg.teacher.get("preset", cfg.teacher.kind)
-    with open(path) as f:
-        rows = {row["group"]: row for row in csv.DictReader(f)}
-    parts = []
-    for arm, name in _ARMS.items():
-        row = rows.get(arm if arm == "sac_true" else f"{arm}/{teacher}")  # sac_true: no teacher
-        if row:
-            parts.append(
-                f"{name} {float(row['final_iqm']):.1f} [{float(row['final_low']):.1f}, "
-                f"{float(row['final_high']):.1f}], >= 80 in {row['runs_at_80_or_more']} of "
-                f"{row['runs']}"
-            )
-    if not parts:
-        return [f"docs/results.md has no demo runs with teacher '{teacher}' to compare with."]
-    return [
-        f"Measured at this scale (docs/results.md, final eval IQM [95% CI] over seeds, teacher "
-        f"'{teacher}'): " + "; ".join(parts) + "."
-    ]
 
 
 # ---------------------------------------------------------------------- checkpoints

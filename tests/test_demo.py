@@ -19,7 +19,9 @@ import pytest
 import torch
 import yaml
 
-from .test_recipe import REPO, recipe_module
+from torchrl_pref.modules.precision import cpu_model
+
+from .test_recipe import REPO
 
 SEEDS = (0, 1)
 pytestmark = pytest.mark.slow
@@ -71,7 +73,7 @@ def test_demo_reward_ranks_flag_segments_first_on_held_out_pairs(demo_runs):
 
 
 def test_demo_gives_the_documented_result_on_the_documented_cpu(demo_runs):
-    cpu = recipe_module("utils").cpu_model()
+    cpu = cpu_model()
     for seed, summary in demo_runs.items():
         row = documented(seed, cpu)
         if row is None:

@@ -124,7 +124,7 @@ def tiny_cfg(**changes):
         ("reward.frame", "during", r"reward\.frame"),
         ("reward.heldout_every", 1, r"reward\.heldout_every must be 0"),
         ("collector.num_workers", 0, r"collector\.num_workers"),
-        ("collector.backend", "spark", r"collector\.backend must be 'local' or 'ray'"),
+        ("collector.backend", "spark", r"collector\.backend must be one of \['local', 'ray'\]"),
         (
             "collector.num_workers",
             3,
@@ -133,10 +133,10 @@ def tiny_cfg(**changes):
     ],
 )
 def test_bad_config_values_are_refused_naming_the_key(key, value, match):
-    utils = recipe_module("utils")
+    schema = recipe_module("schema")
     cfg = tiny_cfg(**{key: value})
     with pytest.raises(ValueError, match=match):
-        utils.validate_config(cfg)
+        schema.validate_config(cfg)
 
 
 #: Keys by rule, as validate_config states them (the rule's words are in the error).
@@ -186,7 +186,7 @@ def test_random_bad_values_are_refused_naming_the_key(key):
     from hypothesis import given, settings
     from hypothesis import strategies as st
 
-    utils = recipe_module("utils")
+    schema = recipe_module("schema")
     values = (
         st.text(max_size=8).filter(lambda v: v not in _choices(key))
         if key in CHOICE_KEYS
@@ -197,25 +197,13 @@ def test_random_bad_values_are_refused_naming_the_key(key):
     @given(values)
     def refused(value):
         with pytest.raises(ValueError, match=key.replace(".", r"\.")):
-            utils.validate_config(tiny_cfg(**{key: value}))
+            schema.validate_config(tiny_cfg(**{key: value}))
 
     refused()
 
 
 def _choices(key):
-    from torchrl_pref.envs import EPISODE_LENGTHS
-    from torchrl_pref.feedback.queries import SELECTORS
-    from torchrl_pref.feedback.reward_trainer import SAMPLINGS
-    from torchrl_pref.modules.precision import PRECISIONS
-    from torchrl_pref.teachers.simulated import PRESETS
-    from torchrl_pref.transforms.motion_mask import REGIONS
-
-    return {
-        "pebble.selector": SELECTORS, "reward.region": REGIONS, "reward.sampling": SAMPLINGS,
-        "reward.precision": PRECISIONS, "policy.obs": ("state", "pixels"),
-        "logger.backend": ("csv", "wandb", "tensorboard", "none"), "teacher.preset": PRESETS,
-        "env.domain": EPISODE_LENGTHS, "collector.backend": ("local", "ray"),
-    }[key]  # fmt: skip
+    return recipe_module("schema").CHOICES[key]
 
 
 @pytest.mark.parametrize(
@@ -630,7 +618,7 @@ def test_recipe_runs_on_cuda(tmp_path, obs):
 
 
 def test_a_run_at_the_demo_scale_is_told_what_the_docs_measured(tmp_path):
-    utils = recipe_module("utils")
+    report = recipe_module("report")
     aggregates = tmp_path / "demo_aggregates.csv"
     aggregates.write_text(
         "group,runs,final_iqm,final_low,final_high,runs_at_80_or_more\n"
@@ -648,12 +636,12 @@ def test_a_run_at_the_demo_scale_is_told_what_the_docs_measured(tmp_path):
             "teacher": {"kind": "simulated", "preset": "goal"},
         }
     )
-    (line,) = utils.documented_results(cfg, aggregates)
-    assert "teacher 'goal'" in line and "PEBBLE + augmentation 70.1 [15.9, 90.6]" in line
-    assert ">= 80 in 4 of 10" in line and "SAC on the true reward 92.0" in line
+    (line,) = report.documented_results(cfg, aggregates)
+    assert "teacher 'goal'" in line and "PEBBLE + augmentation (moving) 70.1 [15.9, 90.6]" in line
+    assert ">= 80 in 4 of 10" in line and "SAC, true reward (ceiling) 92.0" in line
     assert "80.0" not in line  # the oracle arm is another teacher's
     cfg.collector.total_frames = 400
-    assert "Compare with docs/results.md" in utils.documented_results(cfg, aggregates)[0]
+    assert "Compare with docs/results.md" in report.documented_results(cfg, aggregates)[0]
 
 
 @pytest.mark.parametrize("launcher", ["local", "ray_cluster"])

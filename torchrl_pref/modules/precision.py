@@ -22,6 +22,7 @@ import copy
 import logging
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Literal
 
 import torch
@@ -55,6 +56,29 @@ def native_bf16(device: str | torch.device) -> bool:
 def cpu_capability() -> str:
     """ATen's CPU kernel level (``"AVX2"``, ``"AVX512"``, ...), written beside timings."""
     return torch.backends.cpu.get_cpu_capability()
+
+
+def cpu_kind() -> dict[str, str]:
+    """The CPU model and ATen's kernel level, written beside every timing and result.
+
+    Examples:
+        >>> sorted(cpu_kind())
+        ['cpu', 'cpu_capability']
+    """
+    return {"cpu": cpu_model(), "cpu_capability": cpu_capability()}
+
+
+def cpu_model() -> str:
+    """``lscpu``'s model name, written beside every timing and result."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or platform.machine()
 
 
 def _seconds(step: Callable[[], None], device: torch.device, repeats: int) -> float:
