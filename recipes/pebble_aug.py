@@ -243,7 +243,6 @@ def main(cfg: DictConfig) -> None:
     buffer, teacher = make_preference_buffer(cfg), make_teacher(cfg)
     round_ = make_preference_round(cfg, store, buffer, teacher, trainer)
     entropy = StateEntropyReward(k=cfg.pebble.knn_k, standardise=cfg.pebble.entropy_standardise)
-    logger = make_logger(cfg)
     state = RunState(next_eval=cfg.eval.interval, next_checkpoint=cfg.checkpoint.interval)
     # everything a checkpoint holds, saved and restored as one list
     stateful = {
@@ -264,6 +263,7 @@ def main(cfg: DictConfig) -> None:
         for name, item in stateful.items():
             item.load_state_dict(saved[name])
         set_rng_state(saved["rng"])
+        logger = make_logger(cfg, saved.get("logger"))  # the same run, wandb's included
         print(f"resumed {run_dir} at frame {state.frames} ({len(buffer)} labels on disk)")
         kept = round_.catch_up()
         if kept:  # labels committed after the checkpoint: kept, counted, never asked again
@@ -272,11 +272,15 @@ def main(cfg: DictConfig) -> None:
                 trainer.train(buffer)
                 _, state.reward_stats = relabel_replay_buffer(cfg, rb, store, ensemble)
             state.last_round = state.frames
+    else:
+        logger = make_logger(cfg)
     # written once the run is known to start (a refused resume leaves the old one)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
 
     def checkpoint() -> None:
         saved = {name: item.state_dict() for name, item in stateful.items()}
+        if logger is not None:
+            saved["logger"] = logger.state_dict()
         checkpoints.save({**saved, "rng": rng_state()}, rb, store)
 
     seed_end = cfg.collector.init_random_frames
@@ -408,6 +412,8 @@ def main(cfg: DictConfig) -> None:
         checkpoint()
     train_env.close()
     eval_env.close()
+    if logger is not None:
+        logger.close()  # wandb: the run finishes (its summary written), a resume reopens it
     times = timeit.todict(percall=False)
     summary = {
         "frames": state.frames,

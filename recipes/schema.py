@@ -27,7 +27,7 @@ CHOICES = {
     "reward.precision": tuple(PRECISIONS),
     "reward.frame": ("before", "after"),  # the frame r(s_t, a_t) reads: PEBBLE's, or the next
     "policy.obs": ("state", "pixels"),
-    "logger.backend": ("csv", "wandb", "tensorboard", "none"),
+    "logger.backend": ("csv", "wandb", "none"),
     "teacher.kind": ("simulated", "human"),
     "teacher.preset": tuple(PRESETS),  # simulated teachers only
     "env.domain": tuple(EPISODE_LENGTHS),

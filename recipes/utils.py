@@ -455,17 +455,35 @@ def make_teacher(cfg: DictConfig) -> Teacher:
 # -------------------------------------------------------------------------- logging
 
 
-def make_logger(cfg: DictConfig):
-    """TorchRL logger; wandb runs offline unless the user's environment configures it."""
+def make_logger(cfg: DictConfig, state_dict: dict | None = None):
+    """TorchRL's logger; wandb runs offline unless the user's environment configures it.
+
+    wandb gets the project and the whole resolved config through ``wandb_kwargs`` (what
+    TorchRL's ``get_logger`` passes on); ``state_dict`` (a checkpoint's) continues the
+    same run: the same wandb run id, the same CSV directory.
+    """
     backend = cfg.logger.backend
     if backend in ("none", "", None):
         return None
     log_dir = str(Path(cfg.run_dir) / "logs")
     kwargs = {}
     if backend == "wandb":
+        require("recipes", "wandb")
         online = bool(os.environ.get("WANDB_API_KEY")) and os.environ.get("WANDB_MODE") != "offline"
-        kwargs = {"offline": not online, "project": cfg.logger.project}
-    return get_logger(backend, logger_name=log_dir, experiment_name=cfg.logger.exp_name, **kwargs)
+        kwargs["wandb_kwargs"] = {
+            "offline": not online,
+            "project": cfg.logger.project,
+            "config": OmegaConf.to_container(cfg, resolve=True),
+        }
+    if state_dict is not None:  # the run directory may have moved since: log inside it
+        state_dict = {**state_dict, "log_dir": log_dir}
+    return get_logger(
+        backend,
+        logger_name=log_dir,
+        experiment_name=cfg.logger.exp_name,
+        state_dict=state_dict,
+        **kwargs,
+    )
 
 
 def log_metrics(logger, metrics: dict[str, float], step: int) -> None:

@@ -27,6 +27,19 @@ except ImportError as err:
     assert "torchrl-pref[human]" in str(err), err
 else:
     raise AssertionError("HumanTeacher imported without the human extra")
+from importlib import metadata
+assert torchrl_pref.__version__ == metadata.version("torchrl-pref"), torchrl_pref.__version__
 print("core install: README example ran;", torchrl_pref.__version__)
+PY
+# what a user gets in the wheel: the licence, the typing marker, one version
+wheel="$(ls "$work"/dist/*.whl)"
+"$work/venv/bin/python" - "$wheel" <<'PY'
+import re, sys, zipfile
+names = zipfile.ZipFile(sys.argv[1]).namelist()
+assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names), "LICENSE not in the wheel"
+assert "torchrl_pref/py.typed" in names, "py.typed not in the wheel"
+init = zipfile.ZipFile(sys.argv[1]).read("torchrl_pref/__init__.py").decode()
+assert not re.search(r"__version__\s*=\s*['\"]", init), "a second version string in __init__"
+print("wheel: LICENSE, py.typed, one version source")
 PY
 ls "$work/dist"

@@ -104,7 +104,7 @@ def saved_twice(tmp_path):
     return stores(64)
 
 
-def test_a_damaged_checkpoint_falls_back_to_the_previous_one_saying_so(tmp_path, capsys):
+def test_a_damaged_checkpoint_falls_back_to_the_previous_one_saying_so(tmp_path, caplog):
     """Measured before: a replay-buffer memmap truncated to 16 bytes resumed silently, its
     observations read back as zeros; a truncated state.pt had no way back."""
     rb, store = saved_twice(tmp_path)
@@ -116,7 +116,7 @@ def test_a_damaged_checkpoint_falls_back_to_the_previous_one_saying_so(tmp_path,
         state = checkpoints.load(rb, store)
     assert state["run"]["frames"] == 0  # the previous save, whole
     assert torch.equal(rb[:]["observation"].squeeze(-1), torch.arange(20).float())
-    assert "resuming from the previous checkpoint" in capsys.readouterr().out
+    assert "resuming from the previous checkpoint" in caplog.text
     # the next save replaces the damaged one and keeps the one resumed from
     extend(rb, store, 20, 5)
     checkpoints.save({"run": {"frames": 25}}, rb, store)

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 import shutil
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -321,10 +323,54 @@ def test_reward_frame_before_is_the_frame_the_action_was_taken_on():
     env.close()
 
 
-def test_checkpoint_and_resume_continue_counters(tmp_path):
-    budget = ["pebble.max_feedback=32", "checkpoint.interval=200"]
-    run_dir = run_recipe(tmp_path, *budget)
+def wandb_records(run_dir: Path) -> dict[str, list]:
+    """The records of each offline wandb run under ``run_dir/logs``, read from wandb's own
+    files (its LevelDB-style log of ``wandb_internal_pb2.Record``s), keyed by run id."""
+    from wandb.proto import wandb_internal_pb2
+
+    runs: dict[str, list] = {}
+    for path in sorted((run_dir / "logs" / "wandb").glob("offline-run-*/run-*.wandb")):
+        data, pos, chunks, pending = path.read_bytes(), 7, [], b""  # 7: ":W&B", magic, version
+        while pos + 7 <= len(data):
+            if 32768 - pos % 32768 < 7:  # a block's tail too short for a header is padding
+                pos += 32768 - pos % 32768
+                continue
+            _, length, kind = struct.unpack("<IHB", data[pos : pos + 7])
+            chunk, pos = data[pos + 7 : pos + 7 + length], pos + 7 + length
+            if kind in (1, 2):  # whole, or first of several
+                pending = chunk
+            elif kind in (3, 4):
+                pending += chunk
+            if kind in (1, 4):
+                chunks.append(wandb_internal_pb2.Record.FromString(pending))
+        run_id = path.stem.removeprefix("run-")
+        runs.setdefault(run_id, []).extend(chunks)
+    return runs
+
+
+def history(records: list, name: str) -> list[tuple[int, float]]:
+    """``(the logger's step, value)`` of every logged ``name``."""
+    rows = []
+    for record in records:
+        if record.WhichOneof("record_type") == "history":
+            items = {i.key or "/".join(i.nested_key): i.value_json for i in record.history.item}
+            if name in items:
+                step = items.get(name.split("/")[0] + "/step", items["_step"])
+                rows.append((int(float(step)), float(items[name])))
+    return rows
+
+
+def test_checkpoint_and_resume_continue_counters_and_the_wandb_run(tmp_path, monkeypatch):
+    """wandb (offline) gets the project, the whole config, the metrics and the query clips,
+    and a resume continues the same wandb run. Measured before: the project and the config
+    never reached wandb (``get_logger`` reads only ``wandb_kwargs``) and a resume started a
+    new run."""
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    budget = ["pebble.max_feedback=32", "checkpoint.interval=200", "logger.backend=wandb"]
+    run_dir = run_recipe(tmp_path, *budget, "logger.project=pbrl_test")
     assert yaml.safe_load((run_dir / "summary.yaml").read_text())["labels"] == 24
+    (first_id,) = wandb_records(run_dir)
     resumed = tmp_path / "again"
     resumed.mkdir()
     cmd = [sys.executable, str(REPO / "recipes" / "pebble_aug.py"), *TINY, *budget]
@@ -335,9 +381,21 @@ def test_checkpoint_and_resume_continue_counters(tmp_path):
     summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
     assert summary["frames"] == 600 and summary["asked"] == 32 and summary["labels"] == 32
     assert len(PreferenceBuffer(run_dir / "preferences")) == 32
-    with open(run_dir / "logs/pebble_aug/scalars/feedback/asked.csv") as f:
-        steps = [row[0] for row in csv.reader(f)]
-    assert steps[-1] == "500"  # the fourth round, after the resume
+    runs = wandb_records(run_dir)
+    assert list(runs) == [first_id], "the resume started another wandb run"
+    records = runs[first_id]
+    (run,) = [r.run for r in records if r.WhichOneof("record_type") == "run"][:1]
+    assert run.project == "pbrl_test" and run.run_id == first_id
+    config = {u.key: u.value_json for r in records if r.WhichOneof("record_type") == "config"
+              for u in r.config.update}  # fmt: skip
+    config.update({u.key: u.value_json for u in run.config.update})
+    assert json.loads(config["pebble"])["max_feedback"] == 32
+    assert json.loads(config["collector"])["total_frames"] in (400, 600)
+    asked = history(records, "feedback/asked")
+    assert [step for step, _ in asked][-1] == 500  # the fourth round, after the resume
+    assert history(records, "eval/return_final")
+    clips = list(run_dir.glob("logs/wandb/offline-run-*/files/media/videos/queries/*.mp4"))
+    assert len(clips) == 2 * 4  # two clips of each of the four rounds
 
 
 def ray_overrides(temp_dir: Path) -> list[str]:

@@ -1,5 +1,6 @@
 """HumanTeacher: rounds published to the page, answers over HTTP, persistence across kills."""
 
+import logging
 import os
 import signal
 import socket
@@ -59,7 +60,8 @@ def teacher(tmp_path):
     teacher.close()
 
 
-def test_a_round_answered_in_the_page(teacher, capsys):
+def test_a_round_answered_in_the_page(teacher, caplog):
+    caplog.set_level(logging.INFO, logger="torchrl_pref")
     person = threading.Thread(
         target=answer_over_http, args=(teacher.url, ["right", "equal", "left"])
     )
@@ -68,10 +70,10 @@ def test_a_round_answered_in_the_page(teacher, capsys):
     person.join()
     assert labels.tolist() == [1.0, 0.5, 0.0] and mask.all()
     assert teacher.counts.as_dict() == {"asked": 3, "labelled": 3, "equal": 1, "skipped": 0}
-    assert teacher.url in capsys.readouterr().out  # the URL is printed for the person
+    assert teacher.url in caplog.text  # the URL is logged for the person
 
 
-def test_skip_and_timeout_go_on_with_what_was_answered(tmp_path, capsys):
+def test_skip_and_timeout_go_on_with_what_was_answered(tmp_path, caplog):
     teacher = HumanTeacher(tmp_path, timeout_s=1.0, serve=False, poll_s=0.02)
     round_pairs = make_pairs(3)
 
@@ -86,7 +88,7 @@ def test_skip_and_timeout_go_on_with_what_was_answered(tmp_path, capsys):
     labels, mask = teacher.label(round_pairs)
     assert 1.0 <= time.monotonic() - start < 5
     assert mask.tolist() == [False, True, False] and labels[1] == 0.0
-    assert "timed out" in capsys.readouterr().out
+    assert "timed out" in caplog.text
     assert teacher.counts.as_dict() == {"asked": 3, "labelled": 1, "equal": 0, "skipped": 2}
     late = teacher.db.next_query("ada")
     assert late is None  # the round is closed: its last query is no longer shown

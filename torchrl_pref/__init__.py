@@ -5,7 +5,12 @@ numpy, OpenCV, Numba). :class:`HumanTeacher` needs the ``human`` extra (Starlett
 uvicorn) and is imported when first used; the environment factories
 (``torchrl_pref.envs``) need the ``envs`` extra. The tooling of the package's own
 studies is apart, in ``torchrl_pref.studies``.
+
+POSIX only (Linux, macOS): the preference buffer serialises its writers with
+``fcntl.flock``.
 """
+
+from importlib import metadata as _metadata
 
 from torchrl_pref.data import PreferenceBuffer, RingCheckpointer, TrajectoryStore
 from torchrl_pref.feedback import (
@@ -39,7 +44,8 @@ from torchrl_pref.objectives import PreferenceLoss
 from torchrl_pref.teachers import FeedbackCounts, SimulatedTeacher, Teacher
 from torchrl_pref.transforms import MotionMaskAugment
 
-__version__ = "0.1.0"
+#: The installed distribution's version: pyproject.toml is its one source.
+__version__ = _metadata.version("torchrl-pref")
 
 __all__ = [
     "DisagreementSelector",

@@ -18,6 +18,7 @@ The preference labels are not part of a checkpoint: the
 
 from __future__ import annotations
 
+import logging
 import os
 import pickle
 import random
@@ -39,6 +40,8 @@ from torchrl_pref.data.integrity import (
     verify_manifest,
     write_manifest,
 )
+
+_log = logging.getLogger(__name__)
 
 #: A run's checkpoint directories, newest first.
 CHECKPOINTS = ("checkpoint", "checkpoint.old")
@@ -191,9 +194,10 @@ class RunCheckpoints:
                 warnings.warn(f"not resuming from {path}: {err}", stacklevel=2)
                 continue
             if faults:
-                print(
-                    f"resuming from the previous checkpoint, {path}, as the newest failed: "
-                    f"{faults[0]}"
+                _log.warning(
+                    "resuming from the previous checkpoint, %s, as the newest failed: %s",
+                    path,
+                    faults[0],
                 )
                 self._newest_is_bad = True
             state = _load_state(path / "state.pt")

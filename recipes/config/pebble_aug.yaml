@@ -96,7 +96,7 @@ eval:
   final_episodes: 10         # the final evaluation, the number a run is judged by
 
 logger:
-  backend: csv               # csv | wandb | tensorboard | none
+  backend: csv               # csv | wandb | none
   project: torchrl_pref
   exp_name: pebble_aug
   query_videos: 2            # clips of each round's first queries, under run_dir/queries

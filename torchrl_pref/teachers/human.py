@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 
@@ -13,6 +14,8 @@ from torchrl_pref.labelling.clips import QueryArchive
 from torchrl_pref.labelling.db import LabelDB
 from torchrl_pref.labelling.server import LabelServer
 from torchrl_pref.teachers.base import FeedbackCounts, Teacher
+
+_log = logging.getLogger(__name__)
 
 
 class HumanTeacher(Teacher):
@@ -143,10 +146,12 @@ class HumanTeacher(Teacher):
         round_index = self.publish(pairs)
         n = pairs.batch_size[0]
         where = self.url or f"the page serving {self.root}"
-        print(
-            f"[HumanTeacher] round {round_index}: {n} queries waiting at {where} "
-            f"(the run waits up to {self.timeout_s:g} s)",
-            flush=True,
+        _log.info(
+            "round %d: %d queries waiting at %s (the run waits up to %g s)",
+            round_index,
+            n,
+            where,
+            self.timeout_s,
         )
         deadline = time.monotonic() + self.timeout_s
         while not self.db.round_done(round_index) and time.monotonic() < deadline:
@@ -155,10 +160,12 @@ class HumanTeacher(Teacher):
         positions = list(range(n))
         labels, mask = self._labels(round_index, positions)
         if not self.db.round_done(round_index):
-            print(
-                f"[HumanTeacher] round {round_index} timed out after {self.timeout_s:g} s: "
-                f"going on with the {int(mask.sum())} of {n} queries answered",
-                flush=True,
+            _log.warning(
+                "round %d timed out after %g s: going on with the %d of %d queries answered",
+                round_index,
+                self.timeout_s,
+                int(mask.sum()),
+                n,
             )
         self.counts.add(
             asked=n, labelled=int(mask.sum()), equal=int(((labels == 0.5) & mask).sum())
