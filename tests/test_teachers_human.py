@@ -9,6 +9,7 @@ import sys
 import threading
 import time
 import urllib.parse
+from pathlib import Path
 
 import httpx2
 import pytest
@@ -128,9 +129,16 @@ def free_port():
         return s.getsockname()[1]
 
 
-def start_page(root, port):
+def start_page(root, port, console_script=False):
+    """The page as a process: ``python -m torchrl_pref.labelling`` or the installed
+    ``torchrl-pref-label`` console script."""
+    command = (
+        [str(Path(sys.executable).with_name("torchrl-pref-label"))]
+        if console_script
+        else [sys.executable, "-m", "torchrl_pref.labelling"]
+    )
     proc = subprocess.Popen(
-        [sys.executable, "-m", "torchrl_pref.labelling", "serve", str(root), "--port", str(port)],
+        [*command, "serve", str(root), "--port", str(port)],
         stdout=subprocess.PIPE,
         text=True,
     )
@@ -149,7 +157,7 @@ def test_killing_the_page_server_between_answers_loses_nothing(tmp_path):
         answer_over_http(url, ["right"])
         server.send_signal(signal.SIGKILL)  # no shutdown, no flush
         server.wait()
-        server, url = start_page(tmp_path / "human", port)
+        server, url = start_page(tmp_path / "human", port, console_script=True)
         with page_client(url) as client:
             pending = client.get("/api/next", params={"annotator": "bob"}).json()
         assert pending["query"]["position"] == 1  # the unanswered ones are still shown
