@@ -410,6 +410,8 @@ def main(cfg: DictConfig) -> None:
         record_evaluation(run_dir, state.frames, "final", final)
         log_metrics(logger, {f"{k}_final": v for k, v in final.items()}, state.frames)
         checkpoint()
+        if cfg.reward.learned and round_.rounds:  # for any TorchRL pipeline: LearnedReward.load
+            ensemble.save(run_dir / "reward_model", stats=state.reward_stats)
     train_env.close()
     eval_env.close()
     if logger is not None:

@@ -368,6 +368,7 @@ def test_checkpoint_and_resume_continue_counters_and_the_wandb_run(tmp_path, mon
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
     budget = ["pebble.max_feedback=32", "checkpoint.interval=200", "logger.backend=wandb"]
+    budget.append("reward.normalise=true")
     run_dir = run_recipe(tmp_path, *budget, "logger.project=pbrl_test")
     assert yaml.safe_load((run_dir / "summary.yaml").read_text())["labels"] == 24
     (first_id,) = wandb_records(run_dir)
@@ -396,6 +397,11 @@ def test_checkpoint_and_resume_continue_counters_and_the_wandb_run(tmp_path, mon
     assert history(records, "eval/return_final")
     clips = list(run_dir.glob("logs/wandb/offline-run-*/files/media/videos/queries/*.mp4"))
     assert len(clips) == 2 * 4  # two clips of each of the four rounds
+    from torchrl_pref import LearnedReward
+
+    reward = LearnedReward.load(run_dir / "reward_model")  # what the run learned, reusable
+    assert reward.ensemble.config()["frame_shape"] == [3, 84, 84]
+    assert reward.stats is not None  # the run's normalisation comes with it
 
 
 def ray_overrides(temp_dir: Path) -> list[str]:

@@ -42,7 +42,7 @@ from torchrl_pref.modules import (
 )
 from torchrl_pref.objectives import PreferenceLoss
 from torchrl_pref.teachers import FeedbackCounts, SimulatedTeacher, Teacher
-from torchrl_pref.transforms import MotionMaskAugment
+from torchrl_pref.transforms import LearnedReward, MotionMaskAugment
 
 #: The installed distribution's version: pyproject.toml is its one source.
 __version__ = _metadata.version("torchrl-pref")
@@ -55,6 +55,7 @@ __all__ = [
     "KCenterDisagreementSelector",
     "KCenterEntropySelector",
     "KCenterSelector",
+    "LearnedReward",
     "MotionMaskAugment",
     "PixelEncoder",
     "PixelRewardNet",

@@ -90,7 +90,7 @@ def ensemble_rewards(
         out.append((rewards.mean(-1) if reduce == "mean" else rewards).float().cpu())
     members = () if reduce == "mean" else (ensemble.num_members,)
     rewards = torch.cat(out) if out else torch.empty(0, *members)
-    rewards = rewards.reshape(*shape, *members)
+    rewards = rewards.reshape((*shape, *members))  # a tuple: an unbatched step is shape ()
     if stats is not None:
         rewards = (rewards - stats[0]) / stats[1]
     return rewards

@@ -171,6 +171,17 @@ class RewardEnsemble(nn.Module):
         dedupe: bool = True,
     ) -> None:
         super().__init__()
+        self._config = {
+            "frame_shape": [int(d) for d in frame_shape],
+            "action_dim": int(action_dim),
+            "num_members": int(num_members),
+            "encoder": encoder,
+            "precision": precision,
+            "channels_last": bool(channels_last),
+            "feature_dim": int(feature_dim),
+            "hidden_dim": int(hidden_dim),
+            "dedupe": bool(dedupe),
+        }
         if num_members < 1:
             raise ValueError(f"num_members must be >= 1, got {num_members}.")
         if precision not in PRECISIONS:
@@ -191,6 +202,36 @@ class RewardEnsemble(nn.Module):
     @property
     def num_members(self) -> int:
         return len(self.members)
+
+    def config(self) -> dict:
+        """The constructor's arguments (JSON): ``RewardEnsemble(**ensemble.config())``."""
+        return dict(self._config)
+
+    def save(self, directory, stats: tuple[float, float] | None = None):
+        """Write the ensemble into ``directory`` (its arguments, weights and ``stats``, the
+        ``(offset, scale)`` its rewards were normalised with): see
+        :mod:`torchrl_pref.modules.reward_file`.
+
+        Examples:
+            >>> import tempfile, torch
+            >>> ensemble = RewardEnsemble((1, 36, 36), num_members=2)
+            >>> path = ensemble.save(tempfile.mkdtemp(), stats=(0.5, 2.0))
+            >>> loaded = RewardEnsemble.load(path)
+            >>> frames = torch.zeros(4, 1, 36, 36, dtype=torch.uint8)
+            >>> torch.equal(loaded(frames), ensemble(frames))
+            True
+        """
+        from torchrl_pref.modules.reward_file import save_reward_model
+
+        return save_reward_model(self, directory, stats)
+
+    @classmethod
+    def load(cls, directory, map_location=None) -> RewardEnsemble:
+        """The ensemble :meth:`save` wrote (weights only, no pickle; a mismatched or
+        newer file is refused naming what differs)."""
+        from torchrl_pref.modules.reward_file import load_reward_model
+
+        return load_reward_model(directory, map_location)[0]
 
     def compute_precision(self, device: str | torch.device | None = None) -> str:
         """The precision the convolutions run in on ``device`` (default: the weights').

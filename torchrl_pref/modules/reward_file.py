@@ -1,0 +1,96 @@
+"""A learned reward on disk: the ensemble's constructor arguments, its weights, and the
+normalisation a run applied, loadable in a fresh process without unpickling anything.
+
+A reward model directory holds ``config.json`` (``format_version``, the versions of
+torchrl_pref, torch and torchrl that wrote it, the constructor's arguments and the
+``(offset, scale)`` of the run's rewards), ``weights.pt`` (the state dict, read with
+``torch.load(weights_only=True)``) and ``manifest.json`` (each file's size and SHA-256,
+checked before anything is read).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from importlib import metadata
+from pathlib import Path
+
+import torch
+
+from torchrl_pref.data.integrity import IntegrityError, read_json, verify_manifest, write_manifest
+
+#: Bumped when the layout changes; a newer file is refused naming both versions.
+FORMAT_VERSION = 1
+_FORMAT = "torchrl_pref.reward_model"
+
+
+def versions() -> dict[str, str]:
+    """The versions written beside every file the package writes."""
+    return {
+        "torchrl_pref": metadata.version("torchrl-pref"),
+        "torch": torch.__version__,
+        "torchrl": metadata.version("torchrl"),
+    }
+
+
+def save_reward_model(
+    ensemble, directory: str | os.PathLike, stats: tuple[float, float] | None = None
+) -> Path:
+    """Write ``ensemble`` (and the run's ``(offset, scale)``) into ``directory``."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    torch.save(ensemble.state_dict(), directory / "weights.pt")
+    config = {
+        "format": _FORMAT,
+        "format_version": FORMAT_VERSION,
+        **versions(),
+        "class": type(ensemble).__name__,
+        "kwargs": ensemble.config(),
+        "stats": None if stats is None else [float(stats[0]), float(stats[1])],
+    }
+    (directory / "config.json").write_text(json.dumps(config, indent=1))
+    write_manifest(directory)
+    return directory
+
+
+def load_reward_model(directory: str | os.PathLike, map_location=None):
+    """``(ensemble, stats)`` from a directory :func:`save_reward_model` wrote.
+
+    Raises:
+        IntegrityError: a file is missing, damaged, of a newer format, or holds weights
+            that do not fit the saved constructor arguments (naming what differs).
+    """
+    from torchrl_pref.modules.reward import RewardEnsemble
+
+    directory = Path(directory)
+    verify_manifest(directory)
+    config = read_json(directory / "config.json")
+    if not isinstance(config, dict) or config.get("format") != _FORMAT:
+        raise IntegrityError(f"{directory / 'config.json'} is not a torchrl_pref reward model.")
+    version = config.get("format_version")
+    if not isinstance(version, int) or version > FORMAT_VERSION:
+        raise IntegrityError(
+            f"{directory} holds reward-model format {version!r} (written by torchrl_pref "
+            f"{config.get('torchrl_pref')}); this torchrl_pref "
+            f"({versions()['torchrl_pref']}) reads format {FORMAT_VERSION} and older: upgrade it."
+        )
+    if config.get("class") != RewardEnsemble.__name__:
+        raise IntegrityError(f"{directory}: unknown reward model class {config.get('class')!r}.")
+    try:
+        ensemble = RewardEnsemble(**config["kwargs"])
+    except (TypeError, ValueError) as err:
+        raise IntegrityError(
+            f"{directory / 'config.json'}: bad constructor arguments ({err})."
+        ) from err
+    state = torch.load(directory / "weights.pt", map_location=map_location, weights_only=True)
+    try:
+        ensemble.load_state_dict(state)
+    except RuntimeError as err:
+        raise IntegrityError(
+            f"{directory / 'weights.pt'} does not fit the net {directory / 'config.json'} "
+            f"describes: {err}"
+        ) from err
+    if map_location is not None:
+        ensemble.to(map_location)
+    stats = config.get("stats")
+    return ensemble, None if stats is None else (float(stats[0]), float(stats[1]))
