@@ -22,3 +22,13 @@ def test_a_round_in_your_own_loop_runs(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     lines = [line.split() for line in done.stdout.strip().splitlines()[-2:]]
     assert [int(labelled) for labelled, _ in lines] == [10, 20]  # two rounds of 10, oracle
+
+
+def test_a_learned_reward_drives_a_plain_torchrl_collector(tmp_path):
+    example = next(b for b in python_blocks("reward_learning.md") if "LearnedReward" in b)
+    done = subprocess.run(
+        [sys.executable, "-c", example], capture_output=True, text=True, timeout=600, cwd=tmp_path
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    shapes = [line.split(")")[0] + ")" for line in done.stdout.strip().splitlines()[-2:]]
+    assert shapes == ["(200, 1)", "(200, 1)"]
