@@ -179,7 +179,7 @@ def test_a_saved_reward_refuses_a_mismatch_or_a_newer_format(tmp_path, ensemble)
     config["format_version"] = 99
     (path / "config.json").write_text(json.dumps(config))
     write_manifest(path)
-    with pytest.raises(IntegrityError, match=r"format 99 .* reads format 1 and older"):
+    with pytest.raises(IntegrityError, match=r"format 99 .* reads formats up to 1"):
         RewardEnsemble.load(path)
 
 

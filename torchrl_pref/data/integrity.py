@@ -72,8 +72,10 @@ def write_manifest(directory: str | os.PathLike) -> Path:
                 "size": path.stat().st_size,
                 "sha256": file_digest(path),
             }
+    from torchrl_pref.data.formats import stamp  # formats reads this module's IntegrityError
+
     manifest = directory / MANIFEST
-    manifest.write_text(json.dumps({"files": files}, indent=1))
+    manifest.write_text(json.dumps({**stamp("manifest"), "files": files}, indent=1))
     return manifest
 
 
@@ -151,13 +153,18 @@ def verify_manifest(directory: str | os.PathLike) -> None:
     """
     directory = Path(directory)
     manifest = directory / MANIFEST
+    from torchrl_pref.data.formats import check_format
+
     try:
-        files = json.loads(manifest.read_text())["files"]
+        content = json.loads(manifest.read_text())
+        files = content["files"]
         entries = [(name, int(e["size"]), str(e["sha256"])) for name, e in files.items()]
     except FileNotFoundError as err:
         raise IntegrityError(f"{manifest} is missing: the checkpoint was never finished.") from err
     except (ValueError, KeyError, TypeError, AttributeError) as err:
         raise IntegrityError(f"{manifest} is not a valid manifest ({err}).") from err
+    # manifests before versions (torchrl_pref 0.1.0) are format 0
+    check_format(manifest, "manifest", content.get("format_version", 0), content.get("versions"))
     for name, size, digest in entries:
         if Path(name).is_absolute() or ".." in Path(name).parts:
             raise IntegrityError(f"{manifest} lists {name!r}, which is not inside {directory}.")

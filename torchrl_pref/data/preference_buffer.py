@@ -19,6 +19,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorStorage
 
+from torchrl_pref.data.formats import check_format, stamp
 from torchrl_pref.data.integrity import IntegrityError, file_digest, pair_checksums, read_json
 
 _META = "meta.json"
@@ -195,9 +196,12 @@ class PreferenceBuffer:
                 f"{path} holds impossible counters: capacity={capacity!r}, start={start!r}, "
                 f"end={end!r} (need 0 <= start <= end <= start + capacity)."
             )
-        # buffers written by 0.1.0: one spare slot, and data files without an id
-        meta.setdefault("data", "unnamed")
-        meta.setdefault("slots", capacity + 1)
+        version = check_format(
+            path, "preference buffer", meta.get("format_version", 1), meta.get("versions")
+        )
+        if version < 2:  # written by 0.1.0: one spare slot, and data files without an id
+            meta.setdefault("data", "unnamed")
+            meta.setdefault("slots", capacity + 1)
         if not _is_count(meta["slots"]) or meta["slots"] <= capacity:
             raise IntegrityError(f"{path} holds impossible slots={meta['slots']!r}.")
         return meta
@@ -270,6 +274,7 @@ class PreferenceBuffer:
 
     def _commit(self) -> None:
         meta = {
+            **stamp("preference buffer"),
             "capacity": self.capacity,
             "slots": self.num_slots,
             "start": self._start,

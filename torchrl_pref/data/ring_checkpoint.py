@@ -36,6 +36,7 @@ from tensordict import TensorDict
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Storage
 
+from torchrl_pref.data.formats import check_format, stamp
 from torchrl_pref.data.integrity import (
     IntegrityError,
     refuse_symlinks,
@@ -210,6 +211,7 @@ class RingCheckpointer:
         path.mkdir(parents=True, exist_ok=True)
         mutable = self._write_mutable(storage, filled, path)
         index = {
+            **stamp("ring index"),
             "capacity": self.capacity,
             "written": written,
             "segments": segments,
@@ -292,6 +294,8 @@ class RingCheckpointer:
             raise IntegrityError(f"{where} is missing.") from err
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise IntegrityError(f"{where} is not a valid index ({err}).") from err
+        # indexes before versions (torchrl_pref 0.1.0) are format 0
+        check_format(where, "ring index", index.get("format_version", 0), index.get("versions"))
         if capacity != self.capacity:
             raise ValueError(f"{where} is a ring of {capacity} slots, not {self.capacity}.")
         # the segments must cover the live window exactly, oldest first

@@ -11,6 +11,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_pref.data.formats import check_format, stamp
 from torchrl_pref.data.integrity import IntegrityError, file_digest, read_json, refuse_symlinks
 from torchrl_pref.record.video import write_query_clip
 
@@ -65,7 +66,8 @@ class QueryArchive:
 
     def _write_digest(self, path: Path) -> None:
         tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps({"size": path.stat().st_size, "sha256": file_digest(path)}))
+        digest = {**stamp("query round digest"), "size": path.stat().st_size}
+        tmp.write_text(json.dumps({**digest, "sha256": file_digest(path)}))
         os.replace(tmp, path.with_suffix(".json"))
 
     def _verify(self, path: Path) -> None:
@@ -81,6 +83,12 @@ class QueryArchive:
         digest = read_json(digest_path)
         if not isinstance(digest, dict) or {"size", "sha256"} - digest.keys():
             raise IntegrityError(f"{digest_path} is not a digest of {path.name}.")
+        check_format(
+            digest_path,
+            "query round digest",
+            digest.get("format_version", 1),
+            digest.get("versions"),
+        )
         if path.stat().st_size != digest["size"] or file_digest(path) != digest["sha256"]:
             raise IntegrityError(f"{path} differs from what was written ({digest_path.name}).")
 

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from torchrl_pref.data.formats import FORMAT_VERSIONS, check_format
 from torchrl_pref.data.integrity import IntegrityError
 
 #: The answers a labeller can give and the label each one means (P[segment 1 preferred]).
@@ -170,8 +171,12 @@ class LabelDB:
             self._conn.execute("PRAGMA synchronous=FULL")
             self._conn.execute("PRAGMA busy_timeout=10000")
             self._conn.execute("PRAGMA foreign_keys=ON")
-            self._migrate()
+            (version,) = self._conn.execute("PRAGMA user_version").fetchone()
+            check_format(self.path, "label database", version)
+            if version < FORMAT_VERSIONS["label database"]:
+                self._migrate()
             self._conn.executescript(_SCHEMA)
+            self._conn.execute(f"PRAGMA user_version={FORMAT_VERSIONS['label database']}")
         except sqlite3.Error as err:
             self._conn.close()
             raise IntegrityError(
@@ -180,8 +185,14 @@ class LabelDB:
             ) from err
 
     def _migrate(self) -> None:
-        """Databases written before sessions: add the column, recreate the (transient) leases."""
+        """Format 0 (before sessions): add the column, recreate the (transient) leases,
+        after a copy of the database as it was (``labels.sqlite.v0.bak``)."""
         tables = {row[0] for row in self._conn.execute("SELECT name FROM sqlite_master")}
+        if "answers" in tables:
+            backup = sqlite3.connect(self.path.with_name(self.path.name + ".v0.bak"))
+            with backup:
+                self._conn.backup(backup)
+            backup.close()
         if "answers" in tables:
             columns = {row[1] for row in self._conn.execute("PRAGMA table_info(answers)")}
             if "session" not in columns:

@@ -12,25 +12,14 @@ from __future__ import annotations
 
 import json
 import os
-from importlib import metadata
 from pathlib import Path
 
 import torch
 
+from torchrl_pref.data.formats import check_format, stamp
 from torchrl_pref.data.integrity import IntegrityError, read_json, verify_manifest, write_manifest
 
-#: Bumped when the layout changes; a newer file is refused naming both versions.
-FORMAT_VERSION = 1
 _FORMAT = "torchrl_pref.reward_model"
-
-
-def versions() -> dict[str, str]:
-    """The versions written beside every file the package writes."""
-    return {
-        "torchrl_pref": metadata.version("torchrl-pref"),
-        "torch": torch.__version__,
-        "torchrl": metadata.version("torchrl"),
-    }
 
 
 def save_reward_model(
@@ -42,8 +31,7 @@ def save_reward_model(
     torch.save(ensemble.state_dict(), directory / "weights.pt")
     config = {
         "format": _FORMAT,
-        "format_version": FORMAT_VERSION,
-        **versions(),
+        **stamp("reward model"),
         "class": type(ensemble).__name__,
         "kwargs": ensemble.config(),
         "stats": None if stats is None else [float(stats[0]), float(stats[1])],
@@ -67,13 +55,12 @@ def load_reward_model(directory: str | os.PathLike, map_location=None):
     config = read_json(directory / "config.json")
     if not isinstance(config, dict) or config.get("format") != _FORMAT:
         raise IntegrityError(f"{directory / 'config.json'} is not a torchrl_pref reward model.")
-    version = config.get("format_version")
-    if not isinstance(version, int) or version > FORMAT_VERSION:
-        raise IntegrityError(
-            f"{directory} holds reward-model format {version!r} (written by torchrl_pref "
-            f"{config.get('torchrl_pref')}); this torchrl_pref "
-            f"({versions()['torchrl_pref']}) reads format {FORMAT_VERSION} and older: upgrade it."
-        )
+    check_format(
+        directory / "config.json",
+        "reward model",
+        config.get("format_version"),
+        config.get("versions"),
+    )
     if config.get("class") != RewardEnsemble.__name__:
         raise IntegrityError(f"{directory}: unknown reward model class {config.get('class')!r}.")
     try:
