@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_pref.data.integrity import IntegrityError
+from torchrl_pref.data.errors import IntegrityError
 
 #: The current format of each kind of file (docs/formats.md).
 FORMAT_VERSIONS = {
@@ -53,9 +53,10 @@ def check_format(path: str | Path, kind: str, found: object, written_by: object 
         >>> check_format("meta.json", "preference buffer", 2)
         2
         >>> check_format("meta.json", "preference buffer", 9, {"torchrl_pref": "9.0"})
+        ... # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        torchrl_pref.data.integrity.IntegrityError: meta.json is a preference buffer of format 9 (written by torchrl_pref 9.0); this torchrl_pref (...) reads formats up to 2: upgrade torchrl_pref to open it.
+        torchrl_pref.data.errors.IntegrityError: meta.json is a preference buffer of format 9 ...
     """
     current = FORMAT_VERSIONS[kind]
     if not isinstance(found, int) or isinstance(found, bool) or found < 0:

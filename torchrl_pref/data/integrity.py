@@ -16,11 +16,22 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_pref.data.errors import IntegrityError
+from torchrl_pref.data.formats import check_format, stamp
+
 MANIFEST = "manifest.json"
 
-
-class IntegrityError(RuntimeError):
-    """A file on disk is not what was written: truncated, overwritten or missing."""
+__all__ = [
+    "MANIFEST",
+    "IntegrityError",
+    "file_digest",
+    "pair_checksums",
+    "read_json",
+    "refuse_symlinks",
+    "tensor_bytes",
+    "verify_manifest",
+    "write_manifest",
+]
 
 
 def tensor_bytes(tensor: torch.Tensor) -> memoryview:
@@ -62,7 +73,7 @@ def write_manifest(directory: str | os.PathLike) -> Path:
         >>> verify_manifest(run)
         Traceback (most recent call last):
         ...
-        torchrl_pref.data.integrity.IntegrityError: ...state.pt has 5 bytes, 7 were written.
+        torchrl_pref.data.errors.IntegrityError: ...state.pt has 5 bytes, 7 were written.
     """
     directory = Path(directory)
     files = {}
@@ -72,8 +83,6 @@ def write_manifest(directory: str | os.PathLike) -> Path:
                 "size": path.stat().st_size,
                 "sha256": file_digest(path),
             }
-    from torchrl_pref.data.formats import stamp  # formats reads this module's IntegrityError
-
     manifest = directory / MANIFEST
     manifest.write_text(json.dumps({**stamp("manifest"), "files": files}, indent=1))
     return manifest
@@ -93,7 +102,7 @@ def read_json(path: str | os.PathLike) -> object:
         >>> read_json(path)  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        torchrl_pref.data.integrity.IntegrityError: .../config.json is not valid JSON (...).
+        torchrl_pref.data.errors.IntegrityError: .../config.json is not valid JSON (...).
     """
     path = Path(path)
     try:
@@ -125,7 +134,7 @@ def refuse_symlinks(path: str | os.PathLike, root: str | os.PathLike) -> Path:
         >>> refuse_symlinks(run / "stores" / "ring", run)  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        torchrl_pref.data.integrity.IntegrityError: .../stores is a symbolic link (to ...): ...
+        torchrl_pref.data.errors.IntegrityError: .../stores is a symbolic link (to ...): ...
     """
     path, root = Path(path), Path(root)
     try:
@@ -153,8 +162,6 @@ def verify_manifest(directory: str | os.PathLike) -> None:
     """
     directory = Path(directory)
     manifest = directory / MANIFEST
-    from torchrl_pref.data.formats import check_format
-
     try:
         content = json.loads(manifest.read_text())
         files = content["files"]

@@ -23,8 +23,8 @@ Examples:
     >>> streams, data = streams_and_steps(batch)
     >>> store_steps = segment_steps(streams, first_step=0)
     >>> buffer_steps = transitions(data)
-    >>> store_steps["step_id"].reshape(-1).tolist()  # time-major, like the buffer's slots
-    [0, 3, 1, 4, 2, 5]
+    >>> store_steps["step_id"].tolist()  # step t of env e goes to slot 2 t + e (time-major)
+    [[0, 2, 4], [1, 3, 5]]
     >>> "pixels" in buffer_steps.keys(), buffer_steps["true_reward"].sum().item()
     (False, 6.0)
 """

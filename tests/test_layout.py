@@ -1,0 +1,60 @@
+"""The package's layout (issue 24): what lives at the root, and imports that only go down."""
+
+from __future__ import annotations
+
+import ast
+from graphlib import CycleError, TopologicalSorter
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "torchrl_pref"
+
+
+def imports_of(path: Path) -> set[str]:
+    """The ``torchrl_pref`` modules ``path`` imports, at any depth of the file."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            found.add(node.module)
+        elif isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+    return {name for name in found if name.split(".")[0] == "torchrl_pref"}
+
+
+def part(module: str) -> str:
+    """``torchrl_pref.feedback.round`` -> ``feedback``; root modules keep their name."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else "torchrl_pref"
+
+
+def test_the_root_holds_only_the_face_the_extras_and_the_run_checkpoints():
+    loose = sorted(p.name for p in PACKAGE.glob("*.py"))
+    assert loose == ["__init__.py", "_extras.py", "checkpoints.py"]
+
+
+def test_the_folders_import_each_other_without_a_cycle():
+    graph: dict[str, set[str]] = {}
+    for path in PACKAGE.rglob("*.py"):
+        module = ".".join(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+        if path.parent == PACKAGE and path.name == "__init__.py":
+            continue  # the face imports everything it exports
+        source = part(module.removesuffix(".__init__"))
+        targets = {part(m) for m in imports_of(path)} - {source, "torchrl_pref"}
+        graph.setdefault(source, set()).update(targets)
+    try:
+        order = list(TopologicalSorter(graph).static_order())
+    except CycleError as err:
+        raise AssertionError(f"the folders import in a cycle: {err.args[1]}") from err
+    # the method's parts never reach the study tooling; the round comes after its parts
+    assert not any("studies" in deps for name, deps in graph.items() if name != "studies")
+    assert order.index("data") < order.index("feedback") and order.index("modules") < order.index(
+        "feedback"
+    )
+
+
+def test_the_face_exports_no_study_tooling():
+    import torchrl_pref
+
+    tree = ast.parse((PACKAGE / "__init__.py").read_text())
+    loaded = {n.module for n in tree.body if isinstance(n, ast.ImportFrom) and n.module}
+    assert not any(m.startswith("torchrl_pref.studies") for m in loaded), loaded
+    assert "EpisodeCache" not in torchrl_pref.__all__
