@@ -32,3 +32,21 @@ def test_a_learned_reward_drives_a_plain_torchrl_collector(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     shapes = [line.split(")")[0] + ")" for line in done.stdout.strip().splitlines()[-2:]]
     assert shapes == ["(200, 1)", "(200, 1)"]
+
+
+def test_every_public_name_has_a_runnable_example():
+    """Its docstring has an ``Examples:`` block (the doctests run them)."""
+    import inspect
+
+    import torchrl_pref
+
+    names = [n for n in torchrl_pref.__all__ if not n.startswith("__")]
+    lacking = [n for n in names if ">>>" not in (inspect.getdoc(getattr(torchrl_pref, n)) or "")]
+    assert not lacking, lacking
+
+
+def test_every_image_under_docs_is_shown_somewhere():
+    pages = "".join(p.read_text() for p in (REPO / "docs").rglob("*.md"))
+    pages += (REPO / "README.md").read_text()
+    unused = [p.name for p in (REPO / "docs" / "img").iterdir() if p.name not in pages]
+    assert not unused, unused

@@ -36,6 +36,17 @@ def member_preference_probs(
     """``P[segment 1 preferred]`` per member, ``[N, E]``, from the summed learned rewards.
 
     The frames are scored ``chunk`` at a time by :func:`~torchrl_pref.ensemble_rewards`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> ensemble = RewardEnsemble((1, 36, 36), num_members=3)
+        >>> frames = torch.zeros(4, 2, 5, 1, 36, 36, dtype=torch.uint8)
+        >>> pairs = TensorDict(segments=TensorDict(pixels=frames, batch_size=[4, 2, 5]),
+        ...                    batch_size=[4])
+        >>> probs = member_preference_probs(ensemble, pairs)
+        >>> probs.shape, torch.allclose(probs, torch.full_like(probs, 0.5))  # equal segments
+        (torch.Size([4, 3]), True)
     """
     segments = pairs.get(segments_key)
     rewards = ensemble_rewards(
@@ -48,7 +59,17 @@ def member_preference_probs(
 def pair_features(
     pairs: TensorDictBase, key: NestedKey = ("segments", "observation")
 ) -> torch.Tensor:
-    """Both segments' entries under ``key`` flattened into one vector per pair, ``[N, D]``."""
+    """Both segments' entries under ``key`` flattened into one vector per pair, ``[N, D]``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> states = torch.arange(24.0).reshape(3, 2, 2, 2)  # [N, 2 segments, T, state]
+        >>> pairs = TensorDict(segments=TensorDict(observation=states, batch_size=[3, 2, 2]),
+        ...                    batch_size=[3])
+        >>> pair_features(pairs).shape
+        torch.Size([3, 8])
+    """
     return pairs.get(key).reshape(pairs.batch_size[0], -1).float()
 
 
@@ -88,10 +109,27 @@ def k_center_greedy(
 class QuerySelector(abc.ABC):
     """Chooses ``k`` of the candidate pairs.
 
+    Subclasses implement :meth:`select` and say what they read (``reads_probs``,
+    ``reads_features``), so a round computes only that.
+
     Args:
         large_batch: candidates drawn per query for informed selectors (B-Pref: 10).
         probs_key: candidates' per-member preference probabilities ``[N, E]``.
         features_key: candidates' k-center features ``[N, D]``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> class MostConfident(QuerySelector):  # the pairs the ensemble is surest about
+        ...     reads_probs = True
+        ...     def select(self, candidates, k, labelled=None):
+        ...         confidence = (self._probs(candidates).mean(-1) - 0.5).abs()
+        ...         return confidence.topk(k).indices
+        >>> probs = torch.tensor([[0.5, 0.5], [0.9, 0.95], [0.4, 0.45]])
+        >>> selector = MostConfident(large_batch=3)
+        >>> selector.num_candidates(2), selector.select(TensorDict(member_probs=probs,
+        ...                                                        batch_size=[3]), 1).tolist()
+        (6, [1])
     """
 
     #: Whether :meth:`select` reads ``probs_key`` / ``features_key``: callers compute
@@ -248,14 +286,34 @@ class _KCenterAfterScore(KCenterSelector):
 
 
 class KCenterDisagreementSelector(_KCenterAfterScore):
-    """k-center among the half of the candidates with the largest disagreement."""
+    """k-center among the half of the candidates with the largest disagreement.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> probs = torch.tensor([[0.1, 0.9], [0.5, 0.5], [0.2, 0.8], [0.5, 0.5]])
+        >>> features = torch.tensor([[0.0], [0.0], [9.0], [9.0]])
+        >>> candidates = TensorDict(member_probs=probs, features=features, batch_size=[4])
+        >>> sorted(KCenterDisagreementSelector().select(candidates, 2).tolist())
+        [0, 2]
+    """
 
     def _scores(self, candidates):
         return preference_disagreement(self._probs(candidates))
 
 
 class KCenterEntropySelector(_KCenterAfterScore):
-    """k-center among the half of the candidates with the largest entropy."""
+    """k-center among the half of the candidates with the largest entropy.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> probs = torch.tensor([[0.5, 0.5], [0.99, 0.99], [0.5, 0.6], [0.01, 0.02]])
+        >>> features = torch.tensor([[0.0], [0.0], [9.0], [9.0]])
+        >>> candidates = TensorDict(member_probs=probs, features=features, batch_size=[4])
+        >>> sorted(KCenterEntropySelector().select(candidates, 2).tolist())  # the unsure ones
+        [0, 2]
+    """
 
     def _scores(self, candidates):
         return preference_entropy(self._probs(candidates))

@@ -23,6 +23,12 @@ class RoundResult:
         metrics: ``feedback/*`` counts and, when the reward was trained, ``reward/*``
             and ``time/reward_train``.
         recovered: answers given while the run was away, moved into the buffer first.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> result = RoundResult(TensorDict(batch_size=[0]), {"feedback/asked": 0})
+        >>> result.metrics["feedback/asked"], result.recovered
+        (0, 0)
     """
 
     queries: TensorDictBase

@@ -108,6 +108,17 @@ def reward_scores(
 
     The segments (``[N, 2, T]`` under ``segments_key``) hold the frames, actions,
     the true per-step reward and, if ``goal_key`` is present, a per-step goal flag.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_pref import RewardEnsemble
+        >>> segments = TensorDict(pixels=torch.zeros(6, 2, 4, 1, 36, 36, dtype=torch.uint8),
+        ...                       true_reward=torch.rand(6, 2, 4), batch_size=[6, 2, 4])
+        >>> scores = reward_scores(RewardEnsemble((1, 36, 36), num_members=2),
+        ...                        TensorDict(segments=segments, batch_size=[6]))
+        >>> sorted(scores)[:3]
+        ['accuracy', 'decided_pairs', 'pearson_segment']
     """
     segments = pairs.get(segments_key)
     learned = ensemble_rewards(ensemble, segments, pixels_key, action_key, chunk=chunk)
@@ -119,5 +130,12 @@ def reward_scores(
 
 
 def step_scores(learned: torch.Tensor, true: torch.Tensor) -> dict[str, float]:
-    """Per-step correlations of learned and true rewards (flat tensors of equal size)."""
+    """Per-step correlations of learned and true rewards (flat tensors of equal size).
+
+    Examples:
+        >>> import torch
+        >>> scores = step_scores(torch.tensor([1.0, 2.0, 3.0, 5.0]), torch.tensor([0.0, 1, 2, 3]))
+        >>> round(scores["pearson_step"], 3), round(scores["spearman_step"], 3)
+        (0.983, 1.0)
+    """
     return {"pearson_step": pearson(learned, true), "spearman_step": spearman(learned, true)}

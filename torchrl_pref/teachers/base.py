@@ -15,6 +15,12 @@ class FeedbackCounts:
 
     ``asked`` counts every query shown, ``labelled`` those answered (equal
     included), ``skipped`` those left unanswered, ``equal`` the 0.5 answers.
+
+    Examples:
+        >>> counts = FeedbackCounts()
+        >>> counts.add(asked=10, labelled=8, equal=3)
+        >>> counts.skipped, counts.as_dict()["labelled"]
+        (2, 8)
     """
 
     asked: int = 0
@@ -42,6 +48,21 @@ class Teacher(abc.ABC):
     (the probability that segment 1 is preferred, 0.5 for equal) and
     ``mask [B]`` (False where the query was skipped; its label is meaningless).
     Simulated teachers read the true reward; a human teacher shows the clips.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> class PrefersTheSecond(Teacher):  # a teacher of your own: label() is all it needs
+        ...     def __init__(self):
+        ...         self.counts = FeedbackCounts()
+        ...     def label(self, pairs):
+        ...         n = pairs.batch_size[0]
+        ...         self.counts.add(asked=n, labelled=n, equal=0)
+        ...         return torch.ones(n), torch.ones(n, dtype=torch.bool)
+        >>> teacher = PrefersTheSecond()
+        >>> labels, mask = teacher.label(TensorDict(batch_size=[3]))
+        >>> labels.tolist(), teacher.counts.as_dict()["asked"], teacher.recover()
+        ([1.0, 1.0, 1.0], 3, None)
     """
 
     counts: FeedbackCounts
