@@ -68,6 +68,7 @@ from utils import (
     make_trajectory_store,
     reset_critic,
     reward_frame,
+    reward_input,
     reward_threads,
 )
 
@@ -127,7 +128,6 @@ def relabel_replay_buffer(cfg, rb, store, ensemble) -> tuple[float, tuple[float,
         rb,
         store,
         ensemble,
-        pixels_key="pixels",
         normalise=cfg.reward.normalise,
         nonpositive=cfg.reward.nonpositive,
     )
@@ -236,6 +236,7 @@ def main(cfg: DictConfig) -> None:
     optimizer = make_sac_optimizer(cfg, loss, encoder)
     rb, store = make_replay_buffer(cfg), make_trajectory_store(cfg)
     frame = reward_frame(cfg)  # the frame r(s, a) reads; the store keeps it, slot for slot
+    inputs = reward_input(cfg)  # that frame, or (reward.input=state) the state beside it
     ensemble = make_reward_model(cfg, train_env)
     precision = ensemble.compute_precision()
     print(f"reward nets in {precision} (reward.precision={cfg.reward.precision}, {cpu_kind()})")
@@ -319,7 +320,7 @@ def main(cfg: DictConfig) -> None:
                 steps["next", "reward"] = steps["true_reward"]
             elif round_.rounds:
                 steps["next", "reward"] = (
-                    ensemble_rewards(ensemble, data, frame, "action", stats=state.reward_stats)
+                    ensemble_rewards(ensemble, data, inputs, "action", stats=state.reward_stats)
                     .unsqueeze(-1)
                     .to(steps.device)
                 )

@@ -25,7 +25,8 @@ CHOICES = {
     "reward.region": tuple(REGIONS),
     "reward.sampling": tuple(SAMPLINGS),
     "reward.precision": tuple(PRECISIONS),
-    "reward.frame": ("before", "after"),  # the frame r(s_t, a_t) reads: PEBBLE's, or the next
+    "reward.frame": ("before", "after"),
+    "reward.input": ("pixels", "state"),  # the frame r(s_t, a_t) reads: PEBBLE's, or the next
     "policy.obs": ("state", "pixels"),
     "logger.backend": ("csv", "wandb", "none"),
     "teacher.kind": ("simulated", "human"),
@@ -109,6 +110,11 @@ def validate_config(cfg: DictConfig) -> None:
             raise ValueError(
                 f"{key} must be one of {list(choices)}, got {OmegaConf.select(cfg, key)!r}."
             )
+    if cfg.reward.input == "state" and cfg.reward.augment:
+        raise ValueError(
+            "reward.augment=true augments frames, but reward.input=state reads state vectors: "
+            "set reward.augment=false (PEBBLE from states)."
+        )
     length = EPISODE_LENGTHS[cfg.env.domain]
     if cfg.pebble.segment > length:
         raise ValueError(

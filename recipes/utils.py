@@ -344,6 +344,12 @@ def reward_frame(cfg: DictConfig) -> tuple[str, ...]:
     return ("pixels",) if cfg.reward.frame == "before" else ("next", "pixels")
 
 
+def reward_input(cfg: DictConfig) -> tuple[str, ...]:
+    """What the reward model reads of a collected step: the frame, or the state beside it."""
+    frame = reward_frame(cfg)
+    return frame if cfg.reward.input == "pixels" else (*frame[:-1], "observation")
+
+
 # ---------------------------------------------------------------------- reward learning
 
 
@@ -365,7 +371,11 @@ def reward_threads(cfg: DictConfig) -> Iterator[None]:
 
 
 def make_reward_model(cfg: DictConfig, env) -> RewardEnsemble:
-    frame_shape = tuple(env.observation_spec["pixels"].shape[-3:])
+    """CNN members on the frames, or (``reward.input=state``) B-Pref's MLPs on the states."""
+    if cfg.reward.input == "state":
+        frame_shape = tuple(env.observation_spec["observation"].shape[-1:])
+    else:
+        frame_shape = tuple(env.observation_spec["pixels"].shape[-3:])
     action_dim = env.action_spec_unbatched.shape[-1] if cfg.reward.use_action else 0
     ensemble = RewardEnsemble(
         frame_shape,

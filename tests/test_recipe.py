@@ -90,6 +90,20 @@ def disk_bytes(path: Path) -> int:
     return sum(f.stat().st_blocks * 512 for f in path.rglob("*") if f.is_file())
 
 
+def test_pebble_from_states_runs_with_the_state_reward_model(tmp_path):
+    """B-Pref's PEBBLE: the reward's MLP members read the state (``reward.input=state``)."""
+    run_dir = run_recipe(tmp_path, "reward.input=state", "reward.augment=false")
+    summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
+    assert summary["labels"] == 16 and summary["final_eval_return"] is not None
+    from torchrl_pref import RewardEnsemble
+
+    reward = RewardEnsemble.load(run_dir / "reward_model")
+    assert reward.config()["frame_shape"] == [2] and reward.input_key == "observation"
+    assert read_scalar(run_dir, "reward/loss_ce") and not any(
+        read_scalar(run_dir, "reward/loss_inv")
+    )
+
+
 def test_baseline_through_the_same_path(tmp_path):
     run_dir = run_recipe(tmp_path, "reward.augment=false")
     assert read_scalar(run_dir, "reward/loss_inv") == [0.0, 0.0]
@@ -127,6 +141,7 @@ def tiny_cfg(**changes):
         ("reward.heldout_every", 1, r"reward\.heldout_every must be 0"),
         ("collector.num_workers", 0, r"collector\.num_workers"),
         ("collector.backend", "spark", r"collector\.backend must be one of \['local', 'ray'\]"),
+        ("reward.input", "state", r"reward\.augment=true augments frames"),
         (
             "collector.num_workers",
             3,

@@ -70,6 +70,7 @@ pebble:
 
 reward:
   learned: true              # false: SAC on the true reward (the ceiling; no feedback)
+  input: pixels              # pixels: CNN members on frames | state: B-Pref's MLP members on states
   augment: true              # false: the PEBBLE baseline through the same code path
   normalise: false           # standardise the learned reward over the buffer at each relabel
   nonpositive: false         # shift it so the buffer's largest is 0 (episodes that end at the goal)

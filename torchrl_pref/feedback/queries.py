@@ -29,7 +29,7 @@ def member_preference_probs(
     reward_model: RewardEnsemble,
     pairs: TensorDictBase,
     segments_key: NestedKey = "segments",
-    pixels_key: NestedKey = "pixels",
+    pixels_key: NestedKey | None = None,
     action_key: NestedKey = "action",
     chunk: int = 1024,
 ) -> torch.Tensor:

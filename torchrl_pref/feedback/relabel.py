@@ -18,7 +18,7 @@ def relabel(
     store: TrajectoryStore,
     ensemble: RewardEnsemble,
     reward_key: NestedKey = ("next", "reward"),
-    pixels_key: NestedKey = "pixels",
+    pixels_key: NestedKey | None = None,
     action_key: NestedKey = "action",
     normalise: bool = False,
     nonpositive: bool = False,

@@ -97,7 +97,7 @@ def reward_scores(
     ensemble: RewardEnsemble,
     pairs: TensorDictBase,
     segments_key: NestedKey = "segments",
-    pixels_key: NestedKey = "pixels",
+    pixels_key: NestedKey | None = None,
     action_key: NestedKey = "action",
     true_reward_key: NestedKey = "true_reward",
     goal_key: NestedKey | None = "goal",

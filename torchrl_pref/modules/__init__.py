@@ -3,7 +3,7 @@
 from torchrl_pref.modules.encoder import PixelEncoder, random_shift
 from torchrl_pref.modules.exploration import HeldRandomPolicy, SeedStepsThenPolicy
 from torchrl_pref.modules.inference import ensemble_rewards
-from torchrl_pref.modules.reward import PixelRewardNet, RewardEnsemble, RewardModel
+from torchrl_pref.modules.reward import PixelRewardNet, RewardEnsemble, RewardModel, StateRewardNet
 
 __all__ = [
     "HeldRandomPolicy",
@@ -12,6 +12,7 @@ __all__ = [
     "RewardEnsemble",
     "RewardModel",
     "SeedStepsThenPolicy",
+    "StateRewardNet",
     "ensemble_rewards",
     "random_shift",
 ]

@@ -18,7 +18,7 @@ Reduce = Literal["mean", "none"]
 def ensemble_rewards(
     ensemble: RewardEnsemble,
     source: TensorDictBase | Storage,
-    pixels_key: NestedKey = "pixels",
+    pixels_key: NestedKey | None = None,
     action_key: NestedKey = "action",
     index: torch.Tensor | None = None,
     chunk: int = 1024,
@@ -36,7 +36,8 @@ def ensemble_rewards(
         ensemble: the reward networks.
         source: a tensordict of steps with any batch shape ``[*S]`` (e.g. segments
             ``[N, 2, T]``), or a TorchRL ``Storage`` of steps read at ``index``.
-        pixels_key: frames entry ``[*S, C, H, W]``.
+        pixels_key: frames entry ``[*S, C, H, W]`` (states ``[*S, D]``); default: the
+            ensemble's ``input_key``.
         action_key: action entry ``[*S, A]`` (read when the ensemble reads actions).
         index: storage slots to score (default: ``range(len(source))``); tensordict
             sources are scored whole.
@@ -66,6 +67,7 @@ def ensemble_rewards(
         raise ValueError(f"Unknown reduce={reduce!r}; expected 'mean' or 'none'.")
     if stats is not None and reduce != "mean":
         raise ValueError("stats rescale the ensemble's mean: use them with reduce='mean'.")
+    pixels_key = ensemble.input_key if pixels_key is None else pixels_key
     device = next(ensemble.parameters()).device
     if isinstance(source, Storage):
         index = torch.arange(len(source)) if index is None else torch.as_tensor(index)

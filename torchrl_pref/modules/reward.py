@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from typing import Literal
 
@@ -122,6 +123,49 @@ class PixelRewardNet(nn.Module):
             return self.head(features).squeeze(-1)
 
 
+class StateRewardNet(nn.Module):
+    """One reward network ``r(s, a)`` on state vectors: B-Pref's MLP, tanh-bounded.
+
+    B-Pref's PEBBLE learns from states: ``layers`` hidden layers of ``hidden_dim``
+    units with LeakyReLU, then one output through tanh.
+
+    Args:
+        state_dim: size of the state vector.
+        action_dim: size of the action it also reads; 0 for ``r(s)``.
+        hidden_dim: width of each hidden layer (B-Pref: 256).
+        layers: hidden layers (B-Pref: 3).
+
+    Examples:
+        >>> import torch
+        >>> net = StateRewardNet(4, action_dim=2)
+        >>> net(torch.zeros(5, 4), torch.zeros(5, 2)).shape
+        torch.Size([5])
+    """
+
+    def __init__(
+        self, state_dim: int, action_dim: int = 0, hidden_dim: int = 256, layers: int = 3
+    ) -> None:
+        super().__init__()
+        if state_dim < 1 or action_dim < 0 or hidden_dim < 1 or layers < 1:
+            raise ValueError(
+                f"state_dim, hidden_dim and layers must be >= 1 and action_dim >= 0, got "
+                f"{state_dim}, {hidden_dim}, {layers} and {action_dim}."
+            )
+        self.action_dim = action_dim
+        sizes = [state_dim + action_dim] + [hidden_dim] * layers
+        body = []
+        for a, b in itertools.pairwise(sizes):
+            body += [nn.Linear(a, b), nn.LeakyReLU()]
+        self.net = nn.Sequential(*body, nn.Linear(hidden_dim, 1), nn.Tanh())
+
+    def forward(self, states: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
+        """Rewards ``[N]`` (float32) of states ``[N, D]``."""
+        x = states.float()
+        if self.action_dim:
+            x = torch.cat([x, action.float()], dim=-1)
+        return self.net(x).squeeze(-1)
+
+
 class RewardEnsemble(nn.Module):
     """An ensemble of pixel reward networks: ``[*B, C, H, W]`` (+ action) -> ``[*B, E]``.
 
@@ -131,7 +175,9 @@ class RewardEnsemble(nn.Module):
     (what ``EnsembleModule`` does; ``benchmarks/reward.py``).
 
     Args:
-        frame_shape: ``(C, H, W)``.
+        frame_shape: ``(C, H, W)`` for frames (CNN members, :class:`PixelRewardNet`),
+            or ``(D,)`` for state vectors (B-Pref's MLP members, :class:`StateRewardNet`,
+            read from ``observation``; computed in float32).
         action_dim: action size read beside the frames (PEBBLE's ``r(s, a)``, the
             default use); 0 leaves it out.
         num_members: ensemble size ``E`` (PEBBLE: 3).
@@ -147,10 +193,13 @@ class RewardEnsemble(nn.Module):
             reward with the duplicates (:mod:`~torchrl_pref.modules.dedupe`; the
             rewards and gradients are those of the full batch). Default True.
         feature_dim: see :class:`PixelRewardNet`.
-        hidden_dim: see :class:`PixelRewardNet`.
+        hidden_dim: see :class:`PixelRewardNet` and :class:`StateRewardNet`.
 
     Examples:
         >>> import torch
+        >>> states = RewardEnsemble((6,), action_dim=2, num_members=3)  # PEBBLE from states
+        >>> states.input_key, states(torch.zeros(4, 10, 6), torch.zeros(4, 10, 2)).shape
+        ('observation', torch.Size([4, 10, 3]))
         >>> ensemble = RewardEnsemble((3, 84, 84), action_dim=2, num_members=3)
         >>> frames = torch.randint(0, 256, (4, 10, 3, 84, 84), dtype=torch.uint8)
         >>> rewards = ensemble(frames, torch.zeros(4, 10, 2))
@@ -192,6 +241,13 @@ class RewardEnsemble(nn.Module):
         self.encoder = encoder
         self.channels_last = channels_last
         self.dedupe = dedupe
+        if len(self.frame_shape) == 1:  # state vectors: MLP members, nothing to lay out
+            self.members = nn.ModuleList(
+                StateRewardNet(self.frame_shape[0], action_dim, hidden_dim)
+                for _ in range(num_members)
+            )
+            self.channels_last = False
+            return
         self.members = nn.ModuleList(
             PixelRewardNet(frame_shape, action_dim, encoder, feature_dim, hidden_dim)
             for _ in range(num_members)
@@ -202,6 +258,11 @@ class RewardEnsemble(nn.Module):
     @property
     def num_members(self) -> int:
         return len(self.members)
+
+    @property
+    def input_key(self) -> str:
+        """The entry it reads by default: ``"pixels"``, or ``"observation"`` for states."""
+        return "observation" if len(self.frame_shape) == 1 else "pixels"
 
     def config(self) -> dict:
         """The constructor's arguments (JSON): ``RewardEnsemble(**ensemble.config())``."""
@@ -248,6 +309,8 @@ class RewardEnsemble(nn.Module):
         """
         if self.precision != "auto":  # every forward asks: no work where nothing is to pick
             return self.precision
+        if len(self.frame_shape) == 1:  # small MLPs: bf16 would only round
+            return "float32"
         if device is None:
             device = next(self.parameters()).device
         extra = (torch.zeros(64, self.action_dim),) if self.action_dim else ()
@@ -261,7 +324,11 @@ class RewardEnsemble(nn.Module):
         )
 
     def _prepare(self, flat: torch.Tensor, precision: str) -> torch.Tensor:
-        """``[N, C, H, W]`` frames as the convolutions read them."""
+        """``[N, C, H, W]`` frames as the convolutions read them (states: float32)."""
+        if len(self.frame_shape) == 1:
+            if flat.is_floating_point() and not torch.isfinite(flat).all():
+                raise ValueError("states hold non-finite values (NaN or inf): refused.")
+            return flat.float()
         if self.channels_last:
             # Reorder while still uint8 (a quarter of the float bytes), then convert once.
             flat = flat.contiguous(memory_format=torch.channels_last)
@@ -286,13 +353,15 @@ class RewardEnsemble(nn.Module):
             action: ``[*B, A]``, required when ``action_dim > 0``.
             members: evaluate only these members (default: all).
         """
-        if frames.shape[-3:] != self.frame_shape:
+        dims = len(self.frame_shape)
+        if frames.shape[frames.ndim - dims :] != self.frame_shape or frames.ndim < dims:
+            what = "(C, H, W)" if dims == 3 else "(D,) states"
             raise ValueError(
-                f"frames must end with {self.frame_shape} (C, H, W), got {tuple(frames.shape)}."
+                f"frames must end with {self.frame_shape} {what}, got {tuple(frames.shape)}."
             )
         if frames.dtype != torch.uint8 and not frames.is_floating_point():
             raise TypeError(f"frames must be uint8 or floating point, got {frames.dtype}.")
-        batch = frames.shape[:-3]
+        batch = frames.shape[: frames.ndim - dims]
         if self.action_dim:
             if action is None:
                 raise ValueError(
@@ -346,7 +415,7 @@ class RewardEnsemble(nn.Module):
             >>> torch.allclose(each[1], ensemble(frames[1])[..., 1], atol=1e-2)
             True
         """
-        if frames.ndim < 4 or frames.shape[0] != self.num_members:
+        if frames.ndim < len(self.frame_shape) + 1 or frames.shape[0] != self.num_members:
             raise ValueError(
                 f"frames must have shape [E={self.num_members}, *B, C, H, W] (one slice per "
                 f"member), got {tuple(frames.shape)}."
@@ -383,7 +452,7 @@ class RewardModel(TensorDictModuleBase):
 
     Args:
         ensemble: the networks.
-        pixels_key: frames entry.
+        pixels_key: frames entry (default: the ensemble's ``input_key``).
         action_key: action entry (ignored when the ensemble reads no action).
         member_rewards_key: where the per-member rewards go.
         reward_key: where the mean goes.
@@ -403,7 +472,7 @@ class RewardModel(TensorDictModuleBase):
     def __init__(
         self,
         ensemble: RewardEnsemble,
-        pixels_key: NestedKey = "pixels",
+        pixels_key: NestedKey | None = None,
         action_key: NestedKey = "action",
         member_rewards_key: NestedKey = "member_rewards",
         reward_key: NestedKey = "learned_reward",
@@ -412,6 +481,7 @@ class RewardModel(TensorDictModuleBase):
         if not isinstance(ensemble, RewardEnsemble):
             raise TypeError(f"ensemble must be a RewardEnsemble, got {type(ensemble).__name__}.")
         self.ensemble = ensemble
+        pixels_key = ensemble.input_key if pixels_key is None else pixels_key
         self.pixels_key, self.action_key = pixels_key, action_key
         self.member_rewards_key, self.reward_key = member_rewards_key, reward_key
         self.in_keys = [pixels_key] + ([action_key] if ensemble.action_dim else [])

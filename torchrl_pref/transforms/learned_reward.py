@@ -35,7 +35,8 @@ class LearnedReward(Transform):
     Args:
         ensemble: the reward networks (e.g. ``RewardEnsemble.load(run_dir / "reward_model")``).
         stats: ``(offset, scale)`` or None for the raw mean.
-        pixels_key: the frames entry (``uint8`` ``[C, H, W]``, as the ensemble was trained on).
+        pixels_key: the frames entry (``uint8`` ``[C, H, W]``, as the ensemble was trained on;
+            default: the ensemble's ``input_key``, ``observation`` for a state ensemble).
         action_key: the action entry (read when the ensemble reads actions).
         frame: ``"before"`` or ``"after"``.
         reward_key: where the reward goes, under ``"next"``.
@@ -57,7 +58,7 @@ class LearnedReward(Transform):
         self,
         ensemble: RewardEnsemble,
         stats: tuple[float, float] | None = None,
-        pixels_key: NestedKey = "pixels",
+        pixels_key: NestedKey | None = None,
         action_key: NestedKey = "action",
         frame: Frame = "before",
         reward_key: NestedKey = "reward",
@@ -69,6 +70,7 @@ class LearnedReward(Transform):
             if not (torch.isfinite(torch.tensor([offset, scale])).all() and scale > 0):
                 raise ValueError(f"stats must be a finite (offset, scale > 0), got {stats!r}.")
             stats = (offset, scale)
+        pixels_key = ensemble.input_key if pixels_key is None else pixels_key
         in_keys = [pixels_key, *([action_key] if ensemble.action_dim else [])]
         super().__init__(in_keys=in_keys, out_keys=[reward_key])
         self.ensemble = ensemble
@@ -85,10 +87,10 @@ class LearnedReward(Transform):
         return cls(ensemble, stats=stats, **kwargs)
 
     def _rewards(self, frames: TensorDictBase, actions: TensorDictBase) -> torch.Tensor:
-        steps = TensorDict({"pixels": frames.get(self.pixels_key)}, batch_size=frames.batch_size)
+        steps = TensorDict({"inputs": frames.get(self.pixels_key)}, batch_size=frames.batch_size)
         if self.ensemble.action_dim:
             steps["action"] = actions.get(self.action_key)
-        return ensemble_rewards(self.ensemble, steps, stats=self.stats).unsqueeze(-1)
+        return ensemble_rewards(self.ensemble, steps, "inputs", stats=self.stats).unsqueeze(-1)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         frames = tensordict if self.frame == "before" else next_tensordict
