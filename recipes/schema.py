@@ -1,15 +1,26 @@
-"""What a recipe's configuration may hold: every rule checked before any work, naming the key.
+"""What a recipe's configuration may hold: types at compose time, every rule before work.
 
-:func:`validate_config` runs first in ``pebble_aug.main``, before a run directory, an
-env or a net exists, so a bad override (``reward.lambda_inv=nan``,
-``pebble.selector=bogus``) costs nothing and leaves nothing on disk.
+Two layers, both naming the key at fault:
+
+* **Types, at compose time.** :class:`PebbleAugConfig` (dataclasses registered in Hydra's
+  ``ConfigStore`` as ``pebble_aug_schema``, the first default of ``pebble_aug.yaml``, the
+  pattern of TorchRL's ``torchrl/trainers/algorithms/configs/``): an override of the wrong
+  type (``reward.lambda_inv=abc``, ``pebble.segment=1.5``) or a key that does not exist
+  fails while Hydra composes, before the recipe runs. The values and their documentation
+  live once, in ``pebble_aug.yaml`` (the schema's fields are ``???``: types only).
+* **Choices, bounds and cross-key rules**, in :func:`validate_config`, the recipe's first
+  call: before a run directory, an env or a net exists, so a bad override costs nothing
+  and leaves nothing on disk.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
+from typing import Any
 
-from omegaconf import DictConfig, OmegaConf
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 from torchrl_pref._extras import require
 from torchrl_pref.envs import EPISODE_LENGTHS
@@ -18,6 +29,144 @@ from torchrl_pref.feedback.reward_trainer import SAMPLINGS
 from torchrl_pref.modules.precision import PRECISIONS
 from torchrl_pref.teachers.simulated import PRESETS
 from torchrl_pref.transforms.motion_mask import REGIONS
+
+
+@dataclass
+class CheckpointConfig:
+    interval: int = MISSING
+    trust_legacy: bool = MISSING
+
+
+@dataclass
+class EnvConfig:
+    domain: str = MISSING
+    size: int = MISSING
+    grayscale: bool = MISSING
+    frame_stack: int = MISSING
+    fast_render: bool = MISSING
+
+
+@dataclass
+class RayConfig:
+    address: str | None = MISSING
+    init: dict[str, Any] = field(default_factory=dict)  # ray.init's own arguments
+    remote: dict[str, Any] = field(default_factory=dict)  # Ray actor options
+
+
+@dataclass
+class CollectorConfig:
+    total_frames: int = MISSING
+    frames_per_batch: int = MISSING
+    init_random_frames: int = MISSING
+    random_action_repeat: int = MISSING
+    num_workers: int = MISSING
+    backend: str = MISSING
+    ray: RayConfig = field(default_factory=RayConfig)
+
+
+@dataclass
+class ReplayBufferConfig:
+    size: int = MISSING
+    batch_size: int = MISSING
+
+
+@dataclass
+class PolicyConfig:
+    obs: str = MISSING
+    hidden: list[int] = MISSING
+    feature_dim: int = MISSING
+
+
+@dataclass
+class OptimConfig:
+    lr: float = MISSING
+    utd_ratio: float = MISSING
+    gamma: float = MISSING
+    tau: float = MISSING
+    alpha_init: float = MISSING
+    min_alpha: float = MISSING
+    critic_reset: bool = MISSING
+    reset_updates: int = MISSING
+
+
+@dataclass
+class PebbleConfig:
+    unsupervised_frames: int = MISSING
+    knn_k: int = MISSING
+    entropy_standardise: bool = MISSING
+    num_interact: int = MISSING
+    max_feedback: int = MISSING
+    feedback_per_round: int = MISSING
+    segment: int = MISSING
+    selector: str = MISSING
+    large_batch: int = MISSING
+
+
+@dataclass
+class RewardConfig:
+    learned: bool = MISSING
+    input: str = MISSING
+    augment: bool = MISSING
+    normalise: bool = MISSING
+    nonpositive: bool = MISSING
+    sigmas: list[float] = MISSING
+    region: str = MISSING
+    lambda_inv: float = MISSING
+    members: int = MISSING
+    threads: int | None = MISSING
+    precision: str = MISSING
+    use_action: bool = MISSING
+    frame: str = MISSING
+    lr: float = MISSING
+    epochs: int = MISSING
+    stop_accuracy: float | None = MISSING
+    sampling: str = MISSING
+    batch_pairs: int = MISSING
+    heldout_pairs: int = MISSING
+    heldout_every: int = MISSING
+
+
+@dataclass
+class EvalConfig:
+    interval: int = MISSING
+    episodes: int = MISSING
+    final_episodes: int = MISSING
+
+
+@dataclass
+class LoggerConfig:
+    backend: str = MISSING
+    project: str = MISSING
+    exp_name: str = MISSING
+    query_videos: int = MISSING
+
+
+@dataclass
+class PebbleAugConfig:
+    """``recipes/pebble_aug.py``'s configuration: each key's type (values: pebble_aug.yaml)."""
+
+    seed: int = MISSING
+    arm_name: str = MISSING
+    device: str = MISSING
+    run_dir: str = MISSING
+    resume: str | None = MISSING
+    skip_finished: bool = MISSING
+    threads: int | None = MISSING
+    teacher: Any = MISSING  # the teacher group (simulated | human): keys differ per kind
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
+    replay_buffer: ReplayBufferConfig = field(default_factory=ReplayBufferConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    pebble: PebbleConfig = field(default_factory=PebbleConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+
+
+ConfigStore.instance().store(name="pebble_aug_schema", node=PebbleAugConfig)
+
 
 #: Every key that takes one of a few values, and those values.
 CHOICES = {

@@ -226,10 +226,12 @@ def _choices(key):
 @pytest.mark.parametrize(
     "override",
     ["reward.lambda_inv=nan", "reward.lambda_inv=abc", "pebble.selector=bogus",
-     "teacher.preset=bogus", "reward.sigmas=[-1.0]", "reward.region=left"],
+     "teacher.preset=bogus", "reward.sigmas=[-1.0]", "reward.region=left",
+     "pebble.segment=1.5", "reward.bogus=1"],
 )  # fmt: skip
 def test_bad_overrides_are_refused_before_the_run_dir_exists(tmp_path, override):
-    """Measured before: these made the run dir (and preferences/meta.json) or ran with NaNs."""
+    """Measured before: these made the run dir (and preferences/meta.json) or ran with NaNs.
+    Types and unknown keys fail as Hydra composes (the schema), the rest in validate_config."""
     run_dir = tmp_path / "run"
     result = subprocess.run(
         [sys.executable, str(REPO / "recipes" / "pebble_aug.py"), f"run_dir={run_dir}", override],
@@ -589,6 +591,8 @@ def test_sigterm_writes_a_checkpoint(tmp_path):
 )
 def test_presets_compose(preset, expected):
     from hydra import compose, initialize_config_dir
+
+    recipe_module("schema")  # registers the config's schema, as the recipe's import does
     from omegaconf import OmegaConf
 
     with initialize_config_dir(str(REPO / "recipes" / "config"), version_base="1.3"):
@@ -601,6 +605,8 @@ def test_presets_compose(preset, expected):
 
 def test_demo_preset_composes_with_either_teacher():
     from hydra import compose, initialize_config_dir
+
+    recipe_module("schema")  # registers the config's schema, as the recipe's import does
 
     with initialize_config_dir(str(REPO / "recipes" / "config"), version_base="1.3"):
         demo = compose(config_name="demo")
@@ -750,6 +756,8 @@ def test_the_slurm_launcher_config_composes():
     """No Slurm here: hydra/launcher=slurm composes into submitit's Slurm launcher."""
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
     from hydra import compose, initialize_config_dir
+
+    recipe_module("schema")  # registers the config's schema, as the recipe's import does
 
     with initialize_config_dir(str(REPO / "recipes" / "config"), version_base="1.3"):
         cfg = compose(

@@ -1,6 +1,7 @@
 # PEBBLE + motion-mask augmentation. Override anything from the command line, e.g.
 #   python recipes/pebble_aug.py reward.augment=false collector.total_frames=20000
 defaults:
+  - pebble_aug_schema        # each key's type, checked as Hydra composes (recipes/schema.py)
   - teacher: simulated       # teacher=human: label in the browser
   - _self_
 
