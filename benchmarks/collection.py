@@ -23,15 +23,17 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
+from omegaconf import OmegaConf
 from torchrl.collectors import Collector
 from torchrl.envs import ParallelEnv
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-
-from utils import drop_env_dim
-
 from torchrl_pref.envs import make_env
 from torchrl_pref.modules.precision import cpu_model
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "recipes"))
+
+from utils import make_environment, make_ray_collector, make_sac_agent  # noqa: E402
 
 
 def frames_per_second(env, frames: int, frames_per_batch: int) -> float:
@@ -39,20 +41,21 @@ def frames_per_second(env, frames: int, frames_per_batch: int) -> float:
     return timed(collector, frames)
 
 
-def ray_frames_per_second(makers: list, frames: int, frames_per_batch: int) -> float:
-    from torchrl.collectors.distributed import RayCollector
-
-    collector = RayCollector(
-        [partial(ParallelEnv, 1, maker) for maker in makers],  # as the recipe: one process each
-        None,
-        frames_per_batch=frames_per_batch,
-        total_frames=frames + 2 * frames_per_batch,
-        sync=True,
-        num_collectors=len(makers),
-        ray_init_config={"num_cpus": len(makers), "include_dashboard": False},
-        remote_configs={"num_cpus": 1},
-        postproc=drop_env_dim,
-    )
+def ray_frames_per_second(domain: str, workers: int, size: int, frames: int, fpb: int) -> float:
+    """The recipe's own Ray collector (``make_ray_collector``), random actions throughout."""
+    cfg = OmegaConf.load(REPO / "recipes" / "config" / "pebble_aug.yaml")
+    overrides = {
+        "env.domain": domain, "env.size": size, "collector.num_workers": workers,
+        "collector.frames_per_batch": fpb, "collector.ray.init.num_cpus": workers,
+        "collector.random_action_repeat": 1,
+    }  # fmt: skip
+    for key, value in overrides.items():
+        OmegaConf.update(cfg, key, value)
+    env = make_environment(cfg)
+    policy = make_sac_agent(cfg, env)[0]
+    total = frames + 2 * fpb
+    collector = make_ray_collector(cfg, env, policy, total_frames=total, random_frames=total)
+    env.close()
     return timed(collector, frames)
 
 
@@ -87,7 +90,7 @@ def main() -> None:
             maker = partial(make_env, domain, size=args.size)
             makers = [partial(maker, seed=i) for i in range(workers)]
             if backend == "ray":
-                rate = ray_frames_per_second(makers, args.frames, frames_per_batch=200)
+                rate = ray_frames_per_second(domain, workers, args.size, args.frames, 200)
             elif workers == 1:
                 rate = frames_per_second(maker(seed=0), args.frames, frames_per_batch=200)
             else:
