@@ -8,22 +8,26 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_pref import RewardEnsemble, TrajectoryStore, ensemble_rewards, relabel
+from torchrl_pref.data.steps import segment_steps, transitions  # the recipe's contract
 
 
 def steps(n: int, start: int = 0) -> TensorDict:
+    """Collected steps as a collector gives them; the observation numbers them."""
     gen = torch.Generator().manual_seed(start)
-    return TensorDict(
+    observation = torch.arange(start, start + n).float().unsqueeze(-1)
+    flag = torch.zeros(n, 1, dtype=torch.bool)
+    data = TensorDict(
         pixels=torch.randint(0, 255, (n, 1, 16, 16), generator=gen, dtype=torch.uint8),
         action=torch.rand(n, 1, generator=gen),
-        observation=torch.arange(start, start + n).float().unsqueeze(-1),
+        observation=observation,
+        is_init=flag.clone(),
         batch_size=[n],
     )
-
-
-def transitions(data: TensorDict) -> TensorDict:
-    out = data.select("observation", "action")
-    out["next", "reward"] = torch.zeros(data.batch_size[0], 1)
-    return out
+    data["next"] = TensorDict(
+        observation=observation + 1, reward=torch.zeros(n, 1), done=flag, terminated=flag,
+        truncated=flag, batch_size=[n],
+    )  # fmt: skip
+    return data
 
 
 @pytest.fixture
@@ -34,7 +38,7 @@ def wrapped():
     data = steps(150)
     for part in (slice(0, 80), slice(80, 150)):
         rb.extend(transitions(data[part]))
-        store.extend(data[part])
+        store.extend(segment_steps(data[part], first_step=part.start))
     ensemble = RewardEnsemble(
         (1, 16, 16), action_dim=1, num_members=2, encoder="drq", feature_dim=8
     )
