@@ -48,7 +48,7 @@ from schema import validate_config
 from utils import (
     TERMINATES_AT_GOAL,
     episode_length,
-    evaluate,
+    evaluate_policy,
     log_metrics,
     make_checkpoints,
     make_collector,
@@ -333,7 +333,7 @@ def main(cfg: DictConfig) -> None:
 
         # ------------------------------- end of unsupervised pre-training: its eval
         if frames >= pretrain_end and frames - n < pretrain_end:
-            evaluation = evaluate(eval_env, policy, cfg.eval.episodes, goal)
+            evaluation = evaluate_policy(eval_env, policy, cfg.eval.episodes, goal)
             state.eval_after_pretraining = evaluation["eval/return"]
             record_evaluation(run_dir, frames, "after_pretraining", evaluation)
             metrics.update({f"{k}_after_pretraining": v for k, v in evaluation.items()})
@@ -386,7 +386,7 @@ def main(cfg: DictConfig) -> None:
                     metrics.update(sac_update(loss, optimizer, target_updater, batch, encoder))
 
         if frames >= state.next_eval:
-            evaluation = evaluate(eval_env, policy, cfg.eval.episodes, goal)
+            evaluation = evaluate_policy(eval_env, policy, cfg.eval.episodes, goal)
             record_evaluation(run_dir, frames, "periodic", evaluation)
             state.best_eval = max(state.best_eval or -math.inf, evaluation["eval/return"])
             metrics.update(evaluation)
@@ -407,7 +407,7 @@ def main(cfg: DictConfig) -> None:
     teacher.close()
     final = None
     if not stop.requested:
-        final = evaluate(eval_env, policy, cfg.eval.final_episodes, goal)
+        final = evaluate_policy(eval_env, policy, cfg.eval.final_episodes, goal)
         record_evaluation(run_dir, state.frames, "final", final)
         log_metrics(logger, {f"{k}_final": v for k, v in final.items()}, state.frames)
         checkpoint()

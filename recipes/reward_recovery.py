@@ -236,7 +236,7 @@ def perturb(pixels: torch.Tensor, mask: torch.Tensor, kind: str, generator) -> t
     return frames.clamp(0, 255).to(torch.uint8)
 
 
-def evaluate(cfg, ensemble, heldout_pairs, heldout_episodes, generator) -> dict[str, float]:
+def score_reward(cfg, ensemble, heldout_pairs, heldout_episodes, generator) -> dict[str, float]:
     """The package's scores (``torchrl_pref.reward_scores``, ``step_scores``) and invariances."""
     scores = reward_scores(ensemble, heldout_pairs)
     out = {
@@ -503,7 +503,7 @@ def recovery(cfg: DictConfig, data: tuple, heldout_pairs, results: Path) -> list
                 tic = time.perf_counter()
                 ensemble, epochs = train(cfg, variant, pairs, frame_shape, action_dim, seed)
                 train_s = time.perf_counter() - tic
-                metrics = evaluate(
+                metrics = score_reward(
                     cfg, ensemble, heldout_pairs, heldout, torch.Generator().manual_seed(seed)
                 )
                 row = {"domain": cfg.domain, "teacher": teacher_name, "variant": variant}

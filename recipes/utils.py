@@ -509,7 +509,9 @@ TERMINATES_AT_GOAL = ("mountaincar",)
 
 
 @torch.no_grad()
-def evaluate(env, actor, episodes: int, terminates_at_goal: bool = False) -> dict[str, float]:
+def evaluate_policy(
+    env, actor, episodes: int, terminates_at_goal: bool = False
+) -> dict[str, float]:
     """Mean true return and success rate of the deterministic policy over ``episodes``.
 
     Success is the env's ``success`` flag (Meta-World) or, with ``terminates_at_goal``,
