@@ -11,7 +11,14 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from tests._synthetic import labelled_square_pairs
-from torchrl_pref import MotionMaskAugment, PreferenceLoss, RewardEnsemble, RewardModel
+from torchrl_pref import (
+    MotionMaskAugment,
+    PreferenceLoss,
+    RewardEnsemble,
+    RewardModel,
+    RewardTrainer,
+    reward_scores,
+)
 from torchrl_pref.modules.precision import native_bf16
 
 
@@ -295,29 +302,6 @@ class TestPreferenceLoss:
             PreferenceLoss(as_module(LinearMeanReward()), augment=MotionMaskAugment(time_dim=None))
 
 
-def train(ensemble, pairs, augment=None, epochs=12, batch=32, seed=0):
-    loss = PreferenceLoss(ensemble, augment=augment)
-    optim = torch.optim.Adam(ensemble.parameters(), lr=1e-3)
-    gen = torch.Generator().manual_seed(seed)
-    n = pairs.batch_size[0]
-    for _ in range(epochs):
-        order = torch.randperm(n, generator=gen)
-        for start in range(0, n, batch):
-            out = loss(pairs[order[start : start + batch]])
-            optim.zero_grad()
-            (out["loss_ce"] + out["loss_inv"]).backward()
-            optim.step()
-    return ensemble
-
-
-@torch.no_grad()
-def ensemble_accuracy(ensemble, pairs):
-    rewards = ensemble(pairs["segments", "pixels"]).mean(-1).sum(2)  # [N, 2]
-    decided = pairs["label"] != 0.5
-    predicted = (rewards[:, 1] > rewards[:, 0]).float()
-    return (predicted == pairs["label"])[decided].float().mean().item()
-
-
 EMULATED_BF16 = pytest.mark.skipif(
     not native_bf16("cpu"),
     reason="this CPU emulates bf16 (5-20x slower than float32); tested where it is native",
@@ -334,14 +318,25 @@ EMULATED_BF16 = pytest.mark.skipif(
     ],
 )
 def test_learns_object_position_reward(precision, augmented):
-    """<= 200 labelled pairs of a square over a textured background -> >= 90% held out."""
+    """<= 200 labelled pairs of a square over a textured background -> >= 90% held out,
+    through the recipe's path: ``RewardTrainer`` (B-Pref's epochs and stop rule) and the
+    package's held-out ``reward_scores`` (measured here, float32: 0.935 with and without
+    the augmentation, 10 and 12 epochs)."""
     train_pairs = labelled_square_pairs(200, seed=0)
     test_pairs = labelled_square_pairs(200, seed=1)
     torch.manual_seed(0)
     ensemble = RewardEnsemble((3, 64, 64), action_dim=0, num_members=3, precision=precision)
-    before = ensemble_accuracy(ensemble, test_pairs)
+    before = reward_scores(ensemble, test_pairs)["accuracy"]
     augment = MotionMaskAugment() if augmented else None
-    train(ensemble, train_pairs, augment)
-    after = ensemble_accuracy(ensemble, test_pairs)
+    trainer = RewardTrainer(
+        PreferenceLoss(ensemble, augment=augment),
+        torch.optim.Adam(ensemble.parameters(), lr=1e-3),
+        batch_pairs=32,
+        max_epochs=12,
+        stop_accuracy=0.97,
+        seed=0,
+    )
+    trainer.train(train_pairs)
+    after = reward_scores(ensemble, test_pairs)["accuracy"]
     assert after >= 0.9, f"held-out accuracy {after:.3f} (before training {before:.3f})"
     assert math.isfinite(before)
