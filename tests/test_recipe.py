@@ -35,6 +35,7 @@ TINY = [
     "reward.batch_pairs=8",
     "eval.interval=100000",
     "eval.episodes=1",
+    "eval.final_episodes=1",  # up to 999 steps each: ten were most of a tiny run's time
     "replay_buffer.batch_size=64",
     "optim.utd_ratio=0.1",
 ]
