@@ -562,3 +562,19 @@ class TestRefusedInputs:
         assert out["pixels_aug"].dtype == torch.float64
         expected, _ = reference_augment(frames[0].numpy(), SIGMAS)
         assert np.abs(out["pixels_aug"][0].numpy() - expected).max() < 1e-6
+
+
+def test_segments_of_no_step_give_an_empty_result():
+    """Measured before: ``start (0) + length (1) exceeds dimension size (0)``."""
+    td = TensorDict(pixels=torch.zeros(2, 0, 3, 16, 16, dtype=torch.uint8), batch_size=[2, 0])
+    out = MotionMaskAugment(sigmas=(1.0, 2.0), mask_key="mask")(td)
+    assert out["pixels_aug"].shape[:2] == (2, 0) and out["pixels_aug"].numel() == 0
+
+
+def test_frames_that_require_grad_are_refused_by_name():
+    """Measured before: ``Can't call numpy() on Tensor that requires grad``."""
+    frames = torch.rand(1, 4, 3, 16, 16, requires_grad=True)
+    with pytest.raises(ValueError, match=r"'pixels' requires grad.*frames\.detach\(\)"):
+        MotionMaskAugment()(TensorDict(pixels=frames, batch_size=[1, 4]))
+    out = MotionMaskAugment()(TensorDict(pixels=frames.detach(), batch_size=[1, 4]))
+    assert out["pixels_aug"].shape[-3:] == (3, 16, 16)
