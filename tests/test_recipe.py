@@ -730,7 +730,8 @@ def test_a_run_at_the_demo_scale_is_told_what_the_docs_measured(tmp_path):
     assert "Compare with docs/results.md" in report.documented_results(cfg, aggregates)[0]
 
 
-@pytest.mark.parametrize("launcher", ["local", "ray_cluster"])
+# Ray's launcher starts a local cluster (minutes on 2 cores): opt-in, the joblib one stays
+@pytest.mark.parametrize("launcher", ["local", pytest.param("ray_cluster", marks=pytest.mark.slow)])
 def test_a_seed_sweep_runs_on_a_hydra_launcher(tmp_path, launcher, request):
     """Two tiny jobs of a multirun: joblib here (hydra/launcher=local) or Ray tasks on a
     local Ray instance (hydra/launcher=ray_cluster), each run finished with its labels."""

@@ -7,6 +7,7 @@ import math
 import subprocess
 import sys
 
+import pytest
 import torch
 
 from .test_recipe import REPO
@@ -32,6 +33,7 @@ def run_study(tmp_path, *extra, ok=True):
     return done.stdout if ok else done.stderr
 
 
+@pytest.mark.slow  # the whole study at a tiny size: ~5 min on 2 cores (study tooling, opt-in)
 def test_study_writes_every_run_and_the_summary(tmp_path):
     first = run_study(
         tmp_path, "distractor.budgets=[12]", "distractor.variants=[none,moving]",

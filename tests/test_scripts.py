@@ -8,6 +8,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -24,6 +25,7 @@ def test_augmentation_picture(tmp_path):
     assert image.std() > 10
 
 
+@pytest.mark.slow  # a benchmark (run by hand, like the others); ~2 min
 def test_loop_benchmark_prints_its_ratios(tmp_path):
     cmd = [sys.executable, str(REPO / "benchmarks" / "loop.py"), "--frames", "100"]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
