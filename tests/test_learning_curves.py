@@ -112,6 +112,7 @@ def test_aggregates_are_rliable_iqm_with_intervals(sweep, curves_module):
     assert float(curve[1]["iqm"]) == pytest.approx(stats.trim_mean(PEBBLE, 0.25))
 
 
+@pytest.mark.slow  # ~1.5 min: the study report end to end (study tooling, opt-in)
 def test_the_results_tables_are_written_from_the_same_runs(sweep, curves_module):
     data = sweep / "data"
     curves_module.main([str(sweep), "--data", str(data), "--img", str(sweep / "img")])

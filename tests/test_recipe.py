@@ -487,7 +487,8 @@ def test_ray_collectors_take_their_seed_steps_then_follow_the_learners_weights(
     env.close()
 
 
-@pytest.mark.parametrize("backend", ["local", "ray"])
+# with Ray, a local cluster starts first (~2 min on 2 cores): opt-in; the local one stays
+@pytest.mark.parametrize("backend", ["local", pytest.param("ray", marks=pytest.mark.slow)])
 def test_parallel_envs_keep_one_stream_each_through_checkpoint_and_resume(
     tmp_path, backend, request
 ):
@@ -655,6 +656,7 @@ def test_pixel_policy_trains_its_encoder_through_the_critic_only():
     env.close()
 
 
+@pytest.mark.slow  # ~3 min: the pixel policy's whole run (its encoder's training: the unit test)
 def test_pixel_policy_runs_and_checkpoints_its_encoder(tmp_path):
     import torch
 

@@ -56,8 +56,7 @@ class HumanTeacher(Teacher):
         ...     teacher.db.answer(q.id, "ada", "right")
         ...     teacher.db.answer(teacher.db.next_query("ada").id, "ada", "skip")
         >>> threading.Thread(target=person).start()
-        >>> labels, mask = teacher.label(pairs)  # doctest: +ELLIPSIS
-        [HumanTeacher] round 0: 2 queries ...
+        >>> labels, mask = teacher.label(pairs)  # logs where the queries wait (INFO)
         >>> labels.tolist(), mask.tolist()
         ([1.0, 0.0], [True, False])
     """
