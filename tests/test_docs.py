@@ -2,11 +2,21 @@
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
 
 from .test_recipe import REPO
+
+
+def run_example(example: str, tmp_path) -> subprocess.CompletedProcess:
+    """A page's example in a fresh interpreter; its temporary files go to ``tmp_path``."""
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    return subprocess.run(
+        [sys.executable, "-c", example],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env,
+    )  # fmt: skip
 
 
 def python_blocks(page: str) -> list[str]:
@@ -16,9 +26,7 @@ def python_blocks(page: str) -> list[str]:
 def test_a_round_in_your_own_loop_runs(tmp_path):
     example = python_blocks("reward_learning.md")[0]
     assert "PreferenceRound" in example and "Collector" in example
-    done = subprocess.run(
-        [sys.executable, "-c", example], capture_output=True, text=True, timeout=600, cwd=tmp_path
-    )
+    done = run_example(example, tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     lines = [line.split() for line in done.stdout.strip().splitlines()[-2:]]
     assert [int(labelled) for labelled, _ in lines] == [10, 20]  # two rounds of 10, oracle
@@ -26,9 +34,7 @@ def test_a_round_in_your_own_loop_runs(tmp_path):
 
 def test_a_learned_reward_drives_a_plain_torchrl_collector(tmp_path):
     example = next(b for b in python_blocks("reward_learning.md") if "LearnedReward" in b)
-    done = subprocess.run(
-        [sys.executable, "-c", example], capture_output=True, text=True, timeout=600, cwd=tmp_path
-    )
+    done = run_example(example, tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     shapes = [line.split(")")[0] + ")" for line in done.stdout.strip().splitlines()[-2:]]
     assert shapes == ["(200, 1)", "(200, 1)"]
