@@ -9,6 +9,7 @@ version (docs/formats.md lists each format and its history).
 
 from __future__ import annotations
 
+import functools
 from importlib import metadata
 from pathlib import Path
 
@@ -27,13 +28,18 @@ FORMAT_VERSIONS = {
 }
 
 
+@functools.cache  # a metadata lookup; stamped on every buffer commit and checkpoint
+def _installed_versions() -> tuple[tuple[str, str], ...]:
+    return (
+        ("torchrl_pref", metadata.version("torchrl-pref")),
+        ("torch", torch.__version__),
+        ("torchrl", metadata.version("torchrl")),
+    )
+
+
 def versions() -> dict[str, str]:
     """The versions of torchrl_pref, torch and torchrl, written beside every format version."""
-    return {
-        "torchrl_pref": metadata.version("torchrl-pref"),
-        "torch": torch.__version__,
-        "torchrl": metadata.version("torchrl"),
-    }
+    return dict(_installed_versions())
 
 
 def stamp(kind: str) -> dict:

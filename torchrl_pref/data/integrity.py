@@ -29,6 +29,7 @@ __all__ = [
     "read_json",
     "refuse_symlinks",
     "tensor_bytes",
+    "verify_file",
     "verify_manifest",
     "write_manifest",
 ]
@@ -154,6 +155,21 @@ def refuse_symlinks(path: str | os.PathLike, root: str | os.PathLike) -> Path:
     return path
 
 
+def verify_file(path: Path, size: int, sha256: str | None, listed_by: str) -> None:
+    """``path`` holds what was written: present, ``size`` bytes, SHA-256 ``sha256`` (None:
+    the size only).
+
+    Raises:
+        IntegrityError: naming ``path`` (and ``listed_by``, what recorded it).
+    """
+    if not path.is_file():
+        raise IntegrityError(f"{path} is missing; {listed_by} lists it.")
+    if path.stat().st_size != size:
+        raise IntegrityError(f"{path} has {path.stat().st_size} bytes, {size} were written.")
+    if sha256 is not None and file_digest(path) != sha256:
+        raise IntegrityError(f"{path} differs from what was written (SHA-256 mismatch).")
+
+
 def verify_manifest(directory: str | os.PathLike) -> None:
     """Check every file ``manifest.json`` lists: present, same size, same SHA-256.
 
@@ -178,9 +194,4 @@ def verify_manifest(directory: str | os.PathLike) -> None:
         path = directory / name
         if path.is_symlink():
             raise IntegrityError(f"{path} is a symbolic link; the manifest lists a file.")
-        if not path.is_file():
-            raise IntegrityError(f"{path} is missing; the manifest lists it.")
-        if path.stat().st_size != size:
-            raise IntegrityError(f"{path} has {path.stat().st_size} bytes, {size} were written.")
-        if file_digest(path) != digest:
-            raise IntegrityError(f"{path} differs from what was written (SHA-256 mismatch).")
+        verify_file(path, size, digest, "the manifest")

@@ -20,7 +20,13 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorStorage
 
 from torchrl_pref.data.formats import check_format, stamp
-from torchrl_pref.data.integrity import IntegrityError, file_digest, pair_checksums, read_json
+from torchrl_pref.data.integrity import (
+    IntegrityError,
+    file_digest,
+    pair_checksums,
+    read_json,
+    verify_file,
+)
 
 _META = "meta.json"
 _DATA = "data"
@@ -237,21 +243,13 @@ class PreferenceBuffer:
 
     def _check_sizes(self) -> None:
         # Before anything maps the files: mapping a truncated file grows it with zeros.
-        for name, size in (self._files or self._legacy_sizes()).items():
-            path = self.directory / name
-            if not path.is_file():
-                raise IntegrityError(f"{path} is missing; the buffer's {_META} lists it.")
-            if path.stat().st_size != size:
-                raise IntegrityError(
-                    f"{path} has {path.stat().st_size} bytes, {size} were written."
-                )
         # tensordict's metadata gives each file its shape: an edited shape maps the same
-        # bytes as other pairs (or grows the file), which sizes alone would not show
-        for name, digest in self._digests.items():
-            if file_digest(self.directory / name) != digest:
-                raise IntegrityError(
-                    f"{self.directory / name} differs from what was written (SHA-256 mismatch)."
-                )
+        # bytes as other pairs (or grows the file), which sizes alone would not show, so
+        # those files are digested too
+        for name, size in (self._files or self._legacy_sizes()).items():
+            verify_file(
+                self.directory / name, size, self._digests.get(name), f"the buffer's {_META}"
+            )
 
     def _load_data(self) -> TensorDictBase:
         self._check_sizes()

@@ -12,7 +12,13 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_pref.data.formats import check_format, stamp
-from torchrl_pref.data.integrity import IntegrityError, file_digest, read_json, refuse_symlinks
+from torchrl_pref.data.integrity import (
+    IntegrityError,
+    file_digest,
+    read_json,
+    refuse_symlinks,
+    verify_file,
+)
 from torchrl_pref.record.video import write_query_clip
 
 
@@ -89,8 +95,7 @@ class QueryArchive:
             digest.get("format_version", 1),
             digest.get("versions"),
         )
-        if path.stat().st_size != digest["size"] or file_digest(path) != digest["sha256"]:
-            raise IntegrityError(f"{path} differs from what was written ({digest_path.name}).")
+        verify_file(path, digest["size"], digest["sha256"], digest_path.name)
 
     def load_round(self, round_index: int) -> TensorDictBase:
         from tensordict import TensorDict

@@ -241,7 +241,7 @@ class RewardEnsemble(nn.Module):
         self.encoder = encoder
         self.channels_last = channels_last
         self.dedupe = dedupe
-        if len(self.frame_shape) == 1:  # state vectors: MLP members, nothing to lay out
+        if self._reads_states:  # MLP members, nothing to lay out
             self.members = nn.ModuleList(
                 StateRewardNet(self.frame_shape[0], action_dim, hidden_dim)
                 for _ in range(num_members)
@@ -260,9 +260,14 @@ class RewardEnsemble(nn.Module):
         return len(self.members)
 
     @property
+    def _reads_states(self) -> bool:
+        """State vectors (``frame_shape=(D,)``, MLP members) rather than frames."""
+        return len(self.frame_shape) == 1
+
+    @property
     def input_key(self) -> str:
         """The entry it reads by default: ``"pixels"``, or ``"observation"`` for states."""
-        return "observation" if len(self.frame_shape) == 1 else "pixels"
+        return "observation" if self._reads_states else "pixels"
 
     def config(self) -> dict:
         """The constructor's arguments (JSON): ``RewardEnsemble(**ensemble.config())``."""
@@ -309,7 +314,7 @@ class RewardEnsemble(nn.Module):
         """
         if self.precision != "auto":  # every forward asks: no work where nothing is to pick
             return self.precision
-        if len(self.frame_shape) == 1:  # small MLPs: bf16 would only round
+        if self._reads_states:  # small MLPs: bf16 would only round
             return "float32"
         if device is None:
             device = next(self.parameters()).device
@@ -325,7 +330,7 @@ class RewardEnsemble(nn.Module):
 
     def _prepare(self, flat: torch.Tensor, precision: str) -> torch.Tensor:
         """``[N, C, H, W]`` frames as the convolutions read them (states: float32)."""
-        if len(self.frame_shape) == 1:
+        if self._reads_states:
             if flat.is_floating_point() and not torch.isfinite(flat).all():
                 raise ValueError("states hold non-finite values (NaN or inf): refused.")
             return flat.float()

@@ -83,15 +83,15 @@ class HumanTeacher(Teacher):
                 f"{self.root} is a symbolic link: the labelling writes only in a directory of "
                 "its own."
             )
+        self.archive = QueryArchive(refuse_symlinks(self.root / "queries", self.root))
         database = self.root / "labels.sqlite"
-        if not database.exists() and any(self.root.glob("queries/round_*.pt")):
+        if not database.exists() and self.archive.rounds():
             raise IntegrityError(
-                f"{database} is missing but {self.root / 'queries'} holds published rounds: "
+                f"{database} is missing but {self.archive.root} holds published rounds: "
                 "their answers would be asked for again. Restore the file, or start the run "
                 "in a new directory."
             )
         self.db = LabelDB(database)
-        self.archive = QueryArchive(refuse_symlinks(self.root / "queries", self.root))
         self.timeout_s, self.answers_per_query, self.poll_s = timeout_s, answers_per_query, poll_s
         self.segment_id_key = segment_id_key
         self.counts = FeedbackCounts()
