@@ -28,6 +28,7 @@ from torchrl.envs.utils import check_env_specs
 
 from tests._envs import MovingSquareEnv, textured_background
 from torchrl_pref import MotionMaskAugment
+from torchrl_pref.transforms.perturbations import ColourJitter, GaussianBlur, RandomOverlay
 
 SIGMAS = (1.0, 2.0)
 
@@ -578,3 +579,246 @@ def test_frames_that_require_grad_are_refused_by_name():
         MotionMaskAugment()(TensorDict(pixels=frames, batch_size=[1, 4]))
     out = MotionMaskAugment()(TensorDict(pixels=frames.detach(), batch_size=[1, 4]))
     assert out["pixels_aug"].shape[-3:] == (3, 16, 16)
+
+
+# ------------------------------------------- perturbations beyond the paper's blur
+def reference_perturb(frames: np.ndarray, starts, chains, params, sigmas) -> np.ndarray:
+    """OpenCV reference of ``perturbations`` for flattened frames ``[N, C, H, W]``.
+
+    Per frame and copy: ``cv2.GaussianBlur`` where a region blurs, then the jitter's
+    affine map (``cv2.convertScaleAbs``-style ``gain * I + offset``), then
+    ``cv2.addWeighted`` with the overlay image, rounded and clamped for uint8.
+    ``params`` are the factors the transform drew (``draw_parameters``).
+    """
+    from torchrl_pref.transforms.perturbations import blurs, needs_pointwise
+
+    blur, pointwise = blurs(chains), needs_pointwise(chains)
+    n = frames.shape[0]
+    out = np.empty((n, len(sigmas), *frames.shape[1:]), np.float64)
+    bank = params.bank.double().numpy()
+    for i in range(n):
+        frame = frames[i].astype(np.float64)
+        moved = np.zeros(frames.shape[2:], bool)
+        if i > 0 and not starts[i]:
+            moved = (np.abs(frame - frames[i - 1].astype(np.float64)) > 0).any(0)
+        hwc = np.ascontiguousarray(frames[i].transpose(1, 2, 0).astype(np.float32))
+        for k, sigma in enumerate(sigmas):
+            size = 2 * math.ceil(3 * sigma) + 1
+            blurred = cv2.GaussianBlur(hwc, (size, size), sigma, borderType=cv2.BORDER_REFLECT_101)
+            blurred = blurred.reshape(hwc.shape).transpose(2, 0, 1).astype(np.float64)
+            result = frame.copy()
+            for r, inside in enumerate((moved, ~moved)):
+                if starts[i] or i == 0:
+                    break  # s_0 is kept
+                value = blurred if blur[r] else frame
+                if pointwise[r]:
+                    gain = params.gain[i, k, r].double().numpy()[:, None, None]
+                    offset = params.offset[i, k, r].double().numpy()[:, None, None]
+                    value = value * gain + offset
+                    a = float(params.alpha[i, k, r])
+                    if a > 0:
+                        image = bank[int(params.source[i, k])]
+                        value = cv2.addWeighted(value, 1 - a, image, a, 0.0)
+                result = np.where(inside[None], value, result)
+            if frames.dtype == np.uint8:
+                result = np.clip(np.floor(result + 0.5), 0, 255)
+            out[i, k] = result
+    return out
+
+
+def perturbed_with_parameters(aug, frames: torch.Tensor, seed: int):
+    """The transform's output on one segment ``[T, C, H, W]`` and the factors it drew."""
+    from torchrl_pref.transforms.perturbations import draw_parameters
+
+    torch.manual_seed(seed)
+    out = aug(TensorDict(pixels=frames[None], batch_size=[1, frames.shape[0]]))["pixels_aug"][0]
+    torch.manual_seed(seed)
+    params = draw_parameters(aug.perturbations, frames, aug.num_copies)
+    return out, params
+
+
+JITTER = ColourJitter(brightness=0.5, contrast=0.5, colour=0.4, shift=0.2)
+CHAINS = {
+    "static jitter": {"static": [JITTER]},
+    "static overlay (frames)": {"static": [RandomOverlay(alpha=(0.3, 0.9))]},
+    "static blur + jitter + overlay": {
+        "static": [GaussianBlur(), JITTER, RandomOverlay(alpha=0.5)]
+    },
+    "moving blur, static jitter": {"moving": [GaussianBlur()], "static": [JITTER]},
+    "moving overlay": {"moving": [RandomOverlay(alpha=1.0)]},
+}
+
+
+class TestPerturbations:
+    """Jitter and overlay per region: TorchRL's battery and the OpenCV reference."""
+
+    @pytest.mark.parametrize("name", list(CHAINS))
+    @pytest.mark.parametrize("dtype", [torch.uint8, torch.float32])
+    @pytest.mark.parametrize("backend", ["numba", "torch"])
+    def test_matches_opencv_reference(self, name, dtype, backend):
+        frames = moving_square_frames(dtype=dtype)
+        if dtype == torch.float32:
+            frames = frames / 255
+        aug = MotionMaskAugment(sigmas=SIGMAS, perturbations=CHAINS[name], backend=backend)
+        out, params = perturbed_with_parameters(aug, frames, seed=7)
+        starts = np.zeros(len(frames), bool)
+        expected = reference_perturb(frames.numpy(), starts, aug.perturbations, params, SIGMAS)
+        tolerance = 1 if dtype == torch.uint8 else 1e-4
+        assert np.abs(out.double().numpy() - expected).max() <= tolerance
+        assert not torch.equal(out[1:], frames[1:, None].expand_as(out[1:]))  # it did act
+
+    def test_only_the_named_region_changes_and_s0_is_kept(self):
+        frames = moving_square_frames()
+        aug = MotionMaskAugment(perturbations={"static": [JITTER]}, mask_key="m")
+        out = aug(TensorDict(pixels=frames[None], batch_size=[1, 8]))
+        moved = out["m"][0].unsqueeze(1).expand_as(out["pixels_aug"][0])  # [T, K, C, H, W]
+        copies = out["pixels_aug"][0]
+        plain = frames[:, None].expand_as(copies)
+        assert torch.equal(copies[moved], plain[moved])  # moving pixels untouched
+        assert not torch.equal(copies[1:][~moved[1:]], plain[1:][~moved[1:]])
+        assert torch.equal(copies[0], plain[0])  # the first frame has no mask: copied
+
+    def test_overlay_of_one_replaces_the_region_with_the_bank(self):
+        frames = moving_square_frames()
+        bank = torch.randint(0, 256, (5, 3, 32, 32), dtype=torch.uint8)
+        aug = MotionMaskAugment(
+            perturbations={"static": [RandomOverlay(alpha=1.0, textures=bank)]}, mask_key="m"
+        )
+        out = aug(TensorDict(pixels=frames[None], batch_size=[1, 8]))
+        static = ~out["m"][0, 3, 0]
+        for k in range(2):
+            copy = out["pixels_aug"][0, 3, k]
+            matches = [torch.equal(copy[:, static], image[:, static]) for image in bank]
+            assert any(matches)
+
+    def test_a_seed_gives_the_same_draws_and_two_copies_differ(self):
+        frames = moving_square_frames()[None]
+        aug = MotionMaskAugment(perturbations={"static": [JITTER, RandomOverlay()]})
+        td = TensorDict(pixels=frames, batch_size=[1, 8])
+        torch.manual_seed(3)
+        first = aug(td.clone())["pixels_aug"]
+        torch.manual_seed(3)
+        again = aug(td.clone())["pixels_aug"]
+        assert torch.equal(first, again)
+        assert not torch.equal(first[0, 1:, 0], first[0, 1:, 1])  # fresh draws per copy
+        assert not torch.equal(aug(td.clone())["pixels_aug"], first)  # fresh draws per call
+
+    @pytest.mark.parametrize("dtype", [torch.uint8, torch.float32, torch.bfloat16])
+    def test_backends_agree(self, dtype):
+        frames = torch.stack([moving_square_frames(seed=s) for s in range(2)]).to(dtype)
+        chains = {"moving": [GaussianBlur()], "static": [JITTER, RandomOverlay(alpha=0.4)]}
+        outs = []
+        for backend in ("numba", "torch"):
+            torch.manual_seed(11)
+            aug = MotionMaskAugment(perturbations=chains, backend=backend)
+            outs.append(aug(TensorDict(pixels=frames, batch_size=[2, 8]))["pixels_aug"])
+        assert outs[0].dtype == outs[1].dtype == dtype
+        tol = {torch.uint8: 1, torch.bfloat16: 2.0}.get(dtype, 1e-3)
+        assert (outs[0].double() - outs[1].double()).abs().max() <= tol
+
+    def test_inside_an_env_and_a_replay_buffer(self, maybe_fork_ParallelEnv):
+        bank = torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8)
+        chains = {"static": [JITTER, RandomOverlay(alpha=0.5, textures=bank)]}
+        check_env_specs(make_env(perturbations=chains, mask_key="m"))
+        env = maybe_fork_ParallelEnv(2, lambda: make_env(perturbations=chains))
+        try:
+            check_env_specs(env)
+            assert env.rollout(4)["next", "pixels_aug"].shape == (2, 4, 2, 3, 32, 32)
+        finally:
+            env.close()
+        data = TransformedEnv(MovingSquareEnv(), InitTracker()).rollout(20)
+        rb = ReplayBuffer(
+            storage=LazyTensorStorage(50),
+            transform=MotionMaskAugment(time_dim=None, perturbations=chains),
+            batch_size=8,
+        )
+        rb.extend(data)
+        assert rb.sample()["next", "pixels_aug"].shape == (8, 2, 3, 32, 32)
+
+    def test_pickle_clone_and_repr(self):
+        bank = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
+        aug = MotionMaskAugment(
+            perturbations={"static": [GaussianBlur(), RandomOverlay(alpha=1.0, textures=bank)]}
+        )
+        td = TensorDict(pixels=moving_square_frames()[None], batch_size=[1, 8])
+        torch.manual_seed(0)
+        expected = aug(td.clone())["pixels_aug"]
+        for copy in (pickle.loads(pickle.dumps(aug)), aug.clone()):
+            torch.manual_seed(0)
+            assert torch.equal(copy(td.clone())["pixels_aug"], expected)
+        assert "static: GaussianBlur() + RandomOverlay(alpha=1.0)" in repr(aug)
+
+    def test_blur_removes_a_fine_pattern_that_jitter_keeps(self):
+        """What the distractor study relies on: a 1-px checkerboard's contrast is gone
+        after the paper's blur (sigma 1-2) and kept by a jitter; a smooth colour is kept
+        by the blur and changed by the jitter."""
+        size = 32
+        yy, xx = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+        board = (((yy + xx) % 2) * 80 + 90).to(torch.uint8).expand(8, 3, size, size).clone()
+        board[:, 0] += 40  # warm: red above blue, everywhere
+        frames = board.clone()
+        for t in range(8):
+            frames[t, :, 2:6, t : t + 4] = 255  # a small moving square
+        td = TensorDict(pixels=frames[None], batch_size=[1, 8])
+        blurred = MotionMaskAugment(region="static")(td.clone())["pixels_aug"][0, 1:, :, :, 16:]
+        jittered = MotionMaskAugment(perturbations={"static": [JITTER]})(td.clone())
+        jittered = jittered["pixels_aug"][0, 1:, :, :, 16:]
+        pattern = frames[1:, None, :, 16:].float()
+
+        def checker_amplitude(x):  # difference of the two phases, per copy
+            x = x.float()
+            odd = ((yy[16:] + xx[16:]) % 2).bool()
+            return (x[..., odd].mean(-1) - x[..., ~odd].mean(-1)).abs().mean().item()
+
+        assert checker_amplitude(pattern) == pytest.approx(80)
+        assert checker_amplitude(blurred) < 10
+        assert checker_amplitude(jittered) > 30
+        red_minus_blue = lambda x: (x[..., 0, :, :].float() - x[..., 2, :, :].float()).mean()  # noqa: E731
+        assert abs(red_minus_blue(blurred) - red_minus_blue(pattern)) < 2
+        changes = (red_minus_blue(jittered[:, k]) for k in range(2))
+        assert max(abs(c - red_minus_blue(pattern)) for c in changes) > 5
+
+    @pytest.mark.parametrize(
+        "kwargs, error, match",
+        [
+            (
+                {"region": "static", "perturbations": {"static": [GaussianBlur()]}},
+                ValueError,
+                "give one",
+            ),
+            ({"perturbations": {"edges": [GaussianBlur()]}}, ValueError, "region='edges'"),
+            (
+                {"perturbations": {"static": [RandomOverlay(), GaussianBlur()]}},
+                ValueError,
+                "in the order",
+            ),
+            ({"perturbations": {"static": [JITTER, JITTER]}}, ValueError, "at most once"),
+            ({"perturbations": {"static": ["blur"]}}, TypeError, "'blur'"),
+            ({"perturbations": {}}, ValueError, "perturbations must map"),
+        ],
+    )
+    def test_bad_options(self, kwargs, error, match):
+        with pytest.raises(error, match=match):
+            MotionMaskAugment(**kwargs)
+
+    @pytest.mark.parametrize(
+        "make, match",
+        [
+            (lambda: ColourJitter(brightness=1.5), "ColourJitter.brightness"),
+            (lambda: ColourJitter(shift=-0.1), "ColourJitter.shift"),
+            (lambda: RandomOverlay(alpha=0.0), "RandomOverlay.alpha"),
+            (lambda: RandomOverlay(alpha=(0.8, 0.2)), "RandomOverlay.alpha"),
+            (lambda: RandomOverlay(textures=torch.zeros(3, 32, 32)), r"\[M, C, H, W\]"),
+            (lambda: RandomOverlay(textures=torch.zeros(0, 3, 8, 8)), "at least one image"),
+        ],
+    )
+    def test_bad_perturbation_arguments(self, make, match):
+        with pytest.raises(ValueError, match=match):
+            make()
+
+    def test_a_bank_of_another_shape_is_refused_by_shape(self):
+        bank = torch.zeros(2, 1, 32, 32, dtype=torch.uint8)
+        aug = MotionMaskAugment(perturbations={"static": [RandomOverlay(textures=bank)]})
+        td = TensorDict(pixels=moving_square_frames()[None], batch_size=[1, 8])
+        with pytest.raises(ValueError, match=r"textures \(2, 1, 32, 32\).*\(3, 32, 32\)"):
+            aug(td)

@@ -21,10 +21,13 @@ import mmap
 import threading
 from collections.abc import Sequence
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from torchrl_pref.transforms.perturbations import Parameters
 
 BACKENDS = ("auto", "numba", "torch")
 
@@ -83,9 +86,26 @@ def _numba_kernel():
 
     # Loop shapes were chosen by measurement (benchmarks/augment.py): full taps with an
     # inlined reflect ran 2-3x faster here than symmetric tap pairs with an index table.
+    # Region r is 0 where the mask is set (moving), 1 elsewhere (static); each region is
+    # blurred (blur[r]), then jittered and overlaid (pointwise[r]), then rounded.
     @numba.njit(parallel=True, fastmath=True, cache=True, nogil=True)
     def fused(
-        cur, ref, ref_idx, weights, radii, threshold, blur_moving, round_to_uint8, out, mask_out
+        cur,
+        ref,
+        ref_idx,
+        weights,
+        radii,
+        threshold,
+        blur,
+        pointwise,
+        gain,
+        offset,
+        alpha,
+        source,
+        bank,
+        round_to_uint8,
+        out,
+        mask_out,
     ):
         n_frames, n_channels, height, width = cur.shape
         n_sigmas = weights.shape[0]
@@ -105,14 +125,17 @@ def _numba_kernel():
                 for h in range(height):
                     for w in range(width):
                         mask_out[n, h, w] = mask[h, w]
-            # Rows without a pixel to blur are copied: motion is sparse in real frames.
-            # A frame without predecessor is copied whole, whichever region is blurred.
+            # Rows without a pixel to change are copied: motion is sparse in real frames.
+            # A frame without predecessor is copied whole, whatever the regions get.
             blur_row = np.zeros(height, np.bool_)
+            touch_row = np.zeros(height, np.bool_)
             for h in range(height if j >= 0 else 0):
                 for w in range(width):
-                    if mask[h, w] == blur_moving:
+                    r = 0 if mask[h, w] else 1
+                    if blur[r]:
                         blur_row[h] = True
-                        break
+                    if blur[r] or pointwise[r]:
+                        touch_row[h] = True
             plane = np.empty((height, width), np.float32)
             padded = np.empty(width + 2 * rmax, np.float32)
             acc = np.empty(width, np.float32)
@@ -123,33 +146,45 @@ def _numba_kernel():
                 for k in range(n_sigmas):
                     r = radii[k]
                     first = rmax - r  # kernel k's taps in the centred table
+                    g0, g1 = gain[n, k, 0, c], gain[n, k, 1, c]
+                    o0, o1 = offset[n, k, 0, c], offset[n, k, 1, c]
+                    a0, a1 = alpha[n, k, 0], alpha[n, k, 1]
+                    s = source[n, k]
                     for h in range(height):
-                        if not blur_row[h]:
+                        if not touch_row[h]:
                             for w in range(width):
                                 out[n, k, c, h, w] = cur[n, c, h, w]
                             continue
-                        # Vertical pass for this row, with reflect-101 margins...
-                        for w in range(width):
-                            acc[w] = 0.0
-                        for i in range(2 * r + 1):
-                            src = reflect101(h + i - r, height)
-                            wt = weights[k, first + i]
+                        if blur_row[h]:
+                            # Vertical pass for this row, with reflect-101 margins...
                             for w in range(width):
-                                acc[w] += wt * plane[src, w]
-                        for w in range(width):
-                            padded[r + w] = acc[w]
-                        for i in range(1, r + 1):
-                            padded[r - i] = acc[i]
-                            padded[r + width - 1 + i] = acc[width - 1 - i]
-                        # ...then the horizontal pass fused with the masked compose.
-                        for w in range(width):
-                            acc[w] = 0.0
-                        for i in range(2 * r + 1):
-                            wt = weights[k, first + i]
+                                acc[w] = 0.0
+                            for i in range(2 * r + 1):
+                                src = reflect101(h + i - r, height)
+                                wt = weights[k, first + i]
+                                for w in range(width):
+                                    acc[w] += wt * plane[src, w]
                             for w in range(width):
-                                acc[w] += wt * padded[w + i]
+                                padded[r + w] = acc[w]
+                            for i in range(1, r + 1):
+                                padded[r - i] = acc[i]
+                                padded[r + width - 1 + i] = acc[width - 1 - i]
+                            # ...then the horizontal pass, fused with the compose below.
+                            for w in range(width):
+                                acc[w] = 0.0
+                            for i in range(2 * r + 1):
+                                wt = weights[k, first + i]
+                                for w in range(width):
+                                    acc[w] += wt * padded[w + i]
                         for w in range(width):
-                            v = acc[w] if mask[h, w] == blur_moving else plane[h, w]
+                            moved = mask[h, w]
+                            region = 0 if moved else 1
+                            v = acc[w] if blur[region] else plane[h, w]
+                            if pointwise[region]:
+                                v = v * (g0 if moved else g1) + (o0 if moved else o1)
+                                a = a0 if moved else a1
+                                if a > 0:
+                                    v = (np.float32(1.0) - a) * v + a * np.float32(bank[s, c, h, w])
                             if round_to_uint8:
                                 v = min(
                                     max(v + np.float32(0.5), np.float32(0.0)), np.float32(255.0)
@@ -186,13 +221,14 @@ def empty_cpu(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
     return torch.frombuffer(buffer, dtype=dtype).view(shape)
 
 
-def _augment_numba(cur, ref, ref_idx, sigmas, sizes, threshold, blur_moving, want_mask):
+def _augment_numba(cur, ref, ref_idx, sigmas, sizes, threshold, plan, want_mask):
     import numba
 
     n, c, h, w = cur.shape
     weights, radii = _kernel_table(tuple(sigmas), tuple(sizes))
     out = empty_cpu((n, len(sigmas), c, h, w), cur.dtype)
     mask = torch.empty((n, h, w) if want_mask else (0, 0, 0), dtype=torch.bool)
+    params = plan.parameters
     kernel = _numba_kernel()
     with _NUMBA_LOCK:
         threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
@@ -204,7 +240,13 @@ def _augment_numba(cur, ref, ref_idx, sigmas, sizes, threshold, blur_moving, wan
             weights,
             radii,
             np.float32(threshold),
-            bool(blur_moving),
+            np.array(plan.blur, np.bool_),
+            np.array(plan.pointwise, np.bool_),
+            params.gain.numpy(),
+            params.offset.numpy(),
+            params.alpha.numpy(),
+            params.source.numpy(),
+            params.bank.numpy(),
             cur.dtype == torch.uint8,
             out.numpy(),
             mask.numpy(),
@@ -227,8 +269,8 @@ def _blur_torch(frames: torch.Tensor, sigmas, sizes) -> torch.Tensor:
     return both.view(n, c, k, h, w).transpose(1, 2)
 
 
-def _augment_torch(cur, ref, ref_idx, sigmas, sizes, threshold, blur_moving, want_mask):
-    has_ref = ref_idx >= 0
+def _augment_torch(cur, ref, ref_idx, sigmas, sizes, threshold, plan, want_mask):
+    has_ref = (ref_idx >= 0).to(cur.device).view(-1, 1, 1, 1)
     predecessor = ref.index_select(0, ref_idx.clamp(min=0).to(ref.device))
     if cur.dtype == torch.uint8:
         # max - min avoids the wrap-around of uint8 subtraction.
@@ -236,17 +278,58 @@ def _augment_torch(cur, ref, ref_idx, sigmas, sizes, threshold, blur_moving, wan
         moved = (diff > threshold).any(dim=1, keepdim=True)
     else:
         moved = ((cur - predecessor).abs() > threshold).any(dim=1, keepdim=True)
-    moved &= has_ref.to(cur.device).view(-1, 1, 1, 1)
+    moved &= has_ref
     work = cur if cur.dtype == torch.float64 else cur.float()
-    blurred = _blur_torch(work, sigmas, sizes)
+    plain = work.unsqueeze(1).expand(-1, len(sigmas), -1, -1, -1)
+    blurred = _blur_torch(work, sigmas, sizes) if any(plan.blur) else None
+    params = plan.parameters
+    bank = params.bank.to(work.dtype)
+    out = plain
+    for r, inside in enumerate((moved, ~moved)):
+        if not (plan.blur[r] or plan.pointwise[r]):
+            continue
+        value = blurred if plan.blur[r] else plain
+        if plan.pointwise[r]:
+            gain = params.gain[:, :, r].to(work).view(*value.shape[:3], 1, 1)
+            offset = params.offset[:, :, r].to(work).view(*value.shape[:3], 1, 1)
+            value = value * gain + offset
+            alpha = params.alpha[:, :, r].to(work).view(*value.shape[:2], 1, 1, 1)
+            if bool((alpha > 0).any()):
+                images = bank[params.source.to(bank.device)] if bank.shape[0] else value
+                value = (1 - alpha) * value + alpha * images
+        region = (inside & has_ref).unsqueeze(1)  # a first frame is copied whole
+        out = torch.where(region, value, out)
     if cur.dtype == torch.uint8:
-        blurred = torch.floor(blurred + 0.5).clamp_(0, 255).to(torch.uint8)
+        out = torch.floor(out + 0.5).clamp_(0, 255).to(torch.uint8)
     else:
-        blurred = blurred.to(cur.dtype)
-    use_blur = moved if blur_moving else ~moved
-    use_blur &= has_ref.to(cur.device).view(-1, 1, 1, 1)  # a first frame is copied whole
-    out = torch.where(use_blur.unsqueeze(1), blurred, cur.unsqueeze(1))
+        out = out.to(cur.dtype)
     return out, (moved if want_mask else None)
+
+
+class Plan(NamedTuple):
+    """What each region gets: ``blur`` and ``pointwise`` (jitter or overlay) per region
+    ``(moving, static)``, and the call's random factors."""
+
+    blur: tuple[bool, bool]
+    pointwise: tuple[bool, bool]
+    parameters: Parameters
+
+
+def identity_parameters(frames: torch.Tensor, copies: int) -> Parameters:
+    """No jitter, no overlay: what a blur-only plan passes the kernel."""
+    n, c = frames.shape[:2]
+    return Parameters(
+        torch.ones(n, copies, 2, c),
+        torch.zeros(n, copies, 2, c),
+        torch.zeros(n, copies, 2),
+        torch.zeros(n, copies, dtype=torch.int64),
+        frames[:0].contiguous(),
+    )
+
+
+def blur_plan(frames: torch.Tensor, copies: int, blur_moving: bool) -> Plan:
+    """The paper's augmentation: one region blurred, nothing else."""
+    return Plan((blur_moving, not blur_moving), (False, False), identity_parameters(frames, copies))
 
 
 def augment_frames(
@@ -256,11 +339,11 @@ def augment_frames(
     sigmas: Sequence[float],
     kernel_sizes: Sequence[int],
     threshold: float,
-    blur_moving: bool,
+    plan: Plan,
     want_mask: bool,
     backend: str = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Motion-masked blur of flattened frames.
+    """Motion-masked perturbation of flattened frames.
 
     Args:
         cur: frames ``[N, C, H, W]`` (uint8 or floating point).
@@ -270,8 +353,8 @@ def augment_frames(
         sigmas: blur standard deviations, one output copy each.
         kernel_sizes: odd kernel size per sigma.
         threshold: a pixel moved where any channel differs by more than this.
-        blur_moving: blur where the mask is 1 (the paper's equation) if True,
-            the complement otherwise.
+        plan: what each region gets (:func:`blur_plan` for the paper's blur of one
+            region), with the random factors of :func:`draw_parameters`.
         want_mask: also return the boolean mask ``[N, 1, H, W]``.
         backend: ``"numba"``, ``"torch"`` or ``"auto"`` (Numba on CPU when installed).
 
@@ -288,6 +371,9 @@ def augment_frames(
         native = cur.dtype in (torch.uint8, torch.float32)
         work_cur = cur if native else cur.float()
         work_ref = ref if native else ref.float()
+        if not native:
+            float_bank = plan.parameters._replace(bank=plan.parameters.bank.float())
+            plan = plan._replace(parameters=float_bank)
         out, mask = _augment_numba(
             work_cur.contiguous(),
             work_ref.contiguous(),
@@ -295,7 +381,7 @@ def augment_frames(
             sigmas,
             kernel_sizes,
             threshold,
-            blur_moving,
+            plan,
             want_mask,
         )
         return (out if native else out.to(cur.dtype)), mask
@@ -307,7 +393,7 @@ def augment_frames(
             sigmas,
             kernel_sizes,
             threshold,
-            blur_moving,
+            plan,
             want_mask,
         )
     raise ValueError(f"Unknown backend {backend!r}; expected one of {BACKENDS}.")

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Literal
 
 import torch
@@ -12,10 +12,25 @@ from tensordict.utils import NestedKey
 from torchrl.data import Binary, Composite, TensorSpec
 from torchrl.envs.transforms import Transform
 
-from torchrl_pref.transforms._motion_kernels import BACKENDS, augment_frames, default_kernel_size
+from torchrl_pref.transforms._motion_kernels import (
+    BACKENDS,
+    Plan,
+    augment_frames,
+    blur_plan,
+    default_kernel_size,
+)
+from torchrl_pref.transforms.perturbations import (
+    REGIONS,
+    GaussianBlur,
+    Perturbation,
+    blurs,
+    check_perturbations,
+    describe,
+    draw_parameters,
+    needs_pointwise,
+)
 
 Region = Literal["moving", "static"]
-REGIONS = ("moving", "static")
 
 DEFAULT_SIGMAS = (1.0, 2.0)
 
@@ -35,6 +50,15 @@ class MotionMaskAugment(Transform):
     default). The first frame of an episode has no predecessor: its mask is empty
     and it is copied unchanged, for either region (the paper's ``tau_g`` keeps
     ``s_0``).
+
+    Beyond the paper, ``perturbations`` gives each region its own sequence of
+    :class:`~torchrl_pref.transforms.perturbations.GaussianBlur`,
+    :class:`~torchrl_pref.transforms.perturbations.ColourJitter` and
+    :class:`~torchrl_pref.transforms.perturbations.RandomOverlay` (applied in that
+    order, on the same fused kernel): a blur keeps colour and low frequencies, a
+    jitter or an overlay of the static pixels removes what a blur leaves. The
+    motion mask stays the paper's. Jitter and overlay draw from torch's global RNG,
+    per frame and copy.
 
     The transform works on three layouts:
 
@@ -68,7 +92,11 @@ class MotionMaskAugment(Transform):
         threshold: a pixel moved where any channel differs by more than this,
             in the image's own units (uint8 levels or float units). Defaults to
             0, the paper's exact inequality.
-        region: ``"moving"`` or ``"static"``, see above.
+        region: ``"moving"`` (the default) or ``"static"``: the region the paper's
+            blur acts on. Shorthand for ``perturbations={region: [GaussianBlur()]}``.
+        perturbations: ``{"moving" | "static": [perturbation, ...]}``, what each
+            region gets, instead of ``region`` (e.g. ``{"static": [GaussianBlur(),
+            ColourJitter()]}``). A region left out is copied.
         kernel_size: odd kernel size, one for all sigmas or one per sigma.
             Defaults to ``2 * ceil(3 * sigma) + 1``.
         time_dim: the batch dimension that is time in the segment layout, or
@@ -97,6 +125,15 @@ class MotionMaskAugment(Transform):
         (True, False)
         >>> bool((segment["pixels_aug"][:, 0] == frames[:, 0, None]).all())
         True
+
+        The static pixels jittered and overlaid with other frames of the batch:
+
+        >>> from torchrl_pref.transforms.perturbations import ColourJitter, RandomOverlay
+        >>> aug = MotionMaskAugment(
+        ...     perturbations={"static": [ColourJitter(), RandomOverlay(alpha=0.5)]})
+        >>> out = aug(TensorDict(pixels=frames, batch_size=[4, 10]))["pixels_aug"]
+        >>> bool((out[:, 1:, :, :, :5, :5] != frames[:, 1:, None, :, :5, :5]).any())
+        True
     """
 
     def __init__(
@@ -106,7 +143,8 @@ class MotionMaskAugment(Transform):
         out_keys: Sequence[NestedKey] | None = None,
         mask_key: NestedKey | None = None,
         threshold: float = 0.0,
-        region: Region = "moving",
+        region: Region | None = None,
+        perturbations: Mapping[Region, Sequence[Perturbation]] | None = None,
         kernel_size: int | Sequence[int] | None = None,
         time_dim: int | None = -1,
         init_key: NestedKey = "is_init",
@@ -141,8 +179,20 @@ class MotionMaskAugment(Transform):
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.sigmas = _check_sigmas(sigmas)
         self.kernel_sizes = _check_kernel_sizes(kernel_size, self.sigmas)
-        if region not in REGIONS:
-            raise ValueError(f"Unknown region={region!r}; expected one of {REGIONS}.")
+        if region is not None and perturbations is not None:
+            raise ValueError(
+                f"region={region!r} and perturbations={perturbations!r}: give one (region is "
+                "shorthand for perturbations={region: [GaussianBlur()]})."
+            )
+        if perturbations is None:
+            region = "moving" if region is None else region
+            if region not in REGIONS:
+                raise ValueError(f"Unknown region={region!r}; expected one of {REGIONS}.")
+            perturbations = {region: (GaussianBlur(),)}
+        self.perturbations = check_perturbations(perturbations)
+        self._blur_only = (
+            not any(needs_pointwise(self.perturbations)) and sum(blurs(self.perturbations)) == 1
+        )
         if not (
             isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold >= 0
         ):
@@ -151,7 +201,7 @@ class MotionMaskAugment(Transform):
             raise ValueError(f"Unknown backend={backend!r}; expected one of {BACKENDS}.")
         if time_dim is not None and not isinstance(time_dim, int):
             raise TypeError(f"time_dim must be an int or None, got {time_dim!r}.")
-        self.region = region
+        self.region = region  # None: perturbations says what each region gets
         self.threshold = float(threshold)
         self.time_dim = time_dim
         self.mask_key = None if mask_key is None else unravel_key(mask_key)
@@ -183,10 +233,17 @@ class MotionMaskAugment(Transform):
             self.sigmas,
             self.kernel_sizes,
             self.threshold,
-            blur_moving=self.region == "moving",
+            self._plan(cur),
             want_mask=self.mask_key is not None,
             backend=self.backend,
         )
+
+    def _plan(self, frames: torch.Tensor) -> Plan:
+        copies = self.num_copies
+        if self._blur_only:
+            return blur_plan(frames, copies, blur_moving=blurs(self.perturbations)[0])
+        parameters = draw_parameters(self.perturbations, frames, copies)
+        return Plan(blurs(self.perturbations), needs_pointwise(self.perturbations), parameters)
 
     def _augment_pair(
         self, key: NestedKey, current: torch.Tensor, previous: torch.Tensor | None
@@ -395,7 +452,8 @@ class MotionMaskAugment(Transform):
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(sigmas={self.sigmas}, kernel_sizes={self.kernel_sizes}, "
-            f"region={self.region!r}, threshold={self.threshold}, in_keys={self.in_keys}, "
+            f"perturbations=({describe(self.perturbations)}), threshold={self.threshold}, "
+            f"in_keys={self.in_keys}, "
             f"out_keys={self.out_keys}, mask_key={self.mask_key}, time_dim={self.time_dim})"
         )
 
