@@ -116,6 +116,7 @@ def test_seeded_trainers_repeat_themselves():
         ({"max_epochs": 0}, "max_epochs"),
         ({"stop_accuracy": 0.0}, "stop_accuracy"),
         ({"sampling": "shuffle"}, "sampling"),
+        ({"stop_on": "loss"}, "stop_on"),
     ],
 )
 def test_bad_options(kwargs, match):
@@ -127,3 +128,33 @@ def test_no_pairs_is_an_error():
     trainer = make_trainer(small_ensemble())
     with pytest.raises(ValueError, match="no labelled pairs"):
         trainer.train(brightness_pairs(0))
+
+
+def test_stop_on_augmented_reads_the_augmented_pairs_too():
+    """A static cue the augmentation erases: the B-Pref rule stops once the original
+    pairs are right, ``stop_on="augmented"`` trains on until the copies are right too."""
+    from torchrl_pref import MotionMaskAugment
+    from torchrl_pref.transforms.perturbations import RandomOverlay
+
+    pairs = brightness_pairs(64)
+    noise = torch.randint(0, 256, (8, 1, 16, 16), generator=torch.Generator().manual_seed(0))
+    overlay = RandomOverlay(alpha=1.0, textures=noise.to(torch.uint8))
+    epochs = {}
+    for rule in ("original", "augmented"):
+        ensemble = small_ensemble()
+        augment = MotionMaskAugment(sigmas=(1.0,), perturbations={"static": [overlay]})
+        trainer = RewardTrainer(
+            PreferenceLoss(ensemble, augment=augment),
+            torch.optim.Adam(ensemble.parameters(), lr=3e-3),
+            batch_pairs=16,
+            max_epochs=30,
+            seed=0,
+            stop_on=rule,
+        )
+        torch.manual_seed(0)
+        metrics = trainer.train(pairs)
+        epochs[rule] = metrics["reward/epochs"]
+        assert 0.0 <= metrics["reward/accuracy_aug"] <= 1.0
+        if rule == "augmented" and epochs[rule] < 30:
+            assert min(metrics["reward/accuracy"], metrics["reward/accuracy_aug"]) > 0.97
+    assert epochs["original"] < epochs["augmented"]

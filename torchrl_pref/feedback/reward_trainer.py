@@ -13,6 +13,7 @@ from torchrl_pref.objectives.preference import PreferenceLoss
 
 Sampling = Literal["permutation", "bootstrap"]
 SAMPLINGS = ("permutation", "bootstrap")
+STOP_RULES = ("original", "augmented")
 
 
 class PairSource(Protocol):
@@ -39,6 +40,14 @@ class RewardTrainer:
       mean, on the pairs with a decided label) exceeds ``stop_accuracy``, or after
       ``max_epochs``.
 
+    Where we depart from B-Pref: ties (label 0.5) are left out of that accuracy, as
+    they have no right side (B-Pref's counts a tie as label 0, which caps the accuracy
+    below 1 when ties are common, so its 0.97 rule may never fire). And
+    ``stop_on="augmented"`` lets the augmentation act: with a cue that makes the
+    original pairs separable in an epoch or two, the B-Pref rule stops before L_I or
+    the augmented pairs moved anything; this rule also asks the augmented pairs'
+    accuracy to exceed ``stop_accuracy``. ``stop_accuracy=None`` runs ``max_epochs``.
+
     Args:
         loss: the :class:`PreferenceLoss` (its reward model must be an ensemble whose
             members' rewards come last, as :class:`~torchrl_pref.RewardModel` gives).
@@ -47,6 +56,9 @@ class RewardTrainer:
         max_epochs: the cap (B-Pref's ``reward_update``: 50, 10 for sweep-into).
         stop_accuracy: stop once the epoch's training accuracy exceeds it (B-Pref:
             0.97); ``None`` or above 1 always runs ``max_epochs``.
+        stop_on: ``"original"`` (B-Pref: the labelled pairs' accuracy) or
+            ``"augmented"`` (that and the augmented pairs' accuracy, the lower of the
+            two; the same as ``"original"`` without augmentation).
         sampling: ``"permutation"`` (B-Pref) or ``"bootstrap"``.
         seed: seed of the trainer's own generator (the members' orders).
         device: where batches are sent (default: the reward model's device).
@@ -78,6 +90,7 @@ class RewardTrainer:
         sampling: Sampling = "permutation",
         seed: int | None = None,
         device: str | torch.device | None = None,
+        stop_on: str = "original",
     ) -> None:
         if batch_pairs < 1:
             raise ValueError(f"batch_pairs must be >= 1, got {batch_pairs}.")
@@ -85,6 +98,8 @@ class RewardTrainer:
             raise ValueError(f"max_epochs must be >= 1, got {max_epochs}.")
         if stop_accuracy is not None and not stop_accuracy > 0:
             raise ValueError(f"stop_accuracy must be > 0 or None, got {stop_accuracy}.")
+        if stop_on not in STOP_RULES:
+            raise ValueError(f"Unknown stop_on={stop_on!r}; expected one of {STOP_RULES}.")
         if sampling not in SAMPLINGS:
             raise ValueError(f"Unknown sampling={sampling!r}; expected one of {SAMPLINGS}.")
         members = getattr(loss.reward_model, "num_members", None)
@@ -92,7 +107,7 @@ class RewardTrainer:
             raise TypeError("the loss's reward model must say its num_members (a RewardModel).")
         self.loss, self.optimizer = loss, optimizer
         self.batch_pairs, self.max_epochs = batch_pairs, max_epochs
-        self.stop_accuracy, self.sampling = stop_accuracy, sampling
+        self.stop_accuracy, self.sampling, self.stop_on = stop_accuracy, sampling, stop_on
         self.num_members = members
         self.device = device
         self.generator = torch.Generator()
@@ -119,6 +134,7 @@ class RewardTrainer:
         device = self._device()
         correct = torch.zeros(self.num_members)
         decided = torch.zeros(self.num_members)
+        correct_aug = torch.zeros(self.num_members)
         loss_ce = loss_inv = 0.0
         steps = math.ceil(n / self.batch_pairs)
         for step in range(steps):
@@ -130,10 +146,27 @@ class RewardTrainer:
             self.optimizer.step()
             correct += out["correct_member"].cpu()
             decided += out["decided_member"].cpu()
+            if "accuracy_aug_member" in out:
+                correct_aug += (out["accuracy_aug_member"] * out["decided_member"]).cpu()
             loss_ce += out["loss_ce"].item() / steps
             loss_inv += out["loss_inv"].item() / steps
         accuracy = (correct / decided.clamp_min(1)).mean().item() if decided.sum() else math.nan
-        return {"reward/accuracy": accuracy, "reward/loss_ce": loss_ce, "reward/loss_inv": loss_inv}
+        metrics = {
+            "reward/accuracy": accuracy,
+            "reward/loss_ce": loss_ce,
+            "reward/loss_inv": loss_inv,
+        }
+        if self.loss.augment is not None:
+            aug = (correct_aug / decided.clamp_min(1)).mean().item() if decided.sum() else math.nan
+            metrics["reward/accuracy_aug"] = aug
+        return metrics
+
+    def _stop_accuracy_of(self, metrics: dict[str, float]) -> float:
+        """The accuracy the stop rule reads (``stop_on``)."""
+        accuracy = metrics["reward/accuracy"]
+        if self.stop_on == "augmented" and "reward/accuracy_aug" in metrics:
+            accuracy = min(accuracy, metrics["reward/accuracy_aug"])
+        return accuracy
 
     def train(self, pairs: PairSource) -> dict[str, float]:
         """Epochs until the stop rule; metrics of the last epoch, the epochs run and seconds."""
@@ -145,7 +178,7 @@ class RewardTrainer:
         epochs = 0
         for epochs in range(1, self.max_epochs + 1):  # noqa: B007  (read after the loop)
             metrics = self.epoch(pairs)
-            accuracy = metrics["reward/accuracy"]
+            accuracy = self._stop_accuracy_of(metrics)
             if self.stop_accuracy is not None and accuracy > self.stop_accuracy:
                 break
         self.loss.reward_model.eval()
