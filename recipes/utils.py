@@ -216,36 +216,63 @@ def reset_critic(cfg: DictConfig, env, loss: SACLoss, optimizer: torch.optim.Opt
 # ------------------------------------------------------------------------ collection
 
 
+class SeededCollector:
+    """Seed steps with held random actions, then the policy: two TorchRL collectors in turn.
+
+    TorchRL's ``init_random_frames`` draws independent uniform actions; PEBBLE's seed
+    steps are those with ``collector.random_action_repeat=1``. Held actions
+    (``HeldRandomPolicy``) explore far more in MountainCar.
+    """
+
+    def __init__(self, cfg: DictConfig, env, policy, total_frames: int, random_frames: int):
+        repeat = cfg.collector.random_action_repeat
+        random_frames = min(random_frames, total_frames)
+        self._phases = [
+            (HeldRandomPolicy(env.action_spec_unbatched, repeat=repeat), random_frames),
+            (policy, total_frames - random_frames),
+        ]
+        self._cfg, self._env = cfg, env
+        self._current: Collector | None = None
+
+    def __iter__(self):
+        for policy, frames in self._phases:
+            if frames <= 0:
+                continue
+            # Unbounded, stopped here: a collector that reaches its total_frames closes the
+            # env, and a closed ParallelEnv restarts its workers (fresh envs, first seeds).
+            self._current = Collector(
+                self._env,
+                policy,
+                frames_per_batch=self._cfg.collector.frames_per_batch,
+                total_frames=-1,
+            )
+            collected = 0
+            for batch in self._current:
+                yield batch
+                collected += batch.numel()
+                if collected >= frames:
+                    break
+            self._current.shutdown(close_env=False)  # the next phase steps the same env
+            self._current = None
+
+    def shutdown(self) -> None:
+        if self._current is not None:
+            self._current.shutdown(close_env=False)  # the recipe closes its envs itself
+
+
 def make_collector(
     cfg: DictConfig, env, policy, total_frames: int | None = None, random_frames: int | None = None
-) -> Collector | RayCollector:
+) -> SeededCollector | RayCollector:
     """The collector; a resumed run passes the frames and random frames still to go.
 
-    Both backends take the seed steps the same way, inside the policy
-    (:class:`~torchrl_pref.modules.exploration.SeedStepsThenPolicy` around
-    ``HeldRandomPolicy``): TorchRL's ``init_random_frames`` draws independent uniform
-    actions, PEBBLE's seed steps are ``collector.random_action_repeat=1``, and held
-    actions explore far more in MountainCar. ``collector.backend=local`` steps ``env``
-    here with one TorchRL ``Collector``; ``collector.backend=ray`` runs
-    :func:`make_ray_collector`'s remote collectors.
+    ``collector.backend=local`` steps ``env`` here (:class:`SeededCollector`);
+    ``collector.backend=ray`` runs :func:`make_ray_collector`'s remote collectors.
     """
     total = cfg.collector.total_frames if total_frames is None else total_frames
     seed_frames = cfg.collector.init_random_frames if random_frames is None else random_frames
     if cfg.collector.backend == "ray":
         return make_ray_collector(cfg, env, policy, total, seed_frames)
-    envs = cfg.collector.num_workers
-    return Collector(
-        env,
-        seeded_policy(cfg, env, policy, seed_steps=-(-min(seed_frames, total) // envs)),
-        frames_per_batch=cfg.collector.frames_per_batch,
-        total_frames=total,
-    )
-
-
-def seeded_policy(cfg: DictConfig, env, policy, seed_steps: int) -> SeedStepsThenPolicy:
-    """``seed_steps`` steps (of all envs at once) of held random actions, then ``policy``."""
-    seed = HeldRandomPolicy(env.action_spec_unbatched, repeat=cfg.collector.random_action_repeat)
-    return SeedStepsThenPolicy(seed, policy, seed_steps=seed_steps)
+    return SeededCollector(cfg, env, policy, total_frames=total, random_frames=seed_frames)
 
 
 def make_ray_collector(
@@ -268,7 +295,10 @@ def make_ray_collector(
     from torchrl.collectors.distributed import RayCollector
 
     workers = cfg.collector.num_workers
-    seeded = seeded_policy(cfg, env, policy, seed_steps=-(-random_frames // workers))
+    seed_policy = HeldRandomPolicy(
+        env.action_spec_unbatched, repeat=cfg.collector.random_action_repeat
+    )
+    seeded = SeedStepsThenPolicy(seed_policy, policy, seed_steps=-(-random_frames // workers))
     # Each env steps in a process of its own (a one-env ParallelEnv inside the worker): Ray
     # runs a collector's calls on a worker thread, and MuJoCo's EGL contexts only render on
     # the thread that made them.

@@ -23,11 +23,11 @@ collector:
   random_action_repeat: 20
 replay_buffer:
   size: 30000
-  batch_size: 256            # with utd 0.25: the same samples per frame as 128 at 0.5, half the updates
+  batch_size: 128
 policy:
   hidden: [128, 128]
 optim:
-  utd_ratio: 0.25           # an update's cost is mostly fixed overhead (128 or 256 rows: ~15 ms)
+  utd_ratio: 0.5
   critic_reset: false        # PEBBLE's reset wiped the swinging policy in a prototype here
 pebble:
   unsupervised_frames: 2000
@@ -46,7 +46,7 @@ reward:
 teacher:
   preset: goal               # sees the flag, not the fuel (teacher.preset=oracle: B-Pref's)
 eval:
-  interval: 5000
+  interval: 2000
   episodes: 2
   final_episodes: 10
 logger:
