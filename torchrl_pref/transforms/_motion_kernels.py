@@ -111,6 +111,8 @@ def _numba_kernel():
         n_sigmas = weights.shape[0]
         rmax = radii.max()
         write_mask = mask_out.shape[0] > 0
+        b0, b1, p0, p1 = blur[0], blur[1], pointwise[0], pointwise[1]
+        any_pointwise = p0 or p1
         for n in numba.prange(n_frames):
             mask = np.zeros((height, width), np.bool_)
             j = ref_idx[n]
@@ -131,10 +133,12 @@ def _numba_kernel():
             touch_row = np.zeros(height, np.bool_)
             for h in range(height if j >= 0 else 0):
                 for w in range(width):
-                    r = 0 if mask[h, w] else 1
-                    if blur[r]:
+                    moved = mask[h, w]
+                    if b0 if moved else b1:
                         blur_row[h] = True
-                    if blur[r] or pointwise[r]:
+                        touch_row[h] = True
+                        break
+                    if p0 if moved else p1:
                         touch_row[h] = True
             plane = np.empty((height, width), np.float32)
             padded = np.empty(width + 2 * rmax, np.float32)
@@ -176,11 +180,20 @@ def _numba_kernel():
                                 wt = weights[k, first + i]
                                 for w in range(width):
                                     acc[w] += wt * padded[w + i]
+                        if not any_pointwise:  # the paper's blur: the lean compose
+                            for w in range(width):
+                                v = acc[w] if (b0 if mask[h, w] else b1) else plane[h, w]
+                                if round_to_uint8:
+                                    v = min(
+                                        max(v + np.float32(0.5), np.float32(0.0)),
+                                        np.float32(255.0),
+                                    )
+                                out[n, k, c, h, w] = v
+                            continue
                         for w in range(width):
                             moved = mask[h, w]
-                            region = 0 if moved else 1
-                            v = acc[w] if blur[region] else plane[h, w]
-                            if pointwise[region]:
+                            v = acc[w] if (b0 if moved else b1) else plane[h, w]
+                            if p0 if moved else p1:
                                 v = v * (g0 if moved else g1) + (o0 if moved else o1)
                                 a = a0 if moved else a1
                                 if a > 0:
