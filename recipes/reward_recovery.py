@@ -68,16 +68,24 @@ from torchrl_pref.modules.exploration import HeldRandomPolicy
 from torchrl_pref.studies import EpisodeCache, episode_record
 from torchrl_pref.studies.aggregate import iqm_interval, labels_to_reach
 from torchrl_pref.studies.behaviours import EnergyPolicy, LinearPolicy, MetaWorldScriptedPolicy
-from torchrl_pref.studies.textures import cue_textures, textures, with_backgrounds
+from torchrl_pref.studies.distractor import VIEWS, cued_pairs, heldout_views
+from torchrl_pref.studies.textures import cue_families
+from torchrl_pref.transforms.perturbations import ColourJitter, GaussianBlur, RandomOverlay
 
-#: variant -> (region or None for no augmentation, sigmas or None for cfg.sigmas, gradient
-#: of L_I through R(tau)); the last two are ablations of choices the paper leaves open.
+#: variant -> (MotionMaskAugment's perturbations or None for no augmentation, sigmas or
+#: None for cfg.sigmas, gradient of L_I through R(tau)). ``moving`` is the paper's
+#: equation, ``static`` its prose; the ``static_*`` perturbations go beyond the paper
+#: (a blur keeps colour and low frequencies); the last two are ablations of choices the
+#: paper leaves open.
 VARIANTS = {
     "none": (None, None, True),
-    "moving": ("moving", None, True),
-    "static": ("static", None, True),
-    "moving_sigma3": ("moving", (3.0,), True),
-    "moving_detached": ("moving", None, False),
+    "moving": ({"moving": [GaussianBlur()]}, None, True),
+    "static": ({"static": [GaussianBlur()]}, None, True),
+    "static_jitter": ({"static": [ColourJitter()]}, None, True),
+    "static_blur_jitter": ({"static": [GaussianBlur(), ColourJitter()]}, None, True),
+    "static_overlay": ({"static": [RandomOverlay(alpha=0.5)]}, None, True),
+    "moving_sigma3": ({"moving": [GaussianBlur()]}, (3.0,), True),
+    "moving_detached": ({"moving": [GaussianBlur()]}, None, False),
 }
 PERTURBATIONS = ("noise", "shift", "distractor")
 
@@ -176,8 +184,21 @@ def make_store(episodes: list[TensorDict]) -> TrajectoryStore:
 # ---------------------------------------------------------------------- training
 
 
-def train(cfg: DictConfig, variant: str, pairs: TensorDict, frame_shape, action_dim, seed: int):
-    """The package's reward training: RewardTrainer, B-Pref's per-member orders and stop rule."""
+def train(
+    cfg: DictConfig,
+    variant: str,
+    pairs: TensorDict,
+    frame_shape,
+    action_dim,
+    seed: int,
+    lambda_inv: float | None = None,
+    rule: dict | None = None,
+):
+    """The package's reward training: RewardTrainer, B-Pref's per-member orders and stop rule.
+
+    ``rule`` (``max_epochs``, ``stop_accuracy``, ``stop_on``) replaces B-Pref's rule of
+    ``cfg.epochs`` / ``cfg.stop_accuracy`` (the distractor test's own rule).
+    """
     torch.manual_seed(seed)
     ensemble = RewardEnsemble(
         frame_shape, action_dim=action_dim, num_members=cfg.members, precision=cfg.precision
@@ -185,21 +206,24 @@ def train(cfg: DictConfig, variant: str, pairs: TensorDict, frame_shape, action_
     ensemble = ensemble.to(cfg.device)
     if variant not in VARIANTS:
         raise ValueError(f"Unknown variant {variant!r}; expected one of {list(VARIANTS)}.")
-    region, sigmas, through = VARIANTS[variant]
+    perturbations, sigmas, through = VARIANTS[variant]
     augment = None
-    if region is not None:
-        augment = MotionMaskAugment(sigmas=tuple(sigmas or cfg.sigmas), region=region)
+    if perturbations is not None:
+        augment = MotionMaskAugment(sigmas=tuple(sigmas or cfg.sigmas), perturbations=perturbations)
     loss = PreferenceLoss(
-        ensemble, augment=augment, lambda_inv=cfg.lambda_inv, inv_grad_through_original=through
+        ensemble,
+        augment=augment,
+        lambda_inv=cfg.lambda_inv if lambda_inv is None else lambda_inv,
+        inv_grad_through_original=through,
     )
+    rule = rule or {"max_epochs": cfg.epochs, "stop_accuracy": cfg.stop_accuracy}
     trainer = RewardTrainer(
         loss,
         torch.optim.Adam(ensemble.parameters(), lr=cfg.lr),
         batch_pairs=cfg.batch_pairs,
-        max_epochs=cfg.epochs,
-        stop_accuracy=cfg.stop_accuracy,
         seed=seed,
         device=cfg.device,
+        **rule,
     )
     metrics = trainer.train(pairs)
     return ensemble.eval(), int(metrics["reward/epochs"])
@@ -336,6 +360,13 @@ TABLE_METRICS = {
 }
 
 
+def interval_cell(entry: dict, metric: str) -> str:
+    """``IQM [low, high]`` of ``metric`` in an aggregate entry."""
+    if math.isnan(entry[metric]):
+        return "n/a"
+    return f"{entry[metric]:.3f} [{entry[f'{metric}_low']:.3f}, {entry[f'{metric}_high']:.3f}]"
+
+
 def write_tables(
     rows: list[dict], summary: list[dict], out_dir: Path, distractor_path: Path, domain: str
 ) -> None:
@@ -345,11 +376,7 @@ def write_tables(
     labels to reach the baseline (``out_dir/labels_to_baseline.csv``), and the distractor
     test (``distractor_path``, if it ran) aggregated like the first table."""
 
-    def cell(entry: dict, metric: str) -> str:
-        if math.isnan(entry[metric]):
-            return "n/a"
-        return f"{entry[metric]:.3f} [{entry[f'{metric}_low']:.3f}, {entry[f'{metric}_high']:.3f}]"
-
+    cell = interval_cell
     metrics = [m for m in TABLE_METRICS if not all(math.isnan(e[m]) for e in summary)]
     lines = [f"**{domain}: every cell** (IQM over seeds [95% stratified bootstrap interval])", ""]
     lines.append(
@@ -406,33 +433,45 @@ def write_tables(
                 f"{r['labels']:g} [{r['labels_low']:g}, {r['labels_high']:g}] |"
             )
     if distractor_path.exists():
-        cued = read_results(distractor_path)
-        views = [
-            "accuracy_clean",
-            "accuracy_consistent",
-            "accuracy_neutral",
-            "accuracy_inverted",
-            "drop",
-        ]
-        lines += [
-            "",
-            f"**{domain}: the distractor test** (trained with the cue; held-out pairs "
-            "clean, cue kept, cue absent, cue inverted; drop = absent - inverted)",
-            "",
-        ]
-        lines += [
-            "| variant | labels | seeds | clean | cue kept | cue absent | cue inverted | drop |",
-            "|---|---|---|---|---|---|---|---|",
-        ]
-        for budget in sorted({r["budget"] for r in cued}):
-            for variant in VARIANTS:
-                group = [r for r in cued if (r["variant"], r["budget"]) == (variant, budget)]
-                if not group:
-                    continue
-                entry = iqm_entries(group, views)
-                values = " | ".join(cell(entry, v) for v in views)
-                lines.append(f"| {variant} | {budget} | {len(group)} | {values} |")
+        lines += ["", *distractor_table(read_results(distractor_path), domain)]
     (out_dir / "tables.md").write_text("\n".join(lines) + "\n")
+
+
+DISTRACTOR_VIEWS = [f"accuracy_{v}" for v in VIEWS] + ["drop"]
+
+
+def distractor_table(cued: list[dict], domain: str) -> list[str]:
+    """The distractor test's markdown table: one row per cue, strength, budget, variant and
+    lambda_I (IQM over seeds [95% interval]), with the training rule under it."""
+    lines = [
+        f"**{domain}: the distractor test** (trained with the cue; held-out pairs clean, "
+        "cue kept, cue absent, cue inverted; drop = absent - inverted; IQM over seeds "
+        "[95% stratified bootstrap interval])",
+        "",
+        "| cue | on pairs | labels | variant | lambda_I | seeds | epochs | clean | cue kept "
+        "| cue absent | cue inverted | drop |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+
+    def key(r: dict) -> tuple:
+        return (
+            r.get("cue", "colour"), float(r.get("strength", 1.0)), int(r["budget"]),
+            list(VARIANTS).index(r["variant"]), float(r.get("lambda_inv", 0.6)),
+        )  # fmt: skip
+
+    for group_key in sorted({key(r) for r in cued}):
+        group = [r for r in cued if key(r) == group_key]
+        cue, strength, budget, variant, lam = group_key
+        entry = iqm_entries(group, DISTRACTOR_VIEWS)
+        values = " | ".join(interval_cell(entry, v) for v in DISTRACTOR_VIEWS)
+        epochs = sorted(int(r["epochs"]) for r in group)
+        lines.append(
+            f"| {cue} | {strength:.0%} | {budget} | {list(VARIANTS)[variant]} | "
+            f"{lam:g} | {len(group)} | {epochs[0]}-{epochs[-1]} | {values} |"
+        )
+    rules = sorted({r.get("training_rule", "B-Pref's rule, at most 4 epochs") for r in cued})
+    lines += ["", f"Training: {'; '.join(rules)}."]
+    return lines
 
 
 def plot(summary: list[dict], out_dir: Path, domain: str) -> None:
@@ -520,69 +559,109 @@ def recovery(cfg: DictConfig, data: tuple, heldout_pairs, results: Path) -> list
     return rows
 
 
-def distractor(cfg: DictConfig, data: tuple, path: Path) -> list[dict]:
-    """The distractor test: a background cue that gives the label away in training.
+def distractor_rule(cfg: DictConfig) -> dict:
+    """The distractor test's training rule (``RewardTrainer``'s arguments)."""
+    d = cfg.distractor
+    return {"max_epochs": d.epochs, "stop_accuracy": d.stop_accuracy, "stop_on": d.stop_on}
 
-    Every training segment shows a texture behind the agent (``torchrl_pref.backgrounds``:
-    the scenery of MuJoCo's segmentation, MountainCar's white): a warm one behind the
-    preferred segment of each pair, a cool one behind the other (B-Pref's oracle labels).
-    Held-out pairs are scored as they are (``clean``), with the cue kept
-    (``consistent``), with neutral textures (``neutral``: the cue absent) and with the
-    cue inverted (``inverted``). ``drop = neutral - inverted``: how much the reward model
-    follows the background rather than the agent.
+
+def describe_rule(rule: dict) -> str:
+    """The rule as the CSV's ``training_rule`` column says it."""
+    if rule["stop_accuracy"] is None:
+        return f"fixed {rule['max_epochs']} epochs"
+    return (
+        f"stop past {rule['stop_accuracy']} training accuracy on the "
+        f"{rule['stop_on']} pairs, at most {rule['max_epochs']} epochs"
+    )
+
+
+def distractor_cell(row: dict) -> tuple:
+    """What identifies one run of the distractor test."""
+    return (
+        row["cue"], float(row["strength"]), row["variant"], float(row["lambda_inv"]),
+        int(row["budget"]), int(row["seed"]), row["training_rule"], str(row["use_action"]),
+    )  # fmt: skip
+
+
+def distractor(cfg: DictConfig, data: tuple, path: Path) -> list[dict]:
+    """The distractor test (``torchrl_pref.studies.distractor``): a scenery cue that gives
+    the label away on ``strength`` of the training pairs.
+
+    Cues of two kinds (``distractor.cues``): ``colour``, warm vs cool smooth textures that
+    a blur keeps, and ``pattern``, two phases of a 1-pixel checkerboard of equal means
+    that a blur of the static pixels removes. The reward reads pixels only
+    (``distractor.use_action: false``: an action would let it tell behaviours apart
+    without looking), is trained by ``distractor.stop_on`` (``augmented``: until the
+    augmented pairs are right too, so the augmentation has acted) and scored in float32
+    on held-out pairs clean, with the cue kept, absent and inverted. ``drop = absent -
+    inverted``: how much the model follows the scenery rather than the agent. Each
+    augmented variant runs at every ``distractor.lambdas``.
     """
-    train_store, heldout_store, _, frame_shape, action_dim = data
+    train_store, heldout_store, _, frame_shape, _ = data
+    d = cfg.distractor
+    rule = distractor_rule(cfg)
+    training_rule = describe_rule(rule)
     rows = read_results(path) if path.exists() else []
-    done = {cell(row) for row in rows}
-    size, count = frame_shape[-1], cfg.distractor.textures
-    warm = textures(count, size, seed=1, tone="warm")
-    cool = textures(count, size, seed=2, tone="cool")
-    neutral = textures(count, size, seed=3)
+    done = {distractor_cell(row) for row in rows}
     pairs = heldout_store.sample_pairs(
         cfg.heldout_pairs, cfg.segment, torch.Generator().manual_seed(12345)
     )
     truth, _ = SimulatedTeacher.from_preset("oracle").label(pairs)
-    generator = torch.Generator().manual_seed(777)
-    mixed = neutral[torch.randint(count, (len(pairs), 2), generator=generator)]
-    views = {
-        "clean": pairs,
-        "consistent": with_backgrounds(pairs, cue_textures(truth, warm, cool, generator)),
-        "neutral": with_backgrounds(pairs, mixed),
-        "inverted": with_backgrounds(
-            pairs, cue_textures(truth, warm, cool, generator, inverted=True)
-        ),
-    }
-    for seed in range(cfg.seeds):
-        runs = [(b, v) for b in cfg.distractor.budgets for v in cfg.distractor.variants]
-        runs = [r for r in runs if ("oracle", r[1], r[0], seed) not in done]
-        if not runs:
-            continue
-        pool = train_store.sample_pairs(
-            max(cfg.distractor.budgets), cfg.segment, torch.Generator().manual_seed(2000 + seed)
-        )
-        labels, answered = SimulatedTeacher.from_preset("oracle", seed=seed).label(pool)
-        pool["label"] = labels
-        cue = cue_textures(labels, warm, cool, torch.Generator().manual_seed(seed))
-        pool = with_backgrounds(pool, cue)
-        for budget, variant in runs:
-            tic = time.perf_counter()
-            chosen = pool[:budget][answered[:budget]]
-            ensemble, epochs = train(cfg, variant, chosen, frame_shape, action_dim, seed)
-            accuracy = {
-                f"accuracy_{name}": reward_scores(ensemble, view)["accuracy"]
-                for name, view in views.items()
-            }
-            row = {"domain": cfg.domain, "teacher": "oracle", "variant": variant}
-            row.update(budget=budget, seed=seed, **accuracy)
-            row["drop"] = accuracy["accuracy_neutral"] - accuracy["accuracy_inverted"]
-            row.update(epochs=epochs, train_s=round(time.perf_counter() - tic, 1))
-            rows.append(row)
-            print(
-                f"distractor seed {seed} budget {budget:4d} {variant:6s}: "
-                + " ".join(f"{k.removeprefix('accuracy_')} {v:.3f}" for k, v in accuracy.items()),
-                flush=True,
-            )
-            write_results(path, rows)
+    action_dim = pairs["segments", "action"].shape[-1] if d.use_action else 0
+    reads = str(bool(d.use_action))
+    runs = [
+        (variant, lam)
+        for variant in d.variants
+        for lam in ([0.0] if variant == "none" else d.lambdas)
+    ]
+    for cue in d.cues:
+        families = cue_families(cue, d.textures, frame_shape[-1])
+        views = heldout_views(pairs, truth, families, torch.Generator().manual_seed(777))
+        for strength in d.strengths:
+            for seed in range(cfg.seeds):
+                todo = [
+                    (b, v, lam)
+                    for b in d.budgets
+                    for v, lam in runs
+                    if (cue, float(strength), v, float(lam), b, seed, training_rule, reads)
+                    not in done
+                ]
+                if not todo:
+                    continue
+                pool = train_store.sample_pairs(
+                    max(d.budgets), cfg.segment, torch.Generator().manual_seed(2000 + seed)
+                )
+                labels, answered = SimulatedTeacher.from_preset("oracle", seed=seed).label(pool)
+                pool["label"] = labels
+                pool = cued_pairs(pool, families, strength, torch.Generator().manual_seed(seed))
+                for budget, variant, lam in todo:
+                    tic = time.perf_counter()
+                    chosen = pool[:budget][answered[:budget]]
+                    ensemble, epochs = train(
+                        cfg, variant, chosen, frame_shape, action_dim, seed, lam, rule
+                    )
+                    accuracy = {
+                        f"accuracy_{name}": reward_scores(ensemble, views[name])["accuracy"]
+                        for name in VIEWS
+                    }
+                    row = {"domain": cfg.domain, "teacher": "oracle", "cue": cue}
+                    row.update(strength=float(strength), variant=variant, lambda_inv=float(lam))
+                    row.update(budget=budget, seed=seed, **accuracy)
+                    row["drop"] = accuracy["accuracy_neutral"] - accuracy["accuracy_inverted"]
+                    row.update(epochs=epochs, training_rule=training_rule)
+                    row.update(use_action=bool(d.use_action), scores="float32")
+                    row["train_s"] = round(time.perf_counter() - tic, 1)
+                    rows.append(row)
+                    print(
+                        f"distractor {cue} x{strength:g} seed {seed} budget {budget} "
+                        f"{variant} lambda {lam:g}: "
+                        + " ".join(
+                            f"{k.removeprefix('accuracy_')} {v:.3f}" for k, v in accuracy.items()
+                        )
+                        + f" ({epochs} epochs, {row['train_s']:.0f} s)",
+                        flush=True,
+                    )
+                    write_results(path, rows)
     return rows
 
 
@@ -702,6 +781,11 @@ def main(cfg: DictConfig) -> None:
     rows = recovery(cfg, data, heldout_pairs, results)
     if cfg.distractor.budgets:
         distractor(cfg, data, out_dir / "distractor.csv")
+    if not rows:  # budgets: []: the distractor test alone
+        cued = read_results(out_dir / "distractor.csv")
+        (out_dir / "tables.md").write_text("\n".join(distractor_table(cued, cfg.domain)) + "\n")
+        print(f"done in {time.perf_counter() - start:.0f} s: {out_dir / 'distractor.csv'}")
+        return
     summary = summarise(rows, out_dir)
     plot(summary, out_dir, cfg.domain)
     write_tables(rows, summary, out_dir, out_dir / "distractor.csv", cfg.domain)

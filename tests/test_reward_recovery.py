@@ -115,3 +115,38 @@ def test_background_perturbations_touch_only_static_pixels():
         out = perturb(pixels, mask, kind, generator)
         assert torch.equal(out[..., ~mask], pixels[..., ~mask]), kind  # the object is untouched
         assert not torch.equal(out, pixels), kind
+
+
+def test_distractor_test_alone_writes_its_rows_and_table(tmp_path):
+    """``budgets=[]``: the distractor test only, every cell a row with its training rule."""
+    extra = [
+        "budgets=[]", "ablations=[]", "seeds=1", "distractor.budgets=[12]",
+        "distractor.variants=[none,static_overlay]", "distractor.lambdas=[2]",
+        "distractor.cues=[pattern]", "distractor.strengths=[0.8]", "distractor.textures=2",
+        "distractor.epochs=2",
+    ]  # fmt: skip
+    run_study(tmp_path, *extra)
+    with open(tmp_path / "out" / "distractor.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["variant"], r["lambda_inv"]) for r in rows] == [
+        ("none", "0.0"),
+        ("static_overlay", "2.0"),
+    ]
+    for row in rows:
+        assert (row["cue"], row["strength"], row["use_action"], row["scores"]) == (
+            "pattern", "0.8", "False", "float32",
+        )  # fmt: skip
+        assert row["training_rule"] == (
+            "stop past 0.97 training accuracy on the augmented pairs, at most 2 epochs"
+        )
+        assert 1 <= int(row["epochs"]) <= 2
+        assert math.isclose(
+            float(row["drop"]),
+            float(row["accuracy_neutral"]) - float(row["accuracy_inverted"]),
+            abs_tol=1e-9,
+        )
+    table = (tmp_path / "out" / "tables.md").read_text()
+    assert "| pattern | 80% | 12 | static_overlay | 2 | 1 | " in table
+    assert not (tmp_path / "out" / "results.csv").exists()
+    again = run_study(tmp_path, *extra)  # finished cells are not redone
+    assert "distractor pattern" not in again

@@ -36,10 +36,17 @@ sigmas: [1.0, 2.0]
 lambda_inv: 0.6
 device: cpu
 threads: null             # torch threads (null: torch's default; 1 per study when two run side by side)
-distractor:                # the background-cue test (distractor.csv); budgets: [] skips it
+distractor:                # the scenery-cue test (distractor.csv); budgets: [] skips it
   budgets: []
   variants: [none, moving, static]
-  textures: 16             # per family: warm (behind the preferred segment), cool, neutral
+  lambdas: [0.6]           # lambda_I of each augmented variant (none: 0)
+  cues: [colour]           # colour (warm vs cool: blur keeps it) | pattern (checkerboard phases: blur removes it)
+  strengths: [1.0]         # fraction of training pairs showing the cue (the rest: neutral)
+  textures: 16             # per family
+  use_action: false        # r(s): an action would let the reward tell behaviours apart without the pixels
+  stop_on: augmented       # the stop rule reads the augmented pairs too (original: B-Pref's)
+  stop_accuracy: 0.97      # null: a fixed distractor.epochs
+  epochs: 20
 
 hydra:
   run:

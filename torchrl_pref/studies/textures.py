@@ -4,7 +4,9 @@
 per texture: nothing is fetched at run time), :func:`composite` puts one behind the
 agent where :mod:`torchrl_pref.envs.scenery` says a pixel is scenery, and
 :func:`cue_textures` / :func:`with_backgrounds` make the label-correlated cue of the
-distractor test.
+distractor test. :func:`cue_families` gives the test's two kinds of cue: ``colour``
+(warm vs cool smooth textures, which a blur keeps) and ``pattern`` (the two phases of
+a 1-pixel checkerboard on the same smooth textures: equal means, which a blur removes).
 """
 
 from __future__ import annotations
@@ -54,6 +56,70 @@ def textures(
         )
         out[i] = colour.clip(0, 255).astype(np.uint8)
     return torch.from_numpy(out).permute(0, 3, 1, 2).contiguous()
+
+
+def checkerboard_textures(
+    count: int, size: int, phase: int, seed: int = 0, amplitude: int = 40
+) -> torch.Tensor:
+    """Smooth textures with a 1-pixel checkerboard of ``phase`` 0 or 1 added on top.
+
+    The base is :func:`textures` squeezed into ``[amplitude, 255 - amplitude]``, so the
+    pattern ``+-amplitude`` never clips: two phases of the same seed have the same mean
+    at every scale above 2 pixels, and differ only in their finest frequency, which a
+    Gaussian blur of sigma 1 all but removes (gain ``exp(-pi^2)`` per axis).
+
+    Examples:
+        >>> a = checkerboard_textures(1, 8, phase=0)
+        >>> b = checkerboard_textures(1, 8, phase=1)
+        >>> bool(a.float().mean() == b.float().mean()), int((a - b.float()).abs().max())
+        (True, 80)
+    """
+    if phase not in (0, 1):
+        raise ValueError(f"phase must be 0 or 1, got {phase!r}.")
+    if not 0 < amplitude < 128:
+        raise ValueError(f"amplitude must be in (0, 128), got {amplitude!r}.")
+    base = textures(count, size, seed=seed).float()
+    base = amplitude + base * (255 - 2 * amplitude) / 255
+    yy, xx = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+    sign = 1.0 - 2.0 * ((yy + xx + phase) % 2).float()
+    return (base + amplitude * sign).round().clamp(0, 255).to(torch.uint8)
+
+
+CUE_KINDS = ("colour", "pattern")
+
+
+def cue_families(
+    kind: str, count: int, size: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The distractor test's textures: ``(family_a, family_b, neutral)``, each ``[count, 3, H, W]``.
+
+    ``family_a`` goes behind the preferred segment, ``family_b`` behind the other;
+    ``neutral`` is the cue absent. ``kind="colour"``: warm, cool and any-palette smooth
+    textures (issue 13's cue: a blur keeps it). ``kind="pattern"``: one set of smooth
+    textures with the checkerboard in phase 0, in phase 1, and without it (the same
+    means: a blur of the static pixels removes the cue).
+
+    Examples:
+        >>> a, b, neutral = cue_families("pattern", 2, 8)
+        >>> a.shape, bool((a.float().mean((1, 2, 3)) - b.float().mean((1, 2, 3))).abs().max() < 1)
+        (torch.Size([2, 3, 8, 8]), True)
+    """
+    if kind == "colour":
+        return (
+            textures(count, size, seed=1, tone="warm"),
+            textures(count, size, seed=2, tone="cool"),
+            textures(count, size, seed=3),
+        )
+    if kind == "pattern":
+        amplitude = 40
+        plain = textures(count, size, seed=4).float()
+        plain = (amplitude + plain * (255 - 2 * amplitude) / 255).round().to(torch.uint8)
+        return (
+            checkerboard_textures(count, size, 0, seed=4, amplitude=amplitude),
+            checkerboard_textures(count, size, 1, seed=4, amplitude=amplitude),
+            plain,
+        )
+    raise ValueError(f"Unknown cue kind {kind!r}; expected one of {CUE_KINDS}.")
 
 
 def composite(

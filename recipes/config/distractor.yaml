@@ -1,0 +1,29 @@
+# The fair distractor test (issue 25): python recipes/reward_recovery.py --config-name distractor [domain=...]
+# A scenery cue gives the label away on 100% or 80% of the training pairs; the reward reads
+# pixels only, trains until the augmented pairs are right too (or 12 epochs), and is scored in
+# float32 on held-out pairs with the cue kept, absent and inverted. CPU size: 48x48, segments
+# of 25, one member, 50 labels. Per domain, the episodes of its recovery config:
+#   domain=mountaincar (grey, 16 episodes)
+#   domain=sweep_into grayscale=false episodes=28 max_steps=500
+#   domain=quadruped_walk grayscale=false episodes=32 max_steps=1000 (ARS snapshots first)
+defaults:
+  - reward_recovery
+  - _self_
+budgets: []                # the recovery study is not run: the distractor test alone
+ablations: []
+members: 1
+precision: float32
+seeds: 5
+distractor:
+  budgets: [50]
+  variants: [none, moving, static, static_jitter, static_blur_jitter, static_overlay]
+  lambdas: [0.6, 2, 5]
+  cues: [colour, pattern]
+  strengths: [1.0, 0.8]
+  textures: 16
+  use_action: false
+  stop_on: augmented
+  stop_accuracy: 0.97
+  epochs: 12
+out_dir: runs/distractor/${domain}
+cache_dir: runs/recovery/cache

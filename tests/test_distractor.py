@@ -1,0 +1,102 @@
+"""Tests of torchrl_pref.studies.distractor and the two cue kinds of studies.textures."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_pref.studies.distractor import VIEWS, cued_pairs, heldout_views
+from torchrl_pref.studies.textures import checkerboard_textures, cue_families
+
+SIZE = 16
+
+
+def blurred(images: torch.Tensor, sigma: float = 1.0) -> np.ndarray:
+    """cv2's Gaussian blur (the augmentation's reference) of ``[M, 3, H, W]`` uint8."""
+    out = [cv2.GaussianBlur(img.permute(1, 2, 0).float().numpy(), (7, 7), sigma) for img in images]
+    return np.stack(out)
+
+
+def scenery_pairs(n: int, labels: torch.Tensor) -> TensorDict:
+    """Black grey frames whose left half is scenery (where the textures go)."""
+    background = torch.zeros(n, 2, 3, 1, SIZE, SIZE, dtype=torch.bool)
+    background[..., : SIZE // 2] = True
+    segments = TensorDict(
+        pixels=torch.zeros(n, 2, 3, 3, SIZE, SIZE, dtype=torch.uint8),
+        background=background,
+        batch_size=[n, 2, 3],
+    )
+    return TensorDict(segments=segments, label=labels, batch_size=[n])
+
+
+def family_of(segment_pixels: torch.Tensor, families) -> str:
+    """Which family a segment's scenery (left half of frame 0) comes from."""
+    left = segment_pixels[0, :, :, : SIZE // 2]
+    for name, family in zip(("a", "b", "neutral"), families, strict=True):
+        if any(torch.equal(left, t[:, :, : SIZE // 2]) for t in family):
+            return name
+    raise AssertionError("scenery matches no texture")
+
+
+def test_pattern_phases_share_their_means_and_a_blur_erases_the_difference():
+    a, b, neutral = cue_families("pattern", 4, SIZE)
+    assert (a.float().mean((1, 2, 3)) - b.float().mean((1, 2, 3))).abs().max() < 0.5
+    assert (a.float() - b.float()).abs().min() == 80  # they differ at every pixel...
+    assert np.abs(blurred(a) - blurred(b)).mean() < 2  # ...and hardly at all once blurred
+    assert (a.float().mean((1, 2, 3)) - neutral.float().mean((1, 2, 3))).abs().max() < 0.5
+
+
+def test_colour_families_survive_a_blur():
+    warm, cool, _ = cue_families("colour", 4, SIZE)
+    red_minus_blue = lambda x: (x[..., 0] - x[..., 2]).mean()  # noqa: E731  (HWC after blur)
+    assert red_minus_blue(blurred(warm)) - red_minus_blue(blurred(cool)) > 100
+
+
+def test_checkerboard_refuses_bad_phase_and_amplitude():
+    with pytest.raises(ValueError, match="phase"):
+        checkerboard_textures(1, 8, phase=2)
+    with pytest.raises(ValueError, match="amplitude"):
+        checkerboard_textures(1, 8, phase=0, amplitude=200)
+    with pytest.raises(ValueError, match="cue kind 'noise'"):
+        cue_families("noise", 1, 8)
+
+
+@pytest.mark.parametrize("strength", [1.0, 0.8, 0.0])
+def test_the_cue_sits_behind_the_preferred_segment_on_strength_of_the_pairs(strength):
+    n = 400
+    labels = (torch.arange(n) % 2).float()
+    families = cue_families("pattern", 3, SIZE)
+    out = cued_pairs(scenery_pairs(n, labels), families, strength, torch.Generator())
+    pixels = out["segments", "pixels"]
+    cued = 0
+    for i in range(n):
+        preferred, other = (1, 0) if labels[i] == 1 else (0, 1)
+        kinds = family_of(pixels[i, preferred], families), family_of(pixels[i, other], families)
+        assert kinds in {("a", "b"), ("neutral", "neutral")}
+        cued += kinds == ("a", "b")
+        assert not pixels[i, :, :, :, :, SIZE // 2 :].any()  # the agent's half is untouched
+    assert abs(cued / n - strength) < 0.06
+
+
+def test_strength_outside_0_1_is_refused():
+    pairs = scenery_pairs(2, torch.ones(2))
+    with pytest.raises(ValueError, match="strength"):
+        cued_pairs(pairs, cue_families("colour", 1, SIZE), 1.5, torch.Generator())
+
+
+def test_heldout_views_keep_drop_and_invert_the_cue():
+    n = 20
+    truth = (torch.arange(n) % 2).float()
+    families = cue_families("colour", 3, SIZE)
+    pairs = scenery_pairs(n, truth).exclude("label")
+    views = heldout_views(pairs, truth, families, torch.Generator())
+    assert tuple(views) == VIEWS
+    assert torch.equal(views["clean"]["segments", "pixels"], pairs["segments", "pixels"])
+    for i in range(n):
+        preferred = int(truth[i])
+        for view, expected in (("consistent", "a"), ("inverted", "b"), ("neutral", "neutral")):
+            segment = views[view]["segments", "pixels"][i, preferred]
+            assert family_of(segment, families) == expected
