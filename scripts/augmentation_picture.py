@@ -3,11 +3,14 @@
 Writes a PNG grid: one row per domain (MountainCarContinuous-v0, dm_control
 quadruped-walk, Meta-World sweep-into-v3), columns = previous frame, frame,
 motion mask, then one augmented copy per sigma for ``region="moving"`` (the
-paper's equation) and for ``region="static"`` (its prose).
+paper's equation) and for ``region="static"`` (its prose). With
+``--perturbations``, the columns are the static-region perturbations beyond the
+paper instead: blur, colour jitter, blur + jitter, overlay of textures.
 
 Usage::
 
     python scripts/augmentation_picture.py --out docs/img/augmentation.png
+    python scripts/augmentation_picture.py --perturbations --out docs/img/perturbations.png
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ from tensordict import TensorDict
 
 from torchrl_pref import MotionMaskAugment
 from torchrl_pref.envs import DOMAINS, make_env
+from torchrl_pref.studies.textures import textures
+from torchrl_pref.transforms.perturbations import ColourJitter, GaussianBlur, RandomOverlay
 
 TITLES = {
     "mountaincar": "mountaincar",
@@ -84,21 +89,51 @@ def draw_grid(segments: dict[str, np.ndarray], sigmas, scale: int) -> np.ndarray
             tiles.append(
                 (static["pixels_aug"][0, t, k].permute(1, 2, 0).numpy(), f"static s={sigma:g}")
             )
-        big = [
-            label(
-                cv2.resize(
-                    np.ascontiguousarray(img).astype(np.uint8),
-                    None,
-                    fx=scale,
-                    fy=scale,
-                    interpolation=cv2.INTER_NEAREST,
-                ),
-                text,
-            )
-            for img, text in tiles
-        ]
-        rows.append(np.concatenate(big, axis=1))
+        rows.append(np.concatenate([tile(img, text, scale) for img, text in tiles], axis=1))
     return np.concatenate(rows, axis=0)
+
+
+def perturbation_columns(size: int) -> list[tuple[str, dict]]:
+    """(title, perturbations) of each column of the ``--perturbations`` picture."""
+    bank = textures(8, size, seed=5)
+    return [
+        ("static blur s=2", {"static": [GaussianBlur()]}),
+        ("static jitter", {"static": [ColourJitter()]}),
+        ("static blur+jitter", {"static": [GaussianBlur(), ColourJitter()]}),
+        ("static overlay a=.5", {"static": [RandomOverlay(alpha=0.5, textures=bank)]}),
+        ("moving overlay a=1", {"moving": [RandomOverlay(alpha=1.0, textures=bank)]}),
+    ]
+
+
+def draw_perturbations(segments: dict[str, np.ndarray], scale: int, seed: int) -> np.ndarray:
+    """Rows: domains; columns: frame, mask, then each of :func:`perturbation_columns`."""
+    rows = []
+    for domain, frames in segments.items():
+        chw = torch.from_numpy(frames).permute(0, 3, 1, 2).unsqueeze(0)  # [1, T, C, H, W]
+        td = TensorDict(pixels=chw, batch_size=chw.shape[:2])
+        mask = MotionMaskAugment(mask_key="mask")(td.clone())["mask"][0, :, 0]
+        t = int(mask.flatten(1).float().mean(1).argmax())
+        tiles = [
+            (frames[t], f"{TITLES[domain]} t"),
+            (np.repeat(mask[t].numpy()[..., None] * 255, 3, -1), "mask M"),
+        ]
+        for title, chains in perturbation_columns(frames.shape[1]):
+            torch.manual_seed(seed)
+            aug = MotionMaskAugment(sigmas=(2.0,), perturbations=chains)
+            tiles.append((aug(td.clone())["pixels_aug"][0, t, 0].permute(1, 2, 0).numpy(), title))
+        rows.append(np.concatenate([tile(img, text, scale) for img, text in tiles], axis=1))
+    return np.concatenate(rows, axis=0)
+
+
+def tile(img: np.ndarray, text: str, scale: int) -> np.ndarray:
+    big = cv2.resize(
+        np.ascontiguousarray(img).astype(np.uint8),
+        None,
+        fx=scale,
+        fy=scale,
+        interpolation=cv2.INTER_NEAREST,
+    )
+    return label(big, text)
 
 
 def main() -> None:
@@ -110,11 +145,17 @@ def main() -> None:
     parser.add_argument("--scale", type=int, default=2, help="nearest-neighbour upscaling")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--domains", nargs="+", default=list(DOMAINS), choices=DOMAINS)
+    parser.add_argument(
+        "--perturbations", action="store_true", help="the static-region perturbations instead"
+    )
     args = parser.parse_args()
 
     start = time.perf_counter()
     segments = render_all(args.domains, args.steps, args.size, args.seed)
-    grid = draw_grid(segments, args.sigmas, args.scale)
+    if args.perturbations:
+        grid = draw_perturbations(segments, args.scale, args.seed)
+    else:
+        grid = draw_grid(segments, args.sigmas, args.scale)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(args.out), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
     print(

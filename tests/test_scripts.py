@@ -25,6 +25,20 @@ def test_augmentation_picture(tmp_path):
     assert image.std() > 10
 
 
+def test_perturbations_picture(tmp_path):
+    out = tmp_path / "perturbations.png"
+    cmd = [sys.executable, str(REPO / "scripts" / "augmentation_picture.py"), "--out", str(out)]
+    cmd += ["--perturbations", "--domains", "mountaincar", "--steps", "8", "--size", "48"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert done.returncode == 0, done.stderr[-2000:]
+    image = cv2.imread(str(out)).astype(np.int16)
+    tiles = [image[:, k * 96 : (k + 1) * 96] for k in range(7)]  # frame, mask, 5 perturbations
+    assert image.shape == (96, 7 * 96, 3)
+    # below the labels, every perturbation changed the frame somewhere
+    for k in range(2, 7):
+        assert np.abs(tiles[k][24:] - tiles[0][24:]).max() > 30, k
+
+
 @pytest.mark.slow  # a benchmark (run by hand, like the others); ~2 min
 def test_loop_benchmark_prints_its_ratios(tmp_path):
     cmd = [sys.executable, str(REPO / "benchmarks" / "loop.py"), "--frames", "100"]
