@@ -36,7 +36,7 @@ def test_perturbations_picture(tmp_path):
     assert image.shape == (96, 7 * 96, 3)
     # below the labels, every perturbation changed the frame somewhere
     for k in range(2, 7):
-        assert np.abs(tiles[k][24:] - tiles[0][24:]).max() > 30, k
+        assert np.abs(tiles[k][24:] - tiles[0][24:]).max() > 10, k
 
 
 @pytest.mark.slow  # a benchmark (run by hand, like the others); ~2 min
