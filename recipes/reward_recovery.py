@@ -37,6 +37,7 @@ import time
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
+from typing import NamedTuple
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -72,20 +73,37 @@ from torchrl_pref.studies.distractor import VIEWS, cued_pairs, heldout_views
 from torchrl_pref.studies.textures import cue_families
 from torchrl_pref.transforms.perturbations import ColourJitter, GaussianBlur, RandomOverlay
 
-#: variant -> (MotionMaskAugment's perturbations or None for no augmentation, sigmas or
-#: None for cfg.sigmas, gradient of L_I through R(tau)). ``moving`` is the paper's
-#: equation, ``static`` its prose; the ``static_*`` perturbations go beyond the paper
-#: (a blur keeps colour and low frequencies); the last two are ablations of choices the
-#: paper leaves open.
+
+class Variant(NamedTuple):
+    """One arm of the study: MotionMaskAugment's ``perturbations`` (None: no
+    augmentation), its ``sigmas`` (None: ``cfg.sigmas``), the gradient of L_I through
+    R(tau), and ``first_frame`` (``"keep"``: the paper's s_0)."""
+
+    perturbations: dict | None
+    sigmas: tuple | None = None
+    through: bool = True
+    first_frame: str = "keep"
+
+
+BLUR, JITTER, OVERLAY = GaussianBlur(), ColourJitter(), RandomOverlay(alpha=0.5)
+
+#: ``moving`` is the paper's equation, ``static`` its prose; the ``static_*``
+#: perturbations go beyond the paper (a blur keeps colour and low frequencies), and
+#: ``*_first`` perturb a segment's first frame too (the paper keeps s_0, which leaves a
+#: static cue readable); ``moving_sigma3`` / ``moving_detached`` are ablations of choices
+#: the paper leaves open.
 VARIANTS = {
-    "none": (None, None, True),
-    "moving": ({"moving": [GaussianBlur()]}, None, True),
-    "static": ({"static": [GaussianBlur()]}, None, True),
-    "static_jitter": ({"static": [ColourJitter()]}, None, True),
-    "static_blur_jitter": ({"static": [GaussianBlur(), ColourJitter()]}, None, True),
-    "static_overlay": ({"static": [RandomOverlay(alpha=0.5)]}, None, True),
-    "moving_sigma3": ({"moving": [GaussianBlur()]}, (3.0,), True),
-    "moving_detached": ({"moving": [GaussianBlur()]}, None, False),
+    "none": Variant(None),
+    "moving": Variant({"moving": [BLUR]}),
+    "static": Variant({"static": [BLUR]}),
+    "static_jitter": Variant({"static": [JITTER]}),
+    "static_blur_jitter": Variant({"static": [BLUR, JITTER]}),
+    "static_overlay": Variant({"static": [OVERLAY]}),
+    "static_first": Variant({"static": [BLUR]}, first_frame="static"),
+    "static_blur_jitter_first": Variant({"static": [BLUR, JITTER]}, first_frame="static"),
+    "static_overlay_first": Variant({"static": [OVERLAY]}, first_frame="static"),
+    "moving_sigma3": Variant({"moving": [BLUR]}, sigmas=(3.0,)),
+    "moving_detached": Variant({"moving": [BLUR]}, through=False),
 }
 PERTURBATIONS = ("noise", "shift", "distractor")
 
@@ -206,15 +224,19 @@ def train(
     ensemble = ensemble.to(cfg.device)
     if variant not in VARIANTS:
         raise ValueError(f"Unknown variant {variant!r}; expected one of {list(VARIANTS)}.")
-    perturbations, sigmas, through = VARIANTS[variant]
+    arm = VARIANTS[variant]
     augment = None
-    if perturbations is not None:
-        augment = MotionMaskAugment(sigmas=tuple(sigmas or cfg.sigmas), perturbations=perturbations)
+    if arm.perturbations is not None:
+        augment = MotionMaskAugment(
+            sigmas=tuple(arm.sigmas or cfg.sigmas),
+            perturbations=arm.perturbations,
+            first_frame=arm.first_frame,
+        )
     loss = PreferenceLoss(
         ensemble,
         augment=augment,
         lambda_inv=cfg.lambda_inv if lambda_inv is None else lambda_inv,
-        inv_grad_through_original=through,
+        inv_grad_through_original=arm.through,
     )
     rule = rule or {"max_epochs": cfg.epochs, "stop_accuracy": cfg.stop_accuracy}
     trainer = RewardTrainer(

@@ -822,3 +822,26 @@ class TestPerturbations:
         td = TensorDict(pixels=moving_square_frames()[None], batch_size=[1, 8])
         with pytest.raises(ValueError, match=r"textures \(2, 1, 32, 32\).*\(3, 32, 32\)"):
             aug(td)
+
+
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_first_frame_static_perturbs_a_frame_without_predecessor_whole(backend):
+    """``first_frame="static"``: s_0's empty mask makes it all static (cv2's blur of the
+    whole frame); the other frames are as with ``"keep"``, which copies s_0."""
+    frames = moving_square_frames()
+    td = TensorDict(pixels=frames[None], batch_size=[1, 8])
+    keep = MotionMaskAugment(region="static", backend=backend)(td.clone())["pixels_aug"][0]
+    aug = MotionMaskAugment(region="static", backend=backend, first_frame="static")
+    out = aug(td.clone())["pixels_aug"][0]
+    assert torch.equal(out[1:], keep[1:])
+    assert torch.equal(keep[0], frames[0].expand(2, -1, -1, -1))
+    hwc = frames[0].permute(1, 2, 0).float().numpy()
+    for k, sigma in enumerate(SIGMAS):
+        size = 2 * math.ceil(3 * sigma) + 1
+        expected = cv2.GaussianBlur(hwc, (size, size), sigma, borderType=cv2.BORDER_REFLECT_101)
+        expected = np.clip(np.floor(expected + 0.5), 0, 255).transpose(2, 0, 1)
+        assert np.abs(out[0, k].double().numpy() - expected).max() <= 1
+    moving = MotionMaskAugment(backend=backend, first_frame="static")(td.clone())["pixels_aug"]
+    assert torch.equal(moving[0, 0], frames[0].expand(2, -1, -1, -1))  # nothing moved in s_0
+    with pytest.raises(ValueError, match="first_frame='all'"):
+        MotionMaskAugment(first_frame="all")

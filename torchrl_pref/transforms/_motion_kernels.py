@@ -103,6 +103,7 @@ def _numba_kernel():
         alpha,
         source,
         bank,
+        perturb_first,
         round_to_uint8,
         out,
         mask_out,
@@ -128,10 +129,11 @@ def _numba_kernel():
                     for w in range(width):
                         mask_out[n, h, w] = mask[h, w]
             # Rows without a pixel to change are copied: motion is sparse in real frames.
-            # A frame without predecessor is copied whole, whatever the regions get.
+            # A frame without predecessor is copied whole (the paper's s_0), or with
+            # perturb_first its empty mask makes it all static.
             blur_row = np.zeros(height, np.bool_)
             touch_row = np.zeros(height, np.bool_)
-            for h in range(height if j >= 0 else 0):
+            for h in range(height if (j >= 0 or perturb_first) else 0):
                 for w in range(width):
                     moved = mask[h, w]
                     if b0 if moved else b1:
@@ -260,6 +262,7 @@ def _augment_numba(cur, ref, ref_idx, sigmas, sizes, threshold, plan, want_mask)
             params.alpha.numpy(),
             params.source.numpy(),
             params.bank.numpy(),
+            bool(plan.perturb_first),
             cur.dtype == torch.uint8,
             out.numpy(),
             mask.numpy(),
@@ -310,7 +313,8 @@ def _augment_torch(cur, ref, ref_idx, sigmas, sizes, threshold, plan, want_mask)
             if bool((alpha > 0).any()):
                 images = bank[params.source.to(bank.device)] if bank.shape[0] else value
                 value = (1 - alpha) * value + alpha * images
-        region = (inside & has_ref).unsqueeze(1)  # a first frame is copied whole
+        # a first frame is copied whole, or (perturb_first) all static
+        region = (inside & (has_ref | plan.perturb_first)).unsqueeze(1)
         out = torch.where(region, value, out)
     if cur.dtype == torch.uint8:
         out = torch.floor(out + 0.5).clamp_(0, 255).to(torch.uint8)
@@ -321,11 +325,13 @@ def _augment_torch(cur, ref, ref_idx, sigmas, sizes, threshold, plan, want_mask)
 
 class Plan(NamedTuple):
     """What each region gets: ``blur`` and ``pointwise`` (jitter or overlay) per region
-    ``(moving, static)``, and the call's random factors."""
+    ``(moving, static)``, the call's random factors, and whether a frame without
+    predecessor is perturbed as all static (``perturb_first``) or copied."""
 
     blur: tuple[bool, bool]
     pointwise: tuple[bool, bool]
     parameters: Parameters
+    perturb_first: bool = False
 
 
 def identity_parameters(frames: torch.Tensor, copies: int) -> Parameters:

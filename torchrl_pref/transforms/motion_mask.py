@@ -31,6 +31,7 @@ from torchrl_pref.transforms.perturbations import (
 )
 
 Region = Literal["moving", "static"]
+FIRST_FRAMES = ("keep", "static")
 
 DEFAULT_SIGMAS = (1.0, 2.0)
 
@@ -59,6 +60,12 @@ class MotionMaskAugment(Transform):
     jitter or an overlay of the static pixels removes what a blur leaves. The
     motion mask stays the paper's. Jitter and overlay draw from torch's global RNG,
     per frame and copy.
+
+    ``first_frame="static"`` departs from the paper's ``s_0``: a frame without
+    predecessor (a segment's first) has an empty mask, so it is all static and gets
+    the static region's perturbations. A cue in the scenery is then perturbed in
+    every frame of an augmented segment; with ``"keep"`` it stays readable in the
+    first, which lets a reward model separate the augmented pairs by the cue alone.
 
     The transform works on three layouts:
 
@@ -107,6 +114,8 @@ class MotionMaskAugment(Transform):
             absent. Defaults to ``("next", "done")``.
         backend: ``"auto"`` (a fused Numba kernel on CPU, PyTorch elsewhere),
             ``"numba"`` or ``"torch"``.
+        first_frame: ``"keep"`` (the paper: a frame without predecessor is copied)
+            or ``"static"`` (it is all static region), see above.
 
     Examples:
         >>> import torch
@@ -150,6 +159,7 @@ class MotionMaskAugment(Transform):
         init_key: NestedKey = "is_init",
         done_key: NestedKey = ("next", "done"),
         backend: Literal["auto", "numba", "torch"] = "auto",
+        first_frame: Literal["keep", "static"] = "keep",
     ) -> None:
         if in_keys is None:
             in_keys = ["pixels"]
@@ -197,6 +207,10 @@ class MotionMaskAugment(Transform):
             isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold >= 0
         ):
             raise ValueError(f"threshold must be a finite number >= 0, got {threshold!r}.")
+        if first_frame not in FIRST_FRAMES:
+            raise ValueError(
+                f"Unknown first_frame={first_frame!r}; expected one of {FIRST_FRAMES}."
+            )
         if backend not in BACKENDS:
             raise ValueError(f"Unknown backend={backend!r}; expected one of {BACKENDS}.")
         if time_dim is not None and not isinstance(time_dim, int):
@@ -208,6 +222,7 @@ class MotionMaskAugment(Transform):
         self.init_key = unravel_key(init_key)
         self.done_key = unravel_key(done_key)
         self.backend = backend
+        self.first_frame = first_frame
 
     @property
     def num_copies(self) -> int:
@@ -240,10 +255,14 @@ class MotionMaskAugment(Transform):
 
     def _plan(self, frames: torch.Tensor) -> Plan:
         copies = self.num_copies
+        first = self.first_frame == "static"
         if self._blur_only:
-            return blur_plan(frames, copies, blur_moving=blurs(self.perturbations)[0])
+            plan = blur_plan(frames, copies, blur_moving=blurs(self.perturbations)[0])
+            return plan._replace(perturb_first=first)
         parameters = draw_parameters(self.perturbations, frames, copies)
-        return Plan(blurs(self.perturbations), needs_pointwise(self.perturbations), parameters)
+        return Plan(
+            blurs(self.perturbations), needs_pointwise(self.perturbations), parameters, first
+        )
 
     def _augment_pair(
         self, key: NestedKey, current: torch.Tensor, previous: torch.Tensor | None
@@ -453,7 +472,7 @@ class MotionMaskAugment(Transform):
         return (
             f"{type(self).__name__}(sigmas={self.sigmas}, kernel_sizes={self.kernel_sizes}, "
             f"perturbations=({describe(self.perturbations)}), threshold={self.threshold}, "
-            f"in_keys={self.in_keys}, "
+            f"first_frame={self.first_frame!r}, in_keys={self.in_keys}, "
             f"out_keys={self.out_keys}, mask_key={self.mask_key}, time_dim={self.time_dim})"
         )
 
