@@ -547,7 +547,7 @@ def recovery(cfg: DictConfig, data: tuple, heldout_pairs, results: Path) -> list
     if done:
         print(f"{len(done)} finished runs in {results}: kept, not redone")
     for teacher_name in cfg.teachers:
-        for seed in range(cfg.seeds):
+        for seed in seeds(cfg):
             runs = [(b, v) for b in cfg.budgets for v in cfg.variants]
             runs += [(cfg.ablation_budget, v) for v in cfg.ablations]
             runs = [r for r in runs if (teacher_name, r[1], r[0], seed) not in done]
@@ -579,6 +579,11 @@ def recovery(cfg: DictConfig, data: tuple, heldout_pairs, results: Path) -> list
                 )
                 write_results(results, rows)  # every run, as soon as it ends
     return rows
+
+
+def seeds(cfg: DictConfig) -> range:
+    """The seeds a study runs: ``cfg.seeds`` of them from ``cfg.first_seed`` (tuning: 100+)."""
+    return range(cfg.first_seed, cfg.first_seed + cfg.seeds)
 
 
 def distractor_rule(cfg: DictConfig) -> dict:
@@ -640,7 +645,7 @@ def distractor(cfg: DictConfig, data: tuple, path: Path) -> list[dict]:
         families = cue_families(cue, d.textures, frame_shape[-1])
         views = heldout_views(pairs, truth, families, torch.Generator().manual_seed(777))
         for strength in d.strengths:
-            for seed in range(cfg.seeds):
+            for seed in seeds(cfg):
                 todo = [
                     (b, v, lam)
                     for b in d.budgets
@@ -727,8 +732,8 @@ RESULT_FILES = ("results.csv", "distractor.csv")
 #: Config keys that choose which cells run (not what a cell computes): they may change
 #: between runs over the same results.
 CELL_KEYS = {
-    "seeds", "budgets", "variants", "teachers", "ablations", "distractor", "from_results",
-    "from_distractor",
+    "seeds", "first_seed", "budgets", "variants", "teachers", "ablations", "distractor",
+    "from_results", "from_distractor",
     "collect_only", "threads",
 }  # fmt: skip
 

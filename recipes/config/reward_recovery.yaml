@@ -19,6 +19,7 @@ from_results: null         # a results.csv: rebuild summary.csv and the plot fro
 from_distractor: null      # with from_results: its distractor.csv (null: the one beside it, if any)
 
 seeds: 5
+first_seed: 0              # seeds first_seed .. first_seed + seeds - 1 (tune on 100+, report 0..)
 budgets: [50, 200]
 variants: [none, moving, static]
 ablations: [moving_sigma3, moving_detached]   # at ablation_budget only
