@@ -69,7 +69,7 @@ from torchrl_pref.modules.exploration import HeldRandomPolicy
 from torchrl_pref.studies import EpisodeCache, episode_record
 from torchrl_pref.studies.aggregate import iqm_interval, labels_to_reach
 from torchrl_pref.studies.behaviours import EnergyPolicy, LinearPolicy, MetaWorldScriptedPolicy
-from torchrl_pref.studies.distractor import VIEWS, cued_pairs, heldout_views
+from torchrl_pref.studies.distractor import VIEWS, cued_pairs, heldout_views, with_visible_reward
 from torchrl_pref.studies.textures import cue_families
 from torchrl_pref.transforms.perturbations import ColourJitter, GaussianBlur, RandomOverlay
 
@@ -607,6 +607,7 @@ def distractor_cell(row: dict) -> tuple:
     return (
         row["cue"], float(row["strength"]), row["variant"], float(row["lambda_inv"]),
         int(row["budget"]), int(row["seed"]), row["training_rule"], str(row["use_action"]),
+        row.get("reward", "env"),
     )  # fmt: skip
 
 
@@ -633,6 +634,7 @@ def distractor(cfg: DictConfig, data: tuple, path: Path) -> list[dict]:
     pairs = heldout_store.sample_pairs(
         cfg.heldout_pairs, cfg.segment, torch.Generator().manual_seed(12345)
     )
+    pairs = with_visible_reward(pairs, d.reward)
     truth, _ = SimulatedTeacher.from_preset("oracle").label(pairs)
     action_dim = pairs["segments", "action"].shape[-1] if d.use_action else 0
     reads = str(bool(d.use_action))
@@ -650,7 +652,17 @@ def distractor(cfg: DictConfig, data: tuple, path: Path) -> list[dict]:
                     (b, v, lam)
                     for b in d.budgets
                     for v, lam in runs
-                    if (cue, float(strength), v, float(lam), b, seed, training_rule, reads)
+                    if (
+                        cue,
+                        float(strength),
+                        v,
+                        float(lam),
+                        b,
+                        seed,
+                        training_rule,
+                        reads,
+                        d.reward,
+                    )
                     not in done
                 ]
                 if not todo:
@@ -658,6 +670,7 @@ def distractor(cfg: DictConfig, data: tuple, path: Path) -> list[dict]:
                 pool = train_store.sample_pairs(
                     max(d.budgets), cfg.segment, torch.Generator().manual_seed(2000 + seed)
                 )
+                pool = with_visible_reward(pool, d.reward)
                 labels, answered = SimulatedTeacher.from_preset("oracle", seed=seed).label(pool)
                 pool["label"] = labels
                 pool = cued_pairs(pool, families, strength, torch.Generator().manual_seed(seed))
@@ -676,7 +689,7 @@ def distractor(cfg: DictConfig, data: tuple, path: Path) -> list[dict]:
                     row.update(budget=budget, seed=seed, **accuracy)
                     row["drop"] = accuracy["accuracy_neutral"] - accuracy["accuracy_inverted"]
                     row.update(epochs=epochs, training_rule=training_rule)
-                    row.update(use_action=bool(d.use_action), scores="float32")
+                    row.update(use_action=bool(d.use_action), reward=d.reward, scores="float32")
                     row["train_s"] = round(time.perf_counter() - tic, 1)
                     rows.append(row)
                     print(

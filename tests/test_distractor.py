@@ -100,3 +100,21 @@ def test_heldout_views_keep_drop_and_invert_the_cue():
         for view, expected in (("consistent", "a"), ("inverted", "b"), ("neutral", "neutral")):
             segment = views[view]["segments", "pixels"][i, preferred]
             assert family_of(segment, families) == expected
+
+
+def test_height_labels_follow_the_car_and_env_keeps_the_reward():
+    from torchrl_pref.studies.distractor import with_visible_reward
+
+    position = torch.tensor([-1.2, -0.5236, 0.0, 0.45]).view(1, 2, 2)
+    segments = TensorDict(
+        observation=torch.stack([position, torch.zeros_like(position)], -1),
+        true_reward=torch.full((1, 2, 2), -3.0),
+        batch_size=[1, 2, 2],
+    )
+    pairs = TensorDict(segments=segments, batch_size=[1])
+    height = with_visible_reward(pairs, "height")["segments", "true_reward"]
+    assert torch.allclose(height.flatten(), torch.sin(3 * position.flatten()) * 0.45 + 0.55)
+    assert torch.equal(pairs["segments", "true_reward"], torch.full((1, 2, 2), -3.0))  # untouched
+    assert with_visible_reward(pairs, "env") is pairs
+    with pytest.raises(ValueError, match="reward 'fuel'"):
+        with_visible_reward(pairs, "fuel")

@@ -24,6 +24,7 @@ distractor:
   strengths: [1.0, 0.8]     # the study ran 0.8 at lambdas=[2] only (CPU time)
   textures: 16
   use_action: false
+  reward: env              # MountainCar: reward=height (its env reward is mostly the unseen fuel cost)
   stop_on: augmented
   stop_accuracy: null      # a fixed number of epochs
   epochs: 10

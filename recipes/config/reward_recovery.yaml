@@ -45,6 +45,7 @@ distractor:                # the scenery-cue test (distractor.csv); budgets: [] 
   strengths: [1.0]         # fraction of training pairs showing the cue (the rest: neutral)
   textures: 16             # per family
   use_action: false        # r(s): an action would let the reward tell behaviours apart without the pixels
+  reward: env              # what labels the pairs: env (its own reward) | height (MountainCar: the car's height, which frames show)
   stop_on: augmented       # the stop rule reads the augmented pairs too (original: B-Pref's)
   stop_accuracy: 0.97      # null: a fixed distractor.epochs
   epochs: 20

@@ -20,6 +20,7 @@ import math
 import cv2
 import gymnasium as gym
 import numpy as np
+import torch
 
 #: gymnasium's MountainCar geometry, in its 600x400 screen pixels (y up).
 _SCREEN_W, _SCREEN_H = 600.0, 400.0
@@ -32,8 +33,15 @@ _SHIFT = 4  # OpenCV's sub-pixel bits for polygon and circle coordinates
 _TRACK_X = np.linspace(_MIN_POSITION, _MAX_POSITION, 100)
 
 
-def _height(position):
-    return np.sin(3 * position) * 0.45 + 0.55
+def car_height(position):
+    """gymnasium's track height at ``position`` (NumPy arrays or torch tensors).
+
+    Examples:
+        >>> round(float(car_height(0.0)), 2)
+        0.55
+    """
+    sin = torch.sin if isinstance(position, torch.Tensor) else np.sin
+    return sin(3 * position) * 0.45 + 0.55
 
 
 def _rotate(points: np.ndarray, angle: float) -> np.ndarray:
@@ -70,7 +78,7 @@ def draw_mountaincar(position: float, size: int = 84, supersample: int = 4) -> n
         return np.round(xy * (1 << _SHIFT)).astype(np.int32)
 
     frame = np.full((side, side, 3), 255, dtype=np.uint8)
-    track = np.stack([(_TRACK_X - _MIN_POSITION) * _SCALE, _height(_TRACK_X) * _SCALE], -1)
+    track = np.stack([(_TRACK_X - _MIN_POSITION) * _SCALE, car_height(_TRACK_X) * _SCALE], -1)
     # gymnasium's anti-aliased lines are 1 screen pixel wide, thinner than a pixel here:
     # drawn 1 pixel wide in the grey that leaves the same ink after averaging (measured:
     # pygame's track holds the ink of a line side/680 pixels wide)
@@ -80,7 +88,7 @@ def draw_mountaincar(position: float, size: int = 84, supersample: int = 4) -> n
 
     angle = math.cos(3 * position)
     origin = np.array(
-        [(position - _MIN_POSITION) * _SCALE, _CLEARANCE + _height(position) * _SCALE]
+        [(position - _MIN_POSITION) * _SCALE, _CLEARANCE + car_height(position) * _SCALE]
     )
     body = np.array(
         [[-_CAR_W / 2, 0], [-_CAR_W / 2, _CAR_H], [_CAR_W / 2, _CAR_H], [_CAR_W / 2, 0]]
@@ -92,7 +100,7 @@ def draw_mountaincar(position: float, size: int = 84, supersample: int = 4) -> n
         cv2.ellipse(frame, center, tuple(axes), 0, 0, 360, (128, 128, 128), -1, cv2.LINE_AA, _SHIFT)
 
     flag_x = int((_GOAL_POSITION - _MIN_POSITION) * _SCALE)
-    flag_y = int(_height(_GOAL_POSITION) * _SCALE)
+    flag_y = int(car_height(_GOAL_POSITION) * _SCALE)
     pole = pixels([[flag_x, flag_y], [flag_x, flag_y + 50]])
     cv2.line(frame, tuple(pole[0]), tuple(pole[1]), line, 1, cv2.LINE_AA, _SHIFT)
     pennant = [[flag_x, flag_y + 50], [flag_x, flag_y + 40], [flag_x + 25, flag_y + 45]]

@@ -15,9 +15,41 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_pref.envs.mountaincar_render import car_height
 from torchrl_pref.studies.textures import cue_textures, with_backgrounds
 
 VIEWS = ("clean", "consistent", "neutral", "inverted")
+REWARDS = ("env", "height")
+
+
+def with_visible_reward(pairs: TensorDictBase, reward: str) -> TensorDictBase:
+    """``pairs`` whose ``("segments", "true_reward")`` is one the frames show.
+
+    ``reward="env"`` keeps the env's reward. ``"height"`` (MountainCar) replaces it by
+    the car's height, ``sin(3 x) * 0.45 + 0.55`` of the position in
+    ``("segments", "observation")``: MountainCar's own reward is dominated by the
+    action's cost, which no frame shows, so a reward model from pixels can only guess
+    those labels, and a test of what it relies on could not tell variants apart.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_pref.studies.distractor import with_visible_reward
+        >>> segments = TensorDict(observation=torch.tensor([[[[0.5236, 0.0]]]]),
+        ...                       true_reward=torch.zeros(1, 1, 1), batch_size=[1, 1, 1])
+        >>> pairs = TensorDict(segments=segments, batch_size=[1])
+        >>> round(with_visible_reward(pairs, "height")["segments", "true_reward"].item(), 3)
+        1.0
+    """
+    if reward not in REWARDS:
+        raise ValueError(f"Unknown reward {reward!r}; expected one of {REWARDS}.")
+    if reward == "env":
+        return pairs
+    out = pairs.clone(recurse=False)
+    out["segments"] = pairs["segments"].clone(recurse=False)
+    position = pairs["segments", "observation"][..., 0]
+    out["segments", "true_reward"] = car_height(position).to(torch.float32)
+    return out
 
 
 def _neutral(neutral: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tensor:
