@@ -18,7 +18,7 @@ precision: float32
 seeds: 5
 distractor:
   budgets: [50]
-  variants: [none, moving, static, static_jitter, static_blur_jitter, static_overlay]
+  variants: [none, moving, static, static_first, static_blur_jitter_first, static_overlay_first]
   lambdas: [0.6, 2, 5]
   cues: [colour, pattern]
   strengths: [1.0, 0.8]     # the study ran 0.8 at lambdas=[2] only (CPU time)
