@@ -66,6 +66,7 @@ from utils import (
     make_teacher,
     make_training_environment,
     make_trajectory_store,
+    record_eval_video,
     reset_critic,
     reward_frame,
     reward_input,
@@ -409,6 +410,9 @@ def main(cfg: DictConfig) -> None:
     if not stop.requested:
         final = evaluate_policy(eval_env, policy, cfg.eval.final_episodes, goal)
         record_evaluation(run_dir, state.frames, "final", final)
+        if cfg.eval.video and logger is not None:  # after the score: it changes no number
+            video = record_eval_video(cfg, policy, logger, state.frames)
+            print(f"evaluation video: {video}")
         log_metrics(logger, {f"{k}_final": v for k, v in final.items()}, state.frames)
         checkpoint()
         if cfg.reward.learned and round_.rounds:  # for any TorchRL pipeline: LearnedReward.load

@@ -131,6 +131,7 @@ class EvalConfig:
     interval: int = MISSING
     episodes: int = MISSING
     final_episodes: int = MISSING
+    video: bool = MISSING
 
 
 @dataclass

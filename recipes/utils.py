@@ -38,6 +38,7 @@ from torchrl_pref._extras import require
 from torchrl_pref.checkpoints import RunCheckpoints
 from torchrl_pref.envs import EPISODE_LENGTHS, make_env
 from torchrl_pref.modules.exploration import HeldRandomPolicy, SeedStepsThenPolicy
+from torchrl_pref.record.video import log_rollout_video
 
 if TYPE_CHECKING:
     from torchrl.collectors.distributed import RayCollector
@@ -487,13 +488,16 @@ def make_logger(cfg: DictConfig, state_dict: dict | None = None):
         }
     if state_dict is not None:  # the run directory may have moved since: log inside it
         state_dict = {**state_dict, "log_dir": log_dir}
-    return get_logger(
+    logger = get_logger(
         backend,
         logger_name=log_dir,
         experiment_name=cfg.logger.exp_name,
         state_dict=state_dict,
         **kwargs,
     )
+    if backend == "csv":  # get_logger's mp4 needs torchcodec; run_dir/videos has the mp4s
+        logger.experiment.video_format = "pt"
+    return logger
 
 
 def log_metrics(logger, metrics: dict[str, float], step: int) -> None:
@@ -530,6 +534,19 @@ def evaluate_policy(
     if successes:
         out["eval/success"] = sum(successes) / len(successes)
     return out
+
+
+def record_eval_video(cfg: DictConfig, policy, logger, frames: int) -> Path:
+    """One deterministic episode on a rendering eval env, as ``run_dir/videos`` mp4 and
+    through the logger's ``log_video`` (``eval.video``)."""
+    env = make_environment(cfg, seed_offset=1000, pixels=True)
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        rollout = env.rollout(episode_length(cfg), policy, break_when_any_done=True)
+    env.close()
+    pixels = torch.cat([rollout["pixels"][:1], rollout["next", "pixels"]]).cpu()
+    pixels = pixels[:, -(pixels.shape[1] // cfg.env.frame_stack) :]  # the newest of a stack
+    path = Path(cfg.run_dir) / "videos" / f"eval_frame{frames}.mp4"
+    return log_rollout_video(logger, pixels, "eval/video", frames, path)
 
 
 # ---------------------------------------------------------------------- checkpoints

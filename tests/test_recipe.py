@@ -36,6 +36,7 @@ TINY = [
     "eval.interval=100000",
     "eval.episodes=1",
     "eval.final_episodes=1",  # up to 999 steps each: ten were most of a tiny run's time
+    "eval.video=false",  # one more episode, rendered: on in the tests of videos
     "replay_buffer.batch_size=64",
     "optim.utd_ratio=0.1",
 ]
@@ -58,7 +59,8 @@ def read_scalar(run_dir: Path, name: str) -> list[float]:
 
 @pytest.mark.parametrize("domain", DOMAINS)
 def test_recipe_runs_each_domain(tmp_path, domain):
-    run_dir = run_recipe(tmp_path, f"env.domain={domain}")
+    video = domain == "mountaincar"
+    run_dir = run_recipe(tmp_path, f"env.domain={domain}", f"eval.video={str(video).lower()}")
     summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
     assert summary["frames"] == 400
     assert summary["asked"] == 16 and summary["labels"] == 16  # two rounds of 8 (oracle)
@@ -79,6 +81,13 @@ def test_recipe_runs_each_domain(tmp_path, domain):
         assert values and all(math.isfinite(v) for v in values), name
     if domain == "sweep_into":
         assert read_scalar(run_dir, "eval/success_after_pretraining")
+    if video:  # the final episode, rendered: an mp4, and TorchRL's log_video (CSV: a tensor)
+        (mp4,) = (run_dir / "videos").glob("eval_frame400.mp4")
+        assert mp4.stat().st_size > 1000
+        (logged,) = (run_dir / "logs" / "pebble_aug" / "videos" / "eval").glob("video_400.pt")
+        clip = torch.load(logged)
+        assert clip.dtype == torch.uint8 and clip.shape[0] == 1 and clip.shape[2:] == (3, 84, 84)
+        assert 2 <= clip.shape[1] <= 1000 and clip.float().std() > 0
     # what the run leaves on disk follows its 400 frames, not the stores' 100k slots
     # (measured before: a 2.0 GB checkpoint, the trajectory store dumped at capacity)
     frames = disk_bytes(run_dir / "stores" / "trajectories")
@@ -386,7 +395,7 @@ def test_checkpoint_and_resume_continue_counters_and_the_wandb_run(tmp_path, mon
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
     budget = ["pebble.max_feedback=32", "checkpoint.interval=200", "logger.backend=wandb"]
-    budget.append("reward.normalise=true")
+    budget += ["reward.normalise=true", "eval.video=true"]
     run_dir = run_recipe(tmp_path, *budget, "logger.project=pbrl_test")
     assert yaml.safe_load((run_dir / "summary.yaml").read_text())["labels"] == 24
     (first_id,) = wandb_records(run_dir)
@@ -415,6 +424,10 @@ def test_checkpoint_and_resume_continue_counters_and_the_wandb_run(tmp_path, mon
     assert history(records, "eval/return_final")
     clips = list(run_dir.glob("logs/wandb/offline-run-*/files/media/videos/queries/*.mp4"))
     assert len(clips) == 2 * 4  # two clips of each of the four rounds
+    videos = list(run_dir.glob("logs/wandb/offline-run-*/files/media/videos/eval/*.mp4"))
+    assert len(videos) == 2  # the final episode of the first run and of the resumed one
+    assert (run_dir / "videos" / "eval_frame400.mp4").exists()
+    assert (run_dir / "videos" / "eval_frame600.mp4").exists()
     from torchrl_pref import LearnedReward
 
     reward = LearnedReward.load(run_dir / "reward_model")  # what the run learned, reusable

@@ -25,17 +25,18 @@ def test_augmentation_picture(tmp_path):
     assert image.std() > 10
 
 
-def test_perturbations_picture(tmp_path):
-    out = tmp_path / "perturbations.png"
-    cmd = [sys.executable, str(REPO / "scripts" / "augmentation_picture.py"), "--out", str(out)]
-    cmd += ["--perturbations", "--domains", "mountaincar", "--steps", "8", "--size", "48"]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
-    assert done.returncode == 0, done.stderr[-2000:]
-    image = cv2.imread(str(out)).astype(np.int16)
-    tiles = [image[:, k * 96 : (k + 1) * 96] for k in range(7)]  # frame, mask, 5 perturbations
-    assert image.shape == (96, 7 * 96, 3)
-    # below the labels, every perturbation changed the frame somewhere
-    for k in range(2, 7):
+def test_perturbations_picture():
+    """In-process (the script's subprocess path is the test above): each column changed."""
+    sys.path.insert(0, str(REPO / "scripts"))
+    try:
+        import augmentation_picture as script
+    finally:
+        sys.path.pop(0)
+    segments = script.render_all(["mountaincar"], steps=8, size=48, seed=0)
+    image = script.draw_perturbations(segments, scale=2, seed=0).astype(np.int16)
+    assert image.shape == (96, 7 * 96, 3)  # frame, mask, 5 perturbations
+    tiles = [image[:, k * 96 : (k + 1) * 96] for k in range(7)]
+    for k in range(2, 7):  # below the labels, every perturbation changed the frame somewhere
         assert np.abs(tiles[k][24:] - tiles[0][24:]).max() > 10, k
 
 

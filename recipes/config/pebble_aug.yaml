@@ -96,6 +96,7 @@ eval:
   interval: 5000
   episodes: 2                # per periodic evaluation (and the one after pre-training)
   final_episodes: 10         # the final evaluation, the number a run is judged by
+  video: true                # then one more episode, rendered: run_dir/videos and the logger's log_video
 
 logger:
   backend: csv               # csv | wandb | none

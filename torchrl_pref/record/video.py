@@ -1,4 +1,5 @@
-"""Query clips: two segments side by side, scaled up without blur, as H.264 mp4.
+"""Videos: query clips (two segments side by side, scaled up without blur) and evaluation
+rollouts, as H.264 mp4.
 
 Browsers play H.264 in an mp4 with the ``yuv420p`` pixel format (OpenCV's default
 ``mp4v`` codec does not play in Chromium), so clips are written through
@@ -86,3 +87,49 @@ def write_mp4(frames: np.ndarray, path: str | Path, fps: int = 15) -> Path:
 def write_query_clip(pixels: torch.Tensor, path: str | Path, fps: int = 15, scale: int = 4) -> Path:
     """A query's two segments ``[2, T, C, H, W]`` as one side-by-side mp4 clip."""
     return write_mp4(pair_frames(pixels, scale=scale), path, fps=fps)
+
+
+def log_rollout_video(
+    logger, pixels: torch.Tensor, tag: str, step: int, path: str | Path, fps: int = 15
+) -> Path:
+    """One rollout's frames ``[T, C, H, W]`` uint8 as a video: ``path`` (mp4), and the logger.
+
+    TorchRL's ``log_video`` takes it where the logger can encode it: the CSV logger
+    saves it in its own format under its log directory; wandb encodes through moviepy,
+    and without moviepy gets the mp4 at ``path`` instead (``wandb.Video`` of a file, as
+    the query clips).
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from pathlib import Path
+        >>> from torchrl.record.loggers import CSVLogger
+        >>> from torchrl_pref.record.video import log_rollout_video
+        >>> frames = torch.zeros(6, 1, 8, 8, dtype=torch.uint8)
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     logger = CSVLogger("demo", log_dir=tmp)
+        ...     path = log_rollout_video(logger, frames, "eval/video", 0, Path(tmp) / "eval.mp4")
+        ...     print(path.name, path.stat().st_size > 0)
+        eval.mp4 True
+    """
+    if pixels.ndim != 4 or pixels.shape[1] not in (1, 3) or pixels.dtype != torch.uint8:
+        raise ValueError(
+            f"pixels must be [T, C, H, W] uint8 with C 1 or 3, got "
+            f"{tuple(pixels.shape)} {pixels.dtype}."
+        )
+    rgb = pixels.expand(-1, 3, -1, -1) if pixels.shape[1] == 1 else pixels
+    frames = rgb.permute(0, 2, 3, 1).numpy()
+    pad_h, pad_w = frames.shape[1] % 2, frames.shape[2] % 2
+    if pad_h or pad_w:
+        frames = np.pad(frames, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)))
+    path = write_mp4(np.ascontiguousarray(frames), path, fps=fps)
+    name = type(logger).__name__
+    if name == "WandbLogger":
+        from torchrl.record.loggers import wandb as torchrl_wandb
+
+        if not getattr(torchrl_wandb, "_has_moviepy", False):
+            import wandb
+
+            logger.experiment.log({tag: wandb.Video(str(path), format="mp4")})
+            return path
+    logger.log_video(tag, pixels.unsqueeze(0), step=step)
+    return path
