@@ -539,6 +539,47 @@ def plot(summary: list[dict], out_dir: Path, domain: str) -> None:
     plt.close(fig)
 
 
+def plot_distractor(cued: list[dict], path: Path, domain: str) -> None:
+    """Held-out accuracy clean and with the cue inverted, per variant and lambda_I: one panel
+    per cue kind and strength (IQM and 95% interval over seeds)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = sorted({(r["cue"], float(r["strength"])) for r in cued})
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 4.2), squeeze=False)
+    for ax, (cue, strength) in zip(axes[0], panels, strict=True):
+        mine = [r for r in cued if (r["cue"], float(r["strength"])) == (cue, strength)]
+        arms = sorted(
+            {(r["variant"], float(r["lambda_inv"])) for r in mine},
+            key=lambda a: (list(VARIANTS).index(a[0]), a[1]),
+        )
+        for j, (view, colour) in enumerate((("clean", "C0"), ("inverted", "C3"))):
+            for i, (variant, lam) in enumerate(arms):
+                group = [
+                    r for r in mine if (r["variant"], float(r["lambda_inv"])) == (variant, lam)
+                ]
+                entry = iqm_entries(group, [f"accuracy_{view}"])
+                y = entry[f"accuracy_{view}"]
+                err = [[y - entry[f"accuracy_{view}_low"]], [entry[f"accuracy_{view}_high"] - y]]
+                ax.bar(i + 0.4 * j - 0.2, y, 0.4, yerr=err, color=colour, capsize=2,
+                       label=f"cue {view}" if i == 0 else None)  # fmt: skip
+        ax.set_xticks(range(len(arms)))
+        ax.set_xticklabels([v if v == "none" else f"{v} {lam:g}" for v, lam in arms],
+                           rotation=70, fontsize=7)  # fmt: skip
+        ax.axhline(0.8, color="k", linestyle=":", linewidth=1)
+        ax.set_ylim(0, 1)
+        ax.set_title(f"{cue} cue on {strength:.0%} of the pairs", fontsize=10)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0][0].set_ylabel("held-out accuracy")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"The distractor test on {domain} (dotted: the 0.8 goal, cue inverted)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def recovery(cfg: DictConfig, data: tuple, heldout_pairs, results: Path) -> list[dict]:
     """Every (teacher, seed, budget, variant) cell not in ``results``; rows written as they end."""
     train_store, _, heldout, frame_shape, action_dim = data
@@ -824,6 +865,7 @@ def main(cfg: DictConfig) -> None:
     if not rows:  # budgets: []: the distractor test alone
         cued = read_results(out_dir / "distractor.csv")
         (out_dir / "tables.md").write_text("\n".join(distractor_table(cued, cfg.domain)) + "\n")
+        plot_distractor(cued, out_dir / "distractor.png", cfg.domain)
         print(f"done in {time.perf_counter() - start:.0f} s: {out_dir / 'distractor.csv'}")
         return
     summary = summarise(rows, out_dir)
