@@ -47,3 +47,36 @@ def labelled_square_pairs(
     labels, _ = SimulatedTeacher().label(pairs)
     pairs["label"] = labels
     return pairs
+
+
+def numbered_steps(
+    first: int, n: int, frame=(3, 16, 16), episode: int = 7, reward_scale: float = 0.0
+) -> TensorDict:
+    """Steps ``first ..`` whose entries say which step they are: episodes of ``episode``
+    steps, pixels ``step % 251``, observation ``step``, reward ``step * reward_scale``."""
+    ids = torch.arange(first, first + n)
+    return TensorDict(
+        {
+            "pixels": (ids % 251).to(torch.uint8).view(-1, 1, 1, 1).expand(-1, *frame).clone(),
+            "observation": ids.float().unsqueeze(-1),
+            "is_init": (ids % episode == 0).unsqueeze(-1),
+            ("next", "reward"): ids.float().unsqueeze(-1) * reward_scale,
+        },
+        batch_size=[n],
+    )
+
+
+def sac_and_trajectory_stores(capacity: int, **store_kwargs):
+    """The recipe's pair: a SAC replay buffer and the trajectory store, slot for slot."""
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from torchrl_pref import TrajectoryStore
+
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=8)
+    return rb, TrajectoryStore(capacity, **store_kwargs)
+
+
+def extend_both(rb, store, data: TensorDict) -> None:
+    """The recipe's split: frames to the store, the rest to the SAC buffer."""
+    store.extend(data.select("pixels", "is_init"))
+    rb.extend(data.select("observation", ("next", "reward")))

@@ -14,9 +14,8 @@ import time
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from torchrl_pref import TrajectoryStore
+from tests._synthetic import extend_both, numbered_steps, sac_and_trajectory_stores
 from torchrl_pref.checkpoints import RunCheckpoints
 from torchrl_pref.data.integrity import IntegrityError, write_manifest
 
@@ -24,28 +23,15 @@ FRAME = (3, 16, 16)
 
 
 def collected(first: int, n: int, episode: int = 7) -> TensorDict:
-    """Steps ``first ..`` of episodes of ``episode`` steps; entries say which step they are."""
-    ids = torch.arange(first, first + n)
-    return TensorDict(
-        {
-            "pixels": (ids % 256).to(torch.uint8).view(-1, 1, 1, 1).expand(-1, *FRAME).clone(),
-            "observation": ids.float().unsqueeze(-1),
-            "is_init": (ids % episode == 0).unsqueeze(-1),
-            ("next", "reward"): torch.zeros(n, 1),
-        },
-        batch_size=[n],
-    )
+    return numbered_steps(first, n, FRAME, episode)
 
 
 def stores(capacity: int):
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=8)
-    return rb, TrajectoryStore(capacity, holdout_every=3)
+    return sac_and_trajectory_stores(capacity, holdout_every=3)
 
 
 def extend(rb, store, first: int, n: int) -> None:
-    data = collected(first, n)
-    store.extend(data.select("pixels", "is_init"))
-    rb.extend(data.select("observation", ("next", "reward")))
+    extend_both(rb, store, collected(first, n))
 
 
 def run_bytes(run_dir) -> int:

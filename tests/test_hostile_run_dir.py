@@ -25,8 +25,9 @@ from pathlib import Path
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
 
+from tests._synthetic import extend_both, numbered_steps, sac_and_trajectory_stores
 from torchrl_pref import PreferenceBuffer, TrajectoryStore
 from torchrl_pref.checkpoints import RunCheckpoints
 from torchrl_pref.labelling.clips import QueryArchive
@@ -42,26 +43,15 @@ MARKER = "pwned"
 
 
 def steps(first: int, n: int) -> TensorDict:
-    ids = torch.arange(first, first + n)
-    return TensorDict(
-        {
-            "pixels": (ids % 251).to(torch.uint8).view(-1, 1, 1, 1).expand(-1, *FRAME).clone(),
-            "observation": ids.float().unsqueeze(-1),
-            "is_init": (ids % 5 == 0).unsqueeze(-1),
-            ("next", "reward"): ids.float().unsqueeze(-1) / 10,
-        },
-        batch_size=[n],
-    )
+    return numbered_steps(first, n, FRAME, episode=5, reward_scale=0.1)
 
 
 def stores() -> tuple[TensorDictReplayBuffer, TrajectoryStore]:
-    return TensorDictReplayBuffer(storage=LazyTensorStorage(CAPACITY)), TrajectoryStore(CAPACITY)
+    return sac_and_trajectory_stores(CAPACITY)
 
 
 def extend(rb, store, first: int, n: int) -> None:
-    data = steps(first, n)
-    store.extend(data.select("pixels", "is_init"))
-    rb.extend(data.select("observation", ("next", "reward")))
+    extend_both(rb, store, steps(first, n))
 
 
 def pairs(first: int, n: int) -> TensorDict:
