@@ -18,6 +18,7 @@ import atexit
 import hashlib
 import os
 import pickle
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -204,6 +205,12 @@ def without_transient_files(run: Path) -> None:
         extra.unlink()
 
 
+def stable_name(path: str) -> str:
+    """``path`` with the segments' random suffix as ``*``: the same in every process that
+    collects the tests (pytest-xdist's workers must agree on the test ids)."""
+    return re.sub(r"(\d{12}-\d{12})-[0-9a-f]{8}", r"\1-*", path)
+
+
 # Built once at collection: the segments' names carry a random suffix, so the cases
 # (one per path) must come from the very run the tests damage copies of.
 TEMPLATE = Path(tempfile.mkdtemp(prefix="torchrl_pref-hostile-")) / "run"
@@ -213,7 +220,7 @@ without_transient_files(TEMPLATE)
 # The cache's own directory, like a run's, may be a link (a data disk): not a case.
 CASES = [
     (str(p.relative_to(TEMPLATE)), how)
-    for p in sorted(TEMPLATE.rglob("*"))
+    for p in sorted(TEMPLATE.rglob("*"), key=lambda p: stable_name(str(p)))
     for how in DAMAGES
     if not (p.relative_to(TEMPLATE).as_posix() == "episodes" and how in ("symlink", "relinked"))
 ]
@@ -238,7 +245,9 @@ def names(relative: Path) -> list[str]:
     return [relative.name, *(p.name for p in relative.parents if p.name)]
 
 
-@pytest.mark.parametrize(("relative", "how"), CASES, ids=[f"{r}:{h}" for r, h in CASES])
+@pytest.mark.parametrize(
+    ("relative", "how"), CASES, ids=[f"{stable_name(r)}:{h}" for r, h in CASES]
+)
 def test_a_damaged_run_file_gives_what_was_saved_or_an_error_naming_it(
     template, tmp_path, relative, how
 ):
