@@ -7,6 +7,8 @@ import re
 import subprocess
 import sys
 
+import pytest
+
 from .test_recipe import REPO
 
 
@@ -56,3 +58,53 @@ def test_every_image_under_docs_is_shown_somewhere():
     pages += (REPO / "README.md").read_text()
     unused = [p.name for p in (REPO / "docs" / "img").iterdir() if p.name not in pages]
     assert not unused, unused
+
+
+def test_the_distractor_table_is_the_csv_s_iqms():
+    """Every cell of docs/data/distractor_mountaincar_tables.md is its runs' IQM (rliable's:
+    the 25%-trimmed mean over seeds), recomputed from docs/data/distractor_mountaincar.csv."""
+    import csv
+
+    from scipy.stats import trim_mean
+
+    data = REPO / "docs" / "data"
+    with open(data / "distractor_mountaincar.csv") as f:
+        runs = list(csv.DictReader(f))
+    views = ["clean", "consistent", "neutral", "inverted"]
+    rows = [
+        line.split("|")[1:-1]
+        for line in (data / "distractor_mountaincar_tables.md").read_text().splitlines()
+        if line.startswith("| colour") or line.startswith("| pattern")
+    ]
+    assert len(rows) == len(
+        {(r["cue"], r["strength"], r["variant"], r["lambda_inv"]) for r in runs}
+    )
+    for cells in rows:
+        cue, strength, _, variant, lam, seeds = (c.strip() for c in cells[:6])
+
+        def key(r: dict) -> tuple:
+            return (
+                r["cue"],
+                f"{float(r['strength']):.0%}",
+                r["variant"],
+                f"{float(r['lambda_inv']):g}",
+            )
+
+        group = [r for r in runs if key(r) == (cue, strength, variant, lam)]
+        assert len(group) == int(seeds) == 5, cells
+        for view, cell in zip(views, cells[7:11], strict=True):
+            iqm = trim_mean([float(r[f"accuracy_{view}"]) for r in group], 0.25)
+            assert float(cell.split("[")[0]) == pytest.approx(iqm, abs=6e-4), (cells[:6], view)
+
+
+def test_the_perturbations_example_runs(tmp_path):
+    example = next(b for b in python_blocks("augmentation.md") if "perturbations=" in b)
+    check = example + (
+        "\nimport torch\nfrom tensordict import TensorDict\n"
+        "frames = torch.randint(0, 256, (2, 5, 3, 16, 16), dtype=torch.uint8)\n"
+        "out = aug(TensorDict(pixels=frames, batch_size=[2, 5]))['pixels_aug']\n"
+        "print(tuple(out.shape), bool((out[:, 0] != frames[:, 0, None]).any()))\n"
+    )
+    done = run_example(check, tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.strip().splitlines()[-1] == "(2, 5, 2, 3, 16, 16) True"  # s_0 perturbed too
