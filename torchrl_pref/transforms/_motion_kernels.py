@@ -334,23 +334,6 @@ class Plan(NamedTuple):
     perturb_first: bool = False
 
 
-def identity_parameters(frames: torch.Tensor, copies: int) -> Parameters:
-    """No jitter, no overlay: what a blur-only plan passes the kernel."""
-    n, c = frames.shape[:2]
-    return Parameters(
-        torch.ones(n, copies, 2, c),
-        torch.zeros(n, copies, 2, c),
-        torch.zeros(n, copies, 2),
-        torch.zeros(n, copies, dtype=torch.int64),
-        frames[:0].contiguous(),
-    )
-
-
-def blur_plan(frames: torch.Tensor, copies: int, blur_moving: bool) -> Plan:
-    """The paper's augmentation: one region blurred, nothing else."""
-    return Plan((blur_moving, not blur_moving), (False, False), identity_parameters(frames, copies))
-
-
 def augment_frames(
     cur: torch.Tensor,
     ref: torch.Tensor,
@@ -372,8 +355,8 @@ def augment_frames(
         sigmas: blur standard deviations, one output copy each.
         kernel_sizes: odd kernel size per sigma.
         threshold: a pixel moved where any channel differs by more than this.
-        plan: what each region gets (:func:`blur_plan` for the paper's blur of one
-            region), with the random factors of :func:`draw_parameters`.
+        plan: what each region gets, with the random factors of
+            :func:`~torchrl_pref.transforms.perturbations.draw_parameters`.
         want_mask: also return the boolean mask ``[N, 1, H, W]``.
         backend: ``"numba"``, ``"torch"`` or ``"auto"`` (Numba on CPU when installed).
 

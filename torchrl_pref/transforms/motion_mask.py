@@ -16,7 +16,6 @@ from torchrl_pref.transforms._motion_kernels import (
     BACKENDS,
     Plan,
     augment_frames,
-    blur_plan,
     default_kernel_size,
 )
 from torchrl_pref.transforms.perturbations import (
@@ -200,9 +199,8 @@ class MotionMaskAugment(Transform):
                 raise ValueError(f"Unknown region={region!r}; expected one of {REGIONS}.")
             perturbations = {region: (GaussianBlur(),)}
         self.perturbations = check_perturbations(perturbations)
-        self._blur_only = (
-            not any(needs_pointwise(self.perturbations)) and sum(blurs(self.perturbations)) == 1
-        )
+        # what each region gets, (moving, static): fixed once the chains are checked
+        self._blur, self._pointwise = blurs(self.perturbations), needs_pointwise(self.perturbations)
         if not (
             isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold >= 0
         ):
@@ -254,15 +252,9 @@ class MotionMaskAugment(Transform):
         )
 
     def _plan(self, frames: torch.Tensor) -> Plan:
-        copies = self.num_copies
-        first = self.first_frame == "static"
-        if self._blur_only:
-            plan = blur_plan(frames, copies, blur_moving=blurs(self.perturbations)[0])
-            return plan._replace(perturb_first=first)
-        parameters = draw_parameters(self.perturbations, frames, copies)
-        return Plan(
-            blurs(self.perturbations), needs_pointwise(self.perturbations), parameters, first
-        )
+        # without jitter or overlay the draws are the identity and take no random numbers
+        parameters = draw_parameters(self.perturbations, frames, self.num_copies)
+        return Plan(self._blur, self._pointwise, parameters, self.first_frame == "static")
 
     def _augment_pair(
         self, key: NestedKey, current: torch.Tensor, previous: torch.Tensor | None

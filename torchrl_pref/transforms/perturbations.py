@@ -268,10 +268,6 @@ def blurs(chains: Mapping[str, Sequence[Perturbation]]) -> tuple[bool, bool]:
     return tuple(find(chains.get(r, ()), GaussianBlur) is not None for r in REGIONS)
 
 
-def is_random(chains: Mapping[str, Sequence[Perturbation]]) -> bool:
-    return any(needs_pointwise(chains))
-
-
 def describe(chains: Mapping[str, Sequence[Perturbation]]) -> str:
     """``"moving: GaussianBlur; static: ColourJitter(...)"``, for reprs and logs."""
     return (
