@@ -678,7 +678,13 @@ def distractor(cfg: DictConfig, data: tuple, path: Path) -> list[dict]:
     pairs = with_visible_reward(pairs, d.reward)
     truth, _ = SimulatedTeacher.from_preset("oracle").label(pairs)
     action_dim = pairs["segments", "action"].shape[-1] if d.use_action else 0
-    reads = str(bool(d.use_action))
+
+    def cell_of(cue, strength, variant, lam, budget, seed) -> tuple:
+        """``distractor_cell`` of the row this run would write."""
+        row = {"cue": cue, "strength": strength, "variant": variant, "lambda_inv": lam}
+        row.update(budget=budget, seed=seed, training_rule=training_rule)
+        return distractor_cell({**row, "use_action": bool(d.use_action), "reward": d.reward})
+
     runs = [
         (variant, lam)
         for variant in d.variants
@@ -693,18 +699,7 @@ def distractor(cfg: DictConfig, data: tuple, path: Path) -> list[dict]:
                     (b, v, lam)
                     for b in d.budgets
                     for v, lam in runs
-                    if (
-                        cue,
-                        float(strength),
-                        v,
-                        float(lam),
-                        b,
-                        seed,
-                        training_rule,
-                        reads,
-                        d.reward,
-                    )
-                    not in done
+                    if cell_of(cue, strength, v, lam, b, seed) not in done
                 ]
                 if not todo:
                     continue
