@@ -44,10 +44,15 @@ def pair_frames(pixels: torch.Tensor, scale: int = 4, gap: int = 8) -> np.ndarra
     steps, height = left.shape[:2]
     spacer = np.full((steps, height, gap, 3), 255, dtype=np.uint8)
     clip = np.concatenate([left, spacer, right], axis=2)
-    pad_h, pad_w = clip.shape[1] % 2, clip.shape[2] % 2
+    return _even_size(clip, fill=255)
+
+
+def _even_size(frames: np.ndarray, fill: int = 0) -> np.ndarray:
+    """``[T, H, W, 3]`` frames padded (bottom, right) to even H and W, as ``yuv420p`` needs."""
+    pad_h, pad_w = frames.shape[1] % 2, frames.shape[2] % 2
     if pad_h or pad_w:
-        clip = np.pad(clip, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)), constant_values=255)
-    return np.ascontiguousarray(clip)
+        frames = np.pad(frames, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)), constant_values=fill)
+    return np.ascontiguousarray(frames)
 
 
 def write_mp4(frames: np.ndarray, path: str | Path, fps: int = 15) -> Path:
@@ -117,11 +122,7 @@ def log_rollout_video(
             f"{tuple(pixels.shape)} {pixels.dtype}."
         )
     rgb = pixels.expand(-1, 3, -1, -1) if pixels.shape[1] == 1 else pixels
-    frames = rgb.permute(0, 2, 3, 1).numpy()
-    pad_h, pad_w = frames.shape[1] % 2, frames.shape[2] % 2
-    if pad_h or pad_w:
-        frames = np.pad(frames, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)))
-    path = write_mp4(np.ascontiguousarray(frames), path, fps=fps)
+    path = write_mp4(_even_size(rgb.permute(0, 2, 3, 1).numpy()), path, fps=fps)
     name = type(logger).__name__
     if name == "WandbLogger":
         from torchrl.record.loggers import wandb as torchrl_wandb
