@@ -417,7 +417,8 @@ def main(cfg: DictConfig) -> None:
         checkpoint()
         if cfg.reward.learned and round_.rounds:  # for any TorchRL pipeline: LearnedReward.load
             ensemble.save(run_dir / "reward_model", stats=state.reward_stats)
-    train_env.close()
+    if not train_env.is_closed:  # a local collector closes the env it stepped
+        train_env.close()
     eval_env.close()
     if logger is not None:
         logger.close()  # wandb: the run finishes (its summary written), a resume reopens it

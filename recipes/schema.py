@@ -44,6 +44,7 @@ class EnvConfig:
     grayscale: bool = MISSING
     frame_stack: int = MISSING
     fast_render: bool = MISSING
+    max_steps: int | None = None
 
 
 @dataclass
@@ -74,6 +75,7 @@ class ReplayBufferConfig:
 class PolicyConfig:
     obs: str = MISSING
     hidden: list[int] = MISSING
+    activation: str = MISSING
     feature_dim: int = MISSING
 
 
@@ -178,6 +180,7 @@ CHOICES = {
     "reward.frame": ("before", "after"),
     "reward.input": ("pixels", "state"),  # the frame r(s_t, a_t) reads: PEBBLE's, or the next
     "policy.obs": ("state", "pixels"),
+    "policy.activation": ("relu", "tanh"),  # utils.ACTIVATIONS
     "logger.backend": ("csv", "wandb", "none"),
     "teacher.kind": ("simulated", "human"),
     "teacher.preset": tuple(PRESETS),  # simulated teachers only
@@ -265,7 +268,12 @@ def validate_config(cfg: DictConfig) -> None:
             "reward.augment=true augments frames, but reward.input=state reads state vectors: "
             "set reward.augment=false (PEBBLE from states)."
         )
-    length = EPISODE_LENGTHS[cfg.env.domain]
+    max_steps = cfg.env.max_steps
+    if max_steps is not None and (
+        not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1
+    ):
+        raise ValueError(f"env.max_steps must be null or an integer >= 1, got {max_steps!r}.")
+    length = min(EPISODE_LENGTHS[cfg.env.domain], max_steps or EPISODE_LENGTHS[cfg.env.domain])
     if cfg.pebble.segment > length:
         raise ValueError(
             f"pebble.segment={cfg.pebble.segment} is longer than an episode of {cfg.env.domain} "

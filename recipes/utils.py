@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 from collections.abc import Iterator
 from functools import partial
@@ -69,6 +70,7 @@ def environment_kwargs(cfg: DictConfig, seed_offset: int = 0, pixels: bool = Tru
         "device": cfg.device,  # outputs on the learner's device; rendering stays on the CPU
         "pixels": pixels,
         "episode_reward": True,
+        "max_steps": cfg.env.max_steps,
     }
 
 
@@ -87,7 +89,8 @@ def make_training_environment(cfg: DictConfig):
 
 
 def episode_length(cfg: DictConfig) -> int:
-    return EPISODE_LENGTHS[cfg.env.domain]
+    """Steps of a full episode: the domain's, or ``env.max_steps`` if shorter."""
+    return min(EPISODE_LENGTHS[cfg.env.domain], cfg.env.max_steps or math.inf)
 
 
 # ---------------------------------------------------------------------------- agent
@@ -114,9 +117,8 @@ def make_sac_agent(cfg: DictConfig, env):
         obs_key, obs_dim = "embedding", cfg.policy.feature_dim
     else:
         obs_key, obs_dim = "observation", env.observation_spec["observation"].shape[-1]
-    hidden = list(cfg.policy.hidden)
     actor_net = nn.Sequential(
-        MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=hidden),
+        make_mlp(cfg, obs_dim, 2 * act_dim),
         NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
     )
     actor = ProbabilisticActor(
@@ -146,11 +148,22 @@ def make_qvalue(cfg: DictConfig, env) -> ValueOperator:
         obs_key, obs_dim = "embedding", cfg.policy.feature_dim
     else:
         obs_key, obs_dim = "observation", env.observation_spec["observation"].shape[-1]
-    qvalue = ValueOperator(
-        MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=list(cfg.policy.hidden)),
-        in_keys=[obs_key, "action"],
-    )
+    qvalue = ValueOperator(make_mlp(cfg, obs_dim + act_dim, 1), in_keys=[obs_key, "action"])
     return qvalue.to(cfg.device)
+
+
+#: ``policy.activation``: the hidden layers' activation of actor and Q-networks.
+ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
+
+
+def make_mlp(cfg: DictConfig, in_features: int, out_features: int) -> MLP:
+    """TorchRL's ``MLP`` with ``policy.hidden`` cells and ``policy.activation``."""
+    return MLP(
+        in_features=in_features,
+        out_features=out_features,
+        num_cells=list(cfg.policy.hidden),
+        activation_class=ACTIVATIONS[cfg.policy.activation],
+    )
 
 
 def make_entropy_encoder(cfg: DictConfig, env) -> PixelEncoder | None:
@@ -217,63 +230,35 @@ def reset_critic(cfg: DictConfig, env, loss: SACLoss, optimizer: torch.optim.Opt
 # ------------------------------------------------------------------------ collection
 
 
-class SeededCollector:
-    """Seed steps with held random actions, then the policy: two TorchRL collectors in turn.
-
-    TorchRL's ``init_random_frames`` draws independent uniform actions; PEBBLE's seed
-    steps are those with ``collector.random_action_repeat=1``. Held actions
-    (``HeldRandomPolicy``) explore far more in MountainCar.
-    """
-
-    def __init__(self, cfg: DictConfig, env, policy, total_frames: int, random_frames: int):
-        repeat = cfg.collector.random_action_repeat
-        random_frames = min(random_frames, total_frames)
-        self._phases = [
-            (HeldRandomPolicy(env.action_spec_unbatched, repeat=repeat), random_frames),
-            (policy, total_frames - random_frames),
-        ]
-        self._cfg, self._env = cfg, env
-        self._current: Collector | None = None
-
-    def __iter__(self):
-        for policy, frames in self._phases:
-            if frames <= 0:
-                continue
-            # Unbounded, stopped here: a collector that reaches its total_frames closes the
-            # env, and a closed ParallelEnv restarts its workers (fresh envs, first seeds).
-            self._current = Collector(
-                self._env,
-                policy,
-                frames_per_batch=self._cfg.collector.frames_per_batch,
-                total_frames=-1,
-            )
-            collected = 0
-            for batch in self._current:
-                yield batch
-                collected += batch.numel()
-                if collected >= frames:
-                    break
-            self._current.shutdown(close_env=False)  # the next phase steps the same env
-            self._current = None
-
-    def shutdown(self) -> None:
-        if self._current is not None:
-            self._current.shutdown(close_env=False)  # the recipe closes its envs itself
-
-
 def make_collector(
     cfg: DictConfig, env, policy, total_frames: int | None = None, random_frames: int | None = None
-) -> SeededCollector | RayCollector:
+) -> Collector | RayCollector:
     """The collector; a resumed run passes the frames and random frames still to go.
 
-    ``collector.backend=local`` steps ``env`` here (:class:`SeededCollector`);
-    ``collector.backend=ray`` runs :func:`make_ray_collector`'s remote collectors.
+    Every backend runs one TorchRL collector whose policy takes the seed steps itself
+    (:func:`seed_steps_then`): ``collector.backend=local`` is ``Collector`` on ``env``,
+    ``collector.backend=ray`` :func:`make_ray_collector`'s remote collectors.
     """
     total = cfg.collector.total_frames if total_frames is None else total_frames
     seed_frames = cfg.collector.init_random_frames if random_frames is None else random_frames
     if cfg.collector.backend == "ray":
         return make_ray_collector(cfg, env, policy, total, seed_frames)
-    return SeededCollector(cfg, env, policy, total_frames=total, random_frames=seed_frames)
+    seeded = seed_steps_then(cfg, env, policy, seed_frames, envs=cfg.collector.num_workers)
+    return Collector(
+        env, seeded, frames_per_batch=cfg.collector.frames_per_batch, total_frames=total
+    )
+
+
+def seed_steps_then(cfg: DictConfig, env, policy, random_frames: int, envs: int):
+    """``policy`` after ``random_frames`` seed steps of held random actions, shared by
+    ``envs`` envs (:class:`SeedStepsThenPolicy`, :class:`HeldRandomPolicy`).
+
+    TorchRL's ``init_random_frames`` draws independent uniform actions; PEBBLE's seed
+    steps are those with ``collector.random_action_repeat=1``. Held actions explore far
+    more in MountainCar.
+    """
+    seed = HeldRandomPolicy(env.action_spec_unbatched, repeat=cfg.collector.random_action_repeat)
+    return SeedStepsThenPolicy(seed, policy, seed_steps=-(-random_frames // envs))
 
 
 def make_ray_collector(
@@ -296,10 +281,7 @@ def make_ray_collector(
     from torchrl.collectors.distributed import RayCollector
 
     workers = cfg.collector.num_workers
-    seed_policy = HeldRandomPolicy(
-        env.action_spec_unbatched, repeat=cfg.collector.random_action_repeat
-    )
-    seeded = SeedStepsThenPolicy(seed_policy, policy, seed_steps=-(-random_frames // workers))
+    seeded = seed_steps_then(cfg, env, policy, random_frames, envs=workers)
     # Each env steps in a process of its own (a one-env ParallelEnv inside the worker): Ray
     # runs a collector's calls on a worker thread, and MuJoCo's EGL contexts only render on
     # the thread that made them.

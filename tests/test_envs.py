@@ -73,11 +73,26 @@ def test_mountaincar_truncates_at_999_steps():
     env.close()
 
 
+def test_max_steps_truncates_sooner_and_the_next_episode_starts_afresh():
+    env = make_env("mountaincar", max_steps=30, episode_reward=True)
+    rollout = env.rollout(70, break_when_any_done=False)
+    done = rollout["next", "done"].squeeze(-1).nonzero().squeeze(-1).tolist()
+    assert done == [29, 59]
+    assert rollout["next", "truncated"][29] and not rollout["next", "terminated"][29]
+    assert rollout["step_count"][30].item() == 0  # the reset after the truncation
+    second = rollout["next", "reward"][30:60].sum()
+    assert torch.isclose(rollout["next", "episode_reward"][59].squeeze(), second)
+    env.close()
+
+
 def test_bad_options():
     with pytest.raises(ValueError, match="Unknown domain"):
         make_env("cartpole")
     with pytest.raises(ValueError, match="frame_stack"):
         make_env("mountaincar", frame_stack=0)
+    for bad in (0, True):
+        with pytest.raises(ValueError, match="max_steps must be None or an integer >= 1"):
+            make_env("mountaincar", max_steps=bad)
 
 
 @pytest.mark.parametrize("domain", DOMAINS)

@@ -110,6 +110,42 @@ def test_seed_steps_come_first_then_the_policy_with_the_same_keys():
     assert seeded.steps == 5
 
 
+def test_a_stochastic_policy_draws_nothing_during_the_seed_steps():
+    """The seed steps take the same actions, and leave torch's generator where the
+    seed policy alone leaves it, whatever policy follows them."""
+    from tensordict.nn import NormalParamExtractor, TensorDictModule
+    from torchrl.data import Bounded
+    from torchrl.envs import ExplorationType, set_exploration_type
+    from torchrl.modules import ProbabilisticActor, TanhNormal
+
+    from torchrl_pref.modules.exploration import HeldRandomPolicy, SeedStepsThenPolicy
+
+    def seeded_by(net_seed: int, seed_steps: int = 3):
+        torch.manual_seed(net_seed)
+        net = torch.nn.Sequential(torch.nn.Linear(3, 4), NormalParamExtractor())
+        actor = ProbabilisticActor(
+            TensorDictModule(net, ["observation"], ["loc", "scale"]),
+            in_keys=["loc", "scale"],
+            distribution_class=TanhNormal,
+        )
+        return SeedStepsThenPolicy(HeldRandomPolicy(Bounded(-1.0, 1.0, (2,))), actor, seed_steps)
+
+    runs = []
+    for net_seed in (0, 1):
+        seeded = seeded_by(net_seed)
+        torch.manual_seed(7)
+        with set_exploration_type(ExplorationType.RANDOM):  # as a collector runs it
+            actions = [seeded(step(start=i == 0))["action"] for i in range(3)]
+        runs.append((torch.stack(actions), torch.rand(1)))
+    torch.manual_seed(7)
+    alone = HeldRandomPolicy(Bounded(-1.0, 1.0, (2,)))
+    expected = torch.stack([alone(step(start=i == 0))["action"] for i in range(3)])
+    expected_next = torch.rand(1)
+    for actions, next_draw in runs:
+        assert torch.equal(actions, expected)
+        assert torch.equal(next_draw, expected_next)
+
+
 def test_weight_updates_reach_the_policy_and_leave_the_step_count_alone():
     """What a remote collector's copy receives: the learner's parameters and buffers."""
     import copy

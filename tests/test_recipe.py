@@ -25,6 +25,7 @@ TINY = [
     "collector.total_frames=400",
     "collector.frames_per_batch=100",
     "collector.init_random_frames=100",
+    "env.max_steps=100",  # four episodes: a held-out one and queries' (and short evaluations)
     "pebble.unsupervised_frames=100",
     "pebble.segment=10",
     "pebble.feedback_per_round=8",
@@ -35,7 +36,7 @@ TINY = [
     "reward.batch_pairs=8",
     "eval.interval=100000",
     "eval.episodes=1",
-    "eval.final_episodes=1",  # up to 999 steps each: ten were most of a tiny run's time
+    "eval.final_episodes=1",
     "eval.video=false",  # one more episode, rendered: on in the tests of videos
     "replay_buffer.batch_size=64",
     "optim.utd_ratio=0.1",
@@ -146,6 +147,9 @@ def tiny_cfg(**changes):
         ("pebble.segment", 5000, r"pebble\.segment=5000 is longer than an episode"),
         ("replay_buffer.size", 20, r"replay_buffer\.size=20 must hold at least one segment"),
         ("reward.lr", 0.0, r"reward\.lr"),
+        ("env.max_steps", 0, r"env\.max_steps must be null or an integer >= 1"),
+        ("env.max_steps", 5, r"pebble\.segment=50 is longer than an episode of mountaincar \(5 "),
+        ("policy.activation", "gelu", r"policy\.activation must be one of \['relu', 'tanh'\]"),
         ("env.domain", "pong", r"env\.domain"),
         ("reward.frame", "during", r"reward\.frame"),
         ("reward.heldout_every", 1, r"reward\.heldout_every must be 0"),
@@ -313,13 +317,14 @@ def test_critic_reset_is_a_fresh_construction_and_drops_the_critic_moments():
     env.close()
 
 
-def test_episode_returns_restart_when_the_collector_switches_to_the_policy():
-    """The cut-off seed episode is not added to the next one (the teacher's thresholds)."""
+def test_an_episode_goes_on_across_the_switch_to_the_policy():
+    """One collector for the whole run: the seed steps end inside an episode, the policy
+    finishes it, and its return counts every step (the teacher's thresholds)."""
     import torch
     from torchrl.envs import StepCounter
 
     utils = recipe_module("utils")
-    cfg = tiny_cfg(**{"collector.frames_per_batch": 50})
+    cfg = tiny_cfg(**{"collector.frames_per_batch": 50, "collector.random_action_repeat": 10})
     env = utils.make_environment(cfg).append_transform(StepCounter(max_steps=80))
     policy, *_ = utils.make_sac_agent(cfg, env)
     collector = utils.make_collector(cfg, env, policy, total_frames=150, random_frames=50)
@@ -327,9 +332,12 @@ def test_episode_returns_restart_when_the_collector_switches_to_the_policy():
     collector.shutdown()
     done = data["next", "done"].squeeze(-1)
     first_end = int(done.nonzero()[0])
-    assert first_end == 50 + 79  # the policy's first episode ends at its 80th step
-    expected = data["next", "reward"][50 : first_end + 1].sum()
+    assert first_end == 79  # no reset at the switch (frame 50): the episode's 80th step
+    expected = data["next", "reward"][: first_end + 1].sum()
     assert torch.isclose(data["next", "episode_reward"][first_end].squeeze(), expected)
+    actions = data["action"].squeeze(-1)
+    held = cfg.collector.random_action_repeat
+    assert torch.equal(actions[:held], actions[:1].expand(held))  # seed steps: held actions
     env.close()
 
 
@@ -494,7 +502,9 @@ def test_ray_collectors_take_their_seed_steps_then_follow_the_learners_weights(
     seed_actions, first_policy, updated = (b["action"] for b in batches)
     low, high = env.action_spec_unbatched.space.low, env.action_spec_unbatched.space.high
     assert ((seed_actions >= low) & (seed_actions <= high)).all()  # uniform in the bounds
-    assert seed_actions.std() > 0.25 * (high - low).min()
+    quarter = (high - low) / 4  # 40 uniform draws miss either end quarter with p < 1e-4
+    assert (seed_actions.min() < low + quarter).all()
+    assert (seed_actions.max() > high - quarter).all()
     assert not torch.allclose(first_policy, updated)
     assert torch.allclose(updated, low.expand_as(updated), atol=1e-4)  # the new weights
     env.close()

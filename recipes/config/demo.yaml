@@ -26,6 +26,7 @@ replay_buffer:
   batch_size: 128
 policy:
   hidden: [128, 128]
+  activation: relu           # as B-Pref's SAC: a SAC update 17% cheaper than tanh on an AVX2 CPU
 optim:
   utd_ratio: 0.5
   critic_reset: false        # PEBBLE's reset wiped the swinging policy in a prototype here

@@ -23,6 +23,7 @@ env:
   grayscale: false
   frame_stack: 1
   fast_render: true
+  max_steps: null            # episodes truncated after this many steps (null: the domain's limit)
 
 collector:
   total_frames: 30000
@@ -46,6 +47,7 @@ replay_buffer:
 policy:
   obs: state                 # state (CPU default) | pixels (DrQ encoder, random shifts)
   hidden: [256, 256]
+  activation: tanh           # the MLPs' (TorchRL's MLP default) | relu (B-Pref's, TorchRL's sota SAC)
   feature_dim: 50            # pixel encoder's output (policy.obs=pixels)
 
 optim:

@@ -241,6 +241,7 @@ def make_env(
     device: str | torch.device = "cpu",
     pixels: bool = True,
     episode_reward: bool = False,
+    max_steps: int | None = None,
 ) -> TransformedEnv:
     """One of the paper's domains on pixels, with the state, as a TorchRL env.
 
@@ -259,6 +260,8 @@ def make_env(
             a state policy, whose frames nobody reads.
         episode_reward: append TorchRL's ``RewardSum``: each episode's return so far
             as ``episode_reward`` (a reset that no ``done`` preceded starts it anew).
+        max_steps: episodes end (truncated) after this many steps, if sooner than
+            the domain's own limit (``EPISODE_LENGTHS``); None keeps that limit.
 
     Examples:
         >>> env = make_env("mountaincar", seed=0)
@@ -274,6 +277,8 @@ def make_env(
         raise ValueError(f"Unknown domain {domain!r}; expected one of {DOMAINS}.")
     if frame_stack < 1:
         raise ValueError(f"frame_stack must be >= 1, got {frame_stack}.")
+    if max_steps is not None and (isinstance(max_steps, bool) or max_steps < 1):
+        raise ValueError(f"max_steps must be None or an integer >= 1, got {max_steps!r}.")
     seed_everything(seed)
     transforms = []
     if domain == "mountaincar":
@@ -293,7 +298,7 @@ def make_env(
     transforms += [
         DoubleToFloat(),
         InitTracker(),
-        StepCounter(),  # the wrapped envs enforce their own time limits
+        StepCounter(max_steps),  # None: the wrapped envs enforce their own time limits
     ]
     if frame_stack > 1:
         transforms.append(CatFrames(N=frame_stack, dim=-3, in_keys=["pixels"]))

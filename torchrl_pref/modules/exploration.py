@@ -6,6 +6,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 
 class HeldRandomPolicy(TensorDictModuleBase):
@@ -69,12 +70,14 @@ class SeedStepsThenPolicy(TensorDictModuleBase):
     """A policy that takes seed steps first, then hands over to ``policy``: one module.
 
     For collectors that keep their own copy of the policy in another process or on
-    another machine (TorchRL's ``RayCollector``), which cannot be given a second
-    policy halfway: each copy counts the steps it takes itself and switches after
+    another machine (TorchRL's ``RayCollector``), and one collector for the whole run
+    on any backend: an episode under way when the seed steps end goes on under the
+    policy. Each copy counts the steps it takes itself and switches after
     ``seed_steps``, with no message from the learner. During the seed steps the policy
-    runs too, so every step writes the same keys, and ``seed``'s action replaces its
-    action. The count is a Python attribute, not a buffer: the learner's weight updates
-    (parameters and buffers) leave each copy's count alone.
+    runs too, deterministically (it draws no random number, so the seed actions do not
+    depend on it), so every step writes the same keys, and ``seed``'s action replaces
+    its action. The count is a Python attribute, not a buffer: the learner's weight
+    updates (parameters and buffers) leave each copy's count alone.
 
     Args:
         seed: the seed-step policy (e.g. :class:`HeldRandomPolicy`).
@@ -104,8 +107,11 @@ class SeedStepsThenPolicy(TensorDictModuleBase):
         self.steps = 0
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict = self.policy(tensordict)
         if self.steps < self.seed_steps:
+            with set_exploration_type(ExplorationType.DETERMINISTIC):
+                tensordict = self.policy(tensordict)
             tensordict.set("action", self.seed(tensordict.copy())["action"])
+        else:
+            tensordict = self.policy(tensordict)
         self.steps += 1
         return tensordict
