@@ -27,6 +27,7 @@ nav:
       - Teachers: api/teachers.md
       - The preference round: api/feedback.md
       - Environments: api/envs.md
+      - Recording: api/record.md
       - Labelling: api/labelling.md
       - Study tooling: api/studies.md
 plugins:

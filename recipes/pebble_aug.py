@@ -46,9 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from report import describe_run, record_evaluation
 from schema import validate_config
 from utils import (
-    TERMINATES_AT_GOAL,
     episode_length,
-    evaluate_policy,
     log_metrics,
     make_checkpoints,
     make_collector,
@@ -58,6 +56,7 @@ from utils import (
     make_loss_module,
     make_preference_buffer,
     make_preference_round,
+    make_qvalue,
     make_replay_buffer,
     make_reward_model,
     make_reward_trainer,
@@ -67,17 +66,17 @@ from utils import (
     make_training_environment,
     make_trajectory_store,
     record_eval_video,
-    reset_critic,
     reward_frame,
     reward_input,
-    reward_threads,
 )
 
 from torchrl_pref import ensemble_rewards, random_shift, relabel, reward_scores
 from torchrl_pref.checkpoints import rng_state, set_rng_state
 from torchrl_pref.data.steps import segment_steps, streams_and_steps, transitions
-from torchrl_pref.envs import seed_everything
-from torchrl_pref.modules.precision import cpu_kind
+from torchrl_pref.envs import TERMINATES_AT_GOAL, seed_everything
+from torchrl_pref.feedback import reset_critic
+from torchrl_pref.modules.precision import cpu_kind, num_threads
+from torchrl_pref.record import evaluate_policy
 from torchrl_pref.record.video import write_query_clip
 from torchrl_pref.transforms.state_entropy import StateEntropyReward
 
@@ -270,7 +269,7 @@ def main(cfg: DictConfig) -> None:
         kept = round_.catch_up()
         if kept:  # labels committed after the checkpoint: kept, counted, never asked again
             print(f"{kept} labels committed after the checkpoint count towards the budget")
-            with reward_threads(cfg):
+            with num_threads(cfg.reward.threads):
                 trainer.train(buffer)
                 _, state.reward_stats = relabel_replay_buffer(cfg, rb, store, ensemble)
             state.last_round = state.frames
@@ -343,7 +342,7 @@ def main(cfg: DictConfig) -> None:
         budget_left = cfg.reward.learned and teacher.counts.asked < cfg.pebble.max_feedback
         due = round_.rounds == 0 or frames - state.last_round >= cfg.pebble.num_interact
         if frames >= pretrain_end and budget_left and due:
-            with timeit("feedback"), reward_threads(cfg):
+            with timeit("feedback"), num_threads(cfg.reward.threads):
                 k = min(
                     cfg.pebble.feedback_per_round, cfg.pebble.max_feedback - teacher.counts.asked
                 )
@@ -369,7 +368,7 @@ def main(cfg: DictConfig) -> None:
             )
             if cfg.optim.critic_reset and not state.critic_was_reset:
                 # PEBBLE: fresh critic on the first learned reward, then reset_updates steps
-                reset_critic(cfg, train_env, loss, optimizer)
+                reset_critic(loss, make_qvalue(cfg, train_env), optimizer)
                 state.critic_was_reset = True
                 for _ in range(cfg.optim.reset_updates):
                     batch = attach_policy_frames(cfg, rb.sample(), store, frame, encoder)

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
-from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -17,7 +15,7 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequ
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import ExplorationType, ParallelEnv, set_exploration_type
+from torchrl.envs import ExplorationType, ParallelEnv
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate, group_optimizers
 from torchrl.record.loggers import get_logger
@@ -38,7 +36,9 @@ from torchrl_pref import (
 from torchrl_pref._extras import require
 from torchrl_pref.checkpoints import RunCheckpoints
 from torchrl_pref.envs import EPISODE_LENGTHS, make_env
+from torchrl_pref.feedback import critic_parameters
 from torchrl_pref.modules.exploration import HeldRandomPolicy, SeedStepsThenPolicy
+from torchrl_pref.record.evaluation import rollout_frames
 from torchrl_pref.record.video import log_rollout_video
 
 if TYPE_CHECKING:
@@ -48,12 +48,9 @@ if TYPE_CHECKING:
 
 
 def make_environment(cfg: DictConfig, seed_offset: int = 0, pixels: bool = True):
-    """A training (or, with another seed offset, evaluation) env of the configured domain.
-
-    ``RewardSum`` keeps each episode's true return (``episode_reward``); a reset that
-    no ``done`` preceded (the switch from seed actions to the policy) starts it anew.
-    ``pixels=False`` renders nothing (an evaluation env of a state policy).
-    """
+    """A training (or, with another seed offset, evaluation) env of the configured domain,
+    with each episode's true return so far (``episode_reward``); ``pixels=False`` renders
+    nothing (an evaluation env of a state policy)."""
     return make_env(**environment_kwargs(cfg, seed_offset, pixels))
 
 
@@ -105,20 +102,15 @@ def make_sac_agent(cfg: DictConfig, env):
     (inside, it would be copied into every Q-network and the target) and
     ``policy`` chains it before the actor, for the collector and the evaluation.
     """
-    if cfg.policy.obs not in ("state", "pixels"):
-        raise ValueError(f"policy.obs must be 'state' or 'pixels', got {cfg.policy.obs!r}.")
     action_spec = env.action_spec_unbatched
-    act_dim = action_spec.shape[-1]
     encoder = None
     if cfg.policy.obs == "pixels":
         frame_shape = tuple(env.observation_spec["pixels"].shape[-3:])
         net = PixelEncoder(frame_shape, feature_dim=cfg.policy.feature_dim)
         encoder = TensorDictModule(net, in_keys=["pixels"], out_keys=["embedding"])
-        obs_key, obs_dim = "embedding", cfg.policy.feature_dim
-    else:
-        obs_key, obs_dim = "observation", env.observation_spec["observation"].shape[-1]
+    obs_key, obs_dim = policy_input(cfg, env)
     actor_net = nn.Sequential(
-        make_mlp(cfg, obs_dim, 2 * act_dim),
+        make_mlp(cfg, obs_dim, 2 * action_spec.shape[-1]),
         NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
     )
     actor = ProbabilisticActor(
@@ -143,13 +135,17 @@ def make_sac_agent(cfg: DictConfig, env):
 
 def make_qvalue(cfg: DictConfig, env) -> ValueOperator:
     """A Q-network on the policy's input and the action (also what the critic reset builds)."""
+    obs_key, obs_dim = policy_input(cfg, env)
     act_dim = env.action_spec_unbatched.shape[-1]
-    if cfg.policy.obs == "pixels":
-        obs_key, obs_dim = "embedding", cfg.policy.feature_dim
-    else:
-        obs_key, obs_dim = "observation", env.observation_spec["observation"].shape[-1]
     qvalue = ValueOperator(make_mlp(cfg, obs_dim + act_dim, 1), in_keys=[obs_key, "action"])
     return qvalue.to(cfg.device)
+
+
+def policy_input(cfg: DictConfig, env) -> tuple[str, int]:
+    """The key and width actor and Q-network read: the state, or the encoder's features."""
+    if cfg.policy.obs == "pixels":
+        return "embedding", cfg.policy.feature_dim
+    return "observation", env.observation_spec["observation"].shape[-1]
 
 
 #: ``policy.activation``: the hidden layers' activation of actor and Q-networks.
@@ -207,26 +203,6 @@ def make_sac_optimizer(
     return group_optimizers(*optimizers)
 
 
-def critic_parameters(loss: SACLoss) -> list[torch.Tensor]:
-    return list(loss.qvalue_network_params.flatten_keys().values())
-
-
-def reset_critic(cfg: DictConfig, env, loss: SACLoss, optimizer: torch.optim.Optimizer) -> None:
-    """PEBBLE's critic reset: fresh Q-networks, their target, and no optimiser state.
-
-    The fresh networks are initialised exactly as at construction: a new Q-network
-    from :func:`make_qvalue` goes through the same ``SACLoss`` construction, and its
-    parameters replace the loss's; the target is copied from them; the critic's
-    Adam moments are dropped (B-Pref rebuilds the critic's optimiser).
-    """
-    fresh, _ = make_loss_module(cfg, loss.actor_network, make_qvalue(cfg, env))
-    with torch.no_grad():
-        loss.qvalue_network_params.update_(fresh.qvalue_network_params.data)
-        loss.target_qvalue_network_params.update_(loss.qvalue_network_params.data)
-    for param in critic_parameters(loss):
-        optimizer.state.pop(param, None)
-
-
 # ------------------------------------------------------------------------ collection
 
 
@@ -267,15 +243,12 @@ def make_ray_collector(
     """TorchRL's ``RayCollector``: ``collector.num_workers`` remote collectors, one env each.
 
     Env ``i`` is seeded ``seed + i``, as in ``ParallelEnv``; batches are ``[N, T]`` (sync),
-    one stream per env. Each worker keeps its copy of the policy for the whole run (a
-    second collector would start fresh envs): the seed steps are its first
-    ``random_frames / N`` steps (:class:`SeedStepsThenPolicy`), and the learner's weights
-    reach every worker before each batch. Ray connects to ``collector.ray.address``
-    (``null``: a local instance, started with ``collector.ray.init``); each worker asks
-    for ``collector.ray.remote`` (Ray's actor resources: ``num_cpus``, ``num_gpus``, ...).
-    ``env`` only lends its action spec: it is never stepped. With ``device=cuda`` the
-    workers' envs and policy copies live on that device too: give each worker a GPU share
-    (``collector.ray.remote.num_gpus``).
+    one stream per env. Each worker's policy copy takes its first ``random_frames / N``
+    steps as seed steps; the learner's weights reach every worker before each batch.
+    Ray connects to ``collector.ray.address`` (``null``: a local instance started with
+    ``collector.ray.init``); each worker asks for ``collector.ray.remote`` (Ray's actor
+    resources). ``env`` only lends its action spec. With ``device=cuda`` give each worker
+    a GPU share (``collector.ray.remote.num_gpus``).
     """
     require("ray", "ray")
     from torchrl.collectors.distributed import RayCollector
@@ -322,8 +295,6 @@ def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
 def reward_frame(cfg: DictConfig) -> tuple[str, ...]:
     """Where the frame the reward model reads comes from: PEBBLE's ``r(s_t, a_t)`` reads
     the frame before the action (``reward.frame=before``); ``after`` reads the next one."""
-    if cfg.reward.frame not in ("before", "after"):
-        raise ValueError(f"reward.frame must be 'before' or 'after', got {cfg.reward.frame!r}.")
     return ("pixels",) if cfg.reward.frame == "before" else ("next", "pixels")
 
 
@@ -334,23 +305,6 @@ def reward_input(cfg: DictConfig) -> tuple[str, ...]:
 
 
 # ---------------------------------------------------------------------- reward learning
-
-
-@contextlib.contextmanager
-def reward_threads(cfg: DictConfig) -> Iterator[None]:
-    """Torch threads ``reward.threads`` while the reward model trains and scores.
-
-    Its convolutions run 1.65x faster on two threads than on one (2-core AMD EPYC,
-    AVX2), where SAC's small MLPs and the collector ran slower on two: each phase gets
-    the threads that pay.
-    """
-    before = torch.get_num_threads()
-    if cfg.reward.threads:
-        torch.set_num_threads(cfg.reward.threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def make_reward_model(cfg: DictConfig, env) -> RewardEnsemble:
@@ -440,8 +394,6 @@ def make_teacher(cfg: DictConfig) -> Teacher:
             token=t.token,
             serve=t.serve,
         )
-    if t.kind != "simulated":
-        raise ValueError(f"teacher.kind must be 'simulated' or 'human', got {t.kind!r}.")
     return SimulatedTeacher.from_preset(t.preset, seed=cfg.seed, equal_threshold=t.equal_threshold)
 
 
@@ -489,44 +441,12 @@ def log_metrics(logger, metrics: dict[str, float], step: int) -> None:
         logger.log_scalar(name, float(value), step=step)
 
 
-#: Domains whose episodes terminate only at the goal (MountainCar's flag): there, a
-#: terminated episode is a success.
-TERMINATES_AT_GOAL = ("mountaincar",)
-
-
-@torch.no_grad()
-def evaluate_policy(
-    env, actor, episodes: int, terminates_at_goal: bool = False
-) -> dict[str, float]:
-    """Mean true return and success rate of the deterministic policy over ``episodes``.
-
-    Success is the env's ``success`` flag (Meta-World) or, with ``terminates_at_goal``,
-    termination before the time limit (MountainCar's flag).
-    """
-    returns, successes = [], []
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(episodes):
-            rollout = env.rollout(10_000, actor, break_when_any_done=True)
-            returns.append(rollout["next", "reward"].sum().item())
-            if ("next", "success") in rollout.keys(True):
-                successes.append(float(rollout["next", "success"].max() > 0))
-            elif terminates_at_goal:
-                successes.append(float(rollout["next", "terminated"].any()))
-    out = {"eval/return": sum(returns) / len(returns)}
-    if successes:
-        out["eval/success"] = sum(successes) / len(successes)
-    return out
-
-
 def record_eval_video(cfg: DictConfig, policy, logger, frames: int) -> Path:
     """One deterministic episode on a rendering eval env, as ``run_dir/videos`` mp4 and
     through the logger's ``log_video`` (``eval.video``)."""
     env = make_environment(cfg, seed_offset=1000, pixels=True)
-    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        rollout = env.rollout(episode_length(cfg), policy, break_when_any_done=True)
+    pixels = rollout_frames(env, policy, episode_length(cfg), cfg.env.frame_stack)
     env.close()
-    pixels = torch.cat([rollout["pixels"][:1], rollout["next", "pixels"]]).cpu()
-    pixels = pixels[:, -(pixels.shape[1] // cfg.env.frame_stack) :]  # the newest of a stack
     path = Path(cfg.run_dir) / "videos" / f"eval_frame{frames}.mp4"
     return log_rollout_video(logger, pixels, "eval/video", frames, path)
 

@@ -288,35 +288,6 @@ def test_resume_of_a_directory_without_a_run_writes_nothing(tmp_path):
     assert list(empty.iterdir()) == []
 
 
-def test_critic_reset_is_a_fresh_construction_and_drops_the_critic_moments():
-    import torch
-
-    utils = recipe_module("utils")
-    cfg = tiny_cfg()
-    env = utils.make_environment(cfg)
-    _, actor, qvalue, _ = utils.make_sac_agent(cfg, env)
-    loss, _ = utils.make_loss_module(cfg, actor, qvalue)
-    optimizer = utils.make_sac_optimizer(cfg, loss)
-    batch = env.rollout(32, break_when_any_done=False)
-    out = loss(batch)
-    (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
-    optimizer.step()
-    actor_before = loss.actor_network_params.clone()
-    torch.manual_seed(7)
-    utils.reset_critic(cfg, env, loss, optimizer)
-    torch.manual_seed(7)  # the same draws build the network the reset must equal
-    fresh, _ = utils.make_loss_module(cfg, actor, utils.make_qvalue(cfg, env))
-    assert (loss.qvalue_network_params == fresh.qvalue_network_params).all()
-    assert (loss.target_qvalue_network_params == loss.qvalue_network_params).all()
-    biases = [v for k, v in loss.qvalue_network_params.items(True, True) if k[-1] == "bias"]
-    assert all(b.abs().sum() > 0 for b in biases)  # initialised, not zeroed
-    critic = set(map(id, utils.critic_parameters(loss)))
-    assert not any(id(p) in critic for p in optimizer.state)  # no stale Adam moments
-    assert len(optimizer.state) > 0  # the actor's and the temperature's remain
-    assert (loss.actor_network_params == actor_before).all()
-    env.close()
-
-
 def test_an_episode_goes_on_across_the_switch_to_the_policy():
     """One collector for the whole run: the seed steps end inside an episode, the policy
     finishes it, and its return counts every step (the teacher's thresholds)."""

@@ -50,6 +50,9 @@ DOMAINS = ("mountaincar", "quadruped_walk", "sweep_into")
 
 #: Episode lengths (steps) of each domain's time limit.
 EPISODE_LENGTHS = {"mountaincar": 999, "quadruped_walk": 1000, "sweep_into": 500}
+#: Domains whose episodes terminate only at the goal (MountainCar's flag): there, a
+#: terminated episode is a success.
+TERMINATES_AT_GOAL = ("mountaincar",)
 
 
 def _headless() -> None:

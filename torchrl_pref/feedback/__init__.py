@@ -1,6 +1,8 @@
 """The preference round in one place: query selection, asking the teacher, committing the
-labels, training the reward (as B-Pref does), its scores, and relabelling the replay buffer."""
+labels, training the reward (as B-Pref does), its scores, relabelling the replay buffer,
+and PEBBLE's critic reset once the reward is learned."""
 
+from torchrl_pref.feedback.critic_reset import critic_parameters, reset_critic
 from torchrl_pref.feedback.queries import (
     DisagreementSelector,
     EntropySelector,
@@ -29,11 +31,13 @@ __all__ = [
     "RewardTrainer",
     "RoundResult",
     "UniformSelector",
+    "critic_parameters",
     "make_selector",
     "member_preference_probs",
     "pair_features",
     "pair_scores",
     "relabel",
+    "reset_critic",
     "reward_scores",
     "step_scores",
 ]
