@@ -80,3 +80,29 @@ def extend_both(rb, store, data: TensorDict) -> None:
     """The recipe's split: frames to the store, the rest to the SAC buffer."""
     store.extend(data.select("pixels", "is_init"))
     rb.extend(data.select("observation", ("next", "reward")))
+
+
+def make_pairs(first_seq: int, n: int, steps: int = 3, size: int = 8) -> TensorDict:
+    """Pairs whose every entry is a function of their sequence number (checkable after reload)."""
+    seq = torch.arange(first_seq, first_seq + n)
+    pixels = (seq.view(n, 1, 1, 1, 1, 1) % 251).expand(n, 2, steps, 3, size, size).to(torch.uint8)
+    return TensorDict(
+        segments=TensorDict(pixels=pixels.clone(), batch_size=[n, 2, steps]),
+        label=(seq % 3).float() / 2,  # 0, 0.5, 1
+        seq=seq,
+        batch_size=[n],
+    )
+
+
+def numbered_episode(index: int) -> TensorDict:
+    """Episode ``index``: its length and contents follow from the index alone."""
+    steps = 5 + index % 4
+    generator = torch.Generator().manual_seed(index)
+    return TensorDict(
+        pixels=torch.randint(0, 256, (steps, 1, 8, 8), dtype=torch.uint8, generator=generator),
+        true_reward=torch.rand(steps, generator=generator),
+        goal=torch.arange(steps) == steps - 1
+        if index % 2
+        else torch.zeros(steps, dtype=torch.bool),
+        batch_size=[steps],
+    )

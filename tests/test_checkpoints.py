@@ -6,28 +6,23 @@ import json
 import os
 import pickle
 import signal
-import subprocess
-import sys
-import textwrap
 import time
 
 import pytest
 import torch
 from tensordict import TensorDict
 
-from tests._synthetic import extend_both, numbered_steps, sac_and_trajectory_stores
+from tests import _processes as processes
+from tests import _writers as writers
+from tests._synthetic import extend_both, numbered_steps
+from tests._writers import FRAME
+from tests._writers import checkpoint_stores as stores
 from torchrl_pref.checkpoints import RunCheckpoints
 from torchrl_pref.data.integrity import IntegrityError, write_manifest
-
-FRAME = (3, 16, 16)
 
 
 def collected(first: int, n: int, episode: int = 7) -> TensorDict:
     return numbered_steps(first, n, FRAME, episode)
-
-
-def stores(capacity: int):
-    return sac_and_trajectory_stores(capacity, holdout_every=3)
 
 
 def extend(rb, store, first: int, n: int) -> None:
@@ -166,25 +161,6 @@ def test_the_state_must_not_use_the_key_the_checkpoint_adds(tmp_path):
         RunCheckpoints(tmp_path, capacity=8).save({"trajectory_store": 1}, rb, store)
 
 
-CHILD = """
-import sys, torch
-sys.path.insert(0, {tests!r})
-from test_checkpoints import extend, stores
-from torchrl_pref.checkpoints import RunCheckpoints
-rb, store = stores({capacity})
-checkpoints = RunCheckpoints({run!r}, capacity={capacity})
-first = 0
-if checkpoints.exists():
-    first = checkpoints.load(rb, store)["frames"]
-while True:
-    extend(rb, store, first, {batch})
-    first += {batch}
-    checkpoints.save({{"frames": first}}, rb, store)
-    with open({log!r}, "a") as f:
-        f.write(f"{{first}}\\n")
-"""
-
-
 def commits(log) -> list[int]:
     return [int(x) for x in log.read_text().split()] if log.exists() else []
 
@@ -192,19 +168,16 @@ def commits(log) -> list[int]:
 def test_sigkill_at_random_moments_loses_at_most_the_steps_since_the_last_checkpoint(tmp_path):
     capacity, batch = 6000, 500  # the ring wraps after 12 saves
     run, log = tmp_path / "run", tmp_path / "commits"
-    script = CHILD.format(
-        tests=os.path.dirname(__file__), capacity=capacity, run=str(run), batch=batch, log=str(log)
-    )
     generator = torch.Generator().manual_seed(0)
     for _ in range(8):
         before = len(commits(log))
-        proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(script)])
+        proc = processes.start(writers.checkpoint_forever, str(run), capacity, batch, str(log))
         deadline = time.time() + 120
         while len(commits(log)) < before + 2 and time.time() < deadline:
             time.sleep(0.01)  # started and saving: now kill it at a random moment
         time.sleep(0.5 * torch.rand((), generator=generator).item())
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.join()
         committed = commits(log)
         rb, store = stores(capacity)
         frames = RunCheckpoints(run, capacity=capacity).load(rb, store)["frames"]

@@ -5,45 +5,31 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
-import textwrap
 import time
 
 import pytest
 import torch
 from tensordict import TensorDict
 
+from tests import _processes as processes
+from tests import _writers as writers
+from tests._synthetic import numbered_episode
 from torchrl_pref.envs import make_env
 from torchrl_pref.studies import EpisodeCache, episode_record
-
-
-def toy_episode(index: int) -> TensorDict:
-    """Episode ``index``: its length and contents follow from the index alone."""
-    steps = 5 + index % 4
-    generator = torch.Generator().manual_seed(index)
-    return TensorDict(
-        pixels=torch.randint(0, 256, (steps, 1, 8, 8), dtype=torch.uint8, generator=generator),
-        true_reward=torch.rand(steps, generator=generator),
-        goal=torch.arange(steps) == steps - 1
-        if index % 2
-        else torch.zeros(steps, dtype=torch.bool),
-        batch_size=[steps],
-    )
 
 
 def test_episodes_come_back_bit_for_bit_memory_mapped(tmp_path):
     cache = EpisodeCache(tmp_path, {"domain": "toy"})
     for i in range(3):
-        cache.append(toy_episode(i), behaviour=f"b{i}")
+        cache.append(numbered_episode(i), behaviour=f"b{i}")
     reopened = EpisodeCache(tmp_path, {"domain": "toy"})
     assert len(reopened) == 3
     for i, episode in enumerate(reopened.episodes()):
-        assert (episode == toy_episode(i)).all()
+        assert (episode == numbered_episode(i)).all()
         assert type(episode["pixels"]).__name__ == "MemoryMappedTensor"
     info = reopened.infos[1]
     assert info["behaviour"] == "b1" and info["steps"] == 6 and info["goal"] is True
-    assert info["return"] == pytest.approx(toy_episode(1)["true_reward"].sum().item())
+    assert info["return"] == pytest.approx(numbered_episode(1)["true_reward"].sum().item())
     assert reopened.returns(["b0", "b2"]) == [
         reopened.infos[0]["return"],
         reopened.infos[2]["return"],
@@ -55,7 +41,7 @@ def test_fill_collects_only_the_missing_episodes(tmp_path):
 
     def rollout(index):
         calls.append(index)
-        return toy_episode(index)
+        return numbered_episode(index)
 
     EpisodeCache(tmp_path).fill(2, rollout, lambda i: "random", log=None)
     EpisodeCache(tmp_path).fill(5, rollout, lambda i: "random", log=None)
@@ -85,45 +71,29 @@ def test_bad_episodes_are_refused_and_change_nothing(tmp_path):
 def test_a_gap_in_the_numbering_is_named(tmp_path):
     cache = EpisodeCache(tmp_path)
     for i in range(3):
-        cache.append(toy_episode(i), "b")
+        cache.append(numbered_episode(i), "b")
     (tmp_path / "000001").rename(tmp_path / "000007")
     with pytest.raises(ValueError, match="has a gap"):
         EpisodeCache(tmp_path)
 
 
-CHILD = """
-import sys, time
-sys.path.insert(0, {root!r})
-from tests.test_episode_cache import toy_episode
-from torchrl_pref.studies import EpisodeCache
-
-def slow(index):
-    time.sleep(0.02)
-    return toy_episode(index)
-
-EpisodeCache({directory!r}).fill(10_000, slow, lambda i: f"b{{i}}", log=None)
-"""
-
-
 def test_sigkill_while_filling_keeps_whole_episodes_and_resumes(tmp_path):
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    script = textwrap.dedent(CHILD.format(root=root, directory=str(tmp_path / "c")))
     generator = torch.Generator().manual_seed(0)
     sizes = []
     for _ in range(5):
         before = len(EpisodeCache(tmp_path / "c"))
-        proc = subprocess.Popen([sys.executable, "-c", script])
+        proc = processes.start(writers.fill_episode_cache, str(tmp_path / "c"))
         deadline = time.time() + 60
         while len(list((tmp_path / "c").glob("0*"))) < before + 2 and time.time() < deadline:
             time.sleep(0.01)
         time.sleep(0.3 * torch.rand((), generator=generator).item())
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.join()
         cache = EpisodeCache(tmp_path / "c")  # removes a half-written episode
         assert len(cache) > before
         sizes.append(len(cache))
         for i in range(len(cache)):
-            assert (cache[i] == toy_episode(i)).all(), f"episode {i} differs after a kill"
+            assert (cache[i] == numbered_episode(i)).all(), f"episode {i} differs after a kill"
             assert cache.infos[i]["behaviour"] == f"b{i}"
         assert not list((tmp_path / "c").glob(".partial-*"))
     assert sizes == sorted(sizes)

@@ -6,9 +6,6 @@ import json
 import os
 import random
 import signal
-import subprocess
-import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -16,22 +13,13 @@ import pytest
 import torch
 from tensordict import MemoryMappedTensor, TensorDict
 
+from tests import _processes as processes
+from tests import _writers as writers
+from tests._synthetic import make_pairs
 from torchrl_pref import PreferenceBuffer
 from torchrl_pref.data.integrity import IntegrityError
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def make_pairs(first_seq: int, n: int, steps: int = 3, size: int = 8) -> TensorDict:
-    """Pairs whose every entry is a function of their sequence number (checkable after reload)."""
-    seq = torch.arange(first_seq, first_seq + n)
-    pixels = (seq.view(n, 1, 1, 1, 1, 1) % 251).expand(n, 2, steps, 3, size, size).to(torch.uint8)
-    return TensorDict(
-        segments=TensorDict(pixels=pixels.clone(), batch_size=[n, 2, steps]),
-        label=(seq % 3).float() / 2,  # 0, 0.5, 1
-        seq=seq,
-        batch_size=[n],
-    )
 
 
 def assert_intact(pairs: TensorDict) -> None:
@@ -114,39 +102,18 @@ def test_a_refused_append_to_a_full_buffer_evicts_nothing(tmp_path, spoil, error
     assert_intact(reopened[:])
 
 
-WRITER = textwrap.dedent(
-    """
-    import os, sys, torch
-    sys.path.insert(0, {repo!r})
-    from tests.test_preference_buffer import make_pairs
-    from torchrl_pref import PreferenceBuffer
-    buffer = PreferenceBuffer({path!r}, capacity=40)
-    seq = len(buffer) and int(buffer[-1:]["seq"][0]) + 1
-    log = os.open({log!r}, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
-    print("ready", flush=True)
-    while True:
-        buffer.extend(make_pairs(seq, 3))
-        seq += 3
-        os.write(log, f"{{seq}}\\n".encode())  # committed up to seq
-    """
-)
-
-
 def test_sigkill_at_random_moments_leaves_exactly_the_committed_pairs(tmp_path):
     """Ten kills at random moments of a writer appending in a loop (each run resumes the last)."""
     path, log = str(tmp_path / "prefs"), tmp_path / "committed.log"
     delays = random.Random(0)
     reported = 0
     for _ in range(10):
-        proc = subprocess.Popen(
-            [sys.executable, "-c", WRITER.format(repo=str(REPO), path=path, log=str(log))],
-            stdout=subprocess.PIPE,
-            env={**os.environ, "PYTHONPATH": str(REPO)},
-        )
-        assert proc.stdout.readline().strip() == b"ready"
+        ready = processes.ready_event()
+        proc = processes.start(writers.append_pairs_forever, path, str(log), ready)
+        assert ready.wait(120)
         time.sleep(delays.uniform(0.0, 0.4))
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.join()
         lines = log.read_text().split()
         reported = int(lines[-1]) if lines else reported
         buffer = PreferenceBuffer(path)  # verifies every checksum
@@ -160,43 +127,15 @@ def test_sigkill_at_random_moments_leaves_exactly_the_committed_pairs(tmp_path):
     assert reported > 3
 
 
-CONCURRENT_WRITER = textwrap.dedent(
-    """
-    import sys, time
-    from pathlib import Path
-    sys.path.insert(0, {repo!r})
-    from tests.test_preference_buffer import make_pairs
-    from torchrl_pref import PreferenceBuffer
-    go = Path({go!r})
-    while not go.exists():
-        time.sleep(0.005)
-    buffer = PreferenceBuffer({path!r}, capacity=500, sync=True)  # both create the directory
-    for seq in range({first}, {first} + 100):
-        buffer.extend(make_pairs(seq, 1))
-    """
-)
-
-
 def test_two_processes_appending_to_one_buffer_lose_and_mix_nothing(tmp_path):
     """Measured before the lock: 200 appends from two writers left 101 pairs, some with one
     writer's label and the other's pixels; on an empty directory one writer crashed."""
-    path, go = str(tmp_path / "prefs"), tmp_path / "go"
-    procs = [
-        subprocess.Popen(
-            [
-                sys.executable,
-                "-c",
-                CONCURRENT_WRITER.format(repo=str(REPO), path=path, go=str(go), first=first),
-            ],
-            stderr=subprocess.PIPE,
-        )
-        for first in (0, 1000)
-    ]
-    time.sleep(2.0)  # both are importing: release them together
-    go.touch()
+    path, go = str(tmp_path / "prefs"), processes.ready_event()
+    procs = [processes.start(writers.append_hundred_pairs, path, first, go) for first in (0, 1000)]
+    go.set()  # both are waiting at the start: released together
     for proc in procs:
-        _, err = proc.communicate(timeout=120)
-        assert proc.returncode == 0, err.decode()
+        proc.join(120)
+        assert proc.exitcode == 0
     pairs = PreferenceBuffer(path)[:]
     assert sorted(pairs["seq"].tolist()) == [*range(100), *range(1000, 1100)]
     assert_intact(pairs)
