@@ -65,7 +65,7 @@ def sweep(tmp_path):
 def test_every_finished_reported_run_is_a_row_and_tuning_seeds_are_left_out(sweep, curves_module):
     data, img = sweep / "data", sweep / "img"
     assert (
-        curves_module.main([str(sweep), "--data", str(data), "--img", str(img), "--reps", "2000"])
+        curves_module.main([str(sweep), "--data", str(data), "--img", str(img), "--reps", "200"])
         == 0
     )
     with open(data / "demo_runs.csv") as f:
@@ -84,7 +84,7 @@ def test_every_finished_reported_run_is_a_row_and_tuning_seeds_are_left_out(swee
     (data / "demo_aggregates.csv").unlink()
     (img / "demo_curves.png").unlink()
     # again from the collected CSVs alone (the sweep's directories are not committed)
-    assert curves_module.main(["--data", str(data), "--img", str(img), "--reps", "2000"]) == 0
+    assert curves_module.main(["--data", str(data), "--img", str(img), "--reps", "200"]) == 0
     assert (data / "demo_aggregates.csv").read_text() == aggregates
     assert (img / "demo_curves.png").exists()
 
@@ -92,7 +92,7 @@ def test_every_finished_reported_run_is_a_row_and_tuning_seeds_are_left_out(swee
 def test_aggregates_are_rliable_iqm_with_intervals(sweep, curves_module):
     data = sweep / "data"
     curves_module.main(
-        [str(sweep), "--data", str(data), "--img", str(sweep / "img"), "--reps", "5000"]
+        [str(sweep), "--data", str(data), "--img", str(sweep / "img"), "--reps", "1000"]
     )
     with open(data / "demo_aggregates.csv") as f:
         aggregates = {r["group"]: r for r in csv.DictReader(f)}

@@ -313,8 +313,10 @@ EMULATED_BF16 = pytest.mark.skipif(
     [
         pytest.param("bfloat16", False, marks=EMULATED_BF16),
         ("float32", False),
-        pytest.param("bfloat16", True, marks=EMULATED_BF16),
-        ("float32", True),
+        # with the augmentation: three copies of every frame, 12 epochs (~3 min on 2 AVX2
+        # cores, the suite's longest); the recipe's tiny runs train with it in every run
+        pytest.param("bfloat16", True, marks=[EMULATED_BF16, pytest.mark.slow]),
+        pytest.param("float32", True, marks=pytest.mark.slow),
     ],
 )
 def test_learns_object_position_reward(precision, augmented):
