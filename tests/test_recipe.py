@@ -599,6 +599,22 @@ def test_presets_compose(preset, expected):
         assert OmegaConf.select(cfg, key) == value, key
 
 
+@pytest.mark.parametrize("activation", ["relu", "tanh"])
+def test_actor_and_critic_use_the_configured_activation(activation):
+    import torch
+
+    utils = recipe_module("utils")
+    assert set(utils.ACTIVATIONS) == {"relu", "tanh"}  # the schema's choices
+    cfg = tiny_cfg(**{"policy.activation": activation, "policy.hidden": [16, 16]})
+    env = utils.make_environment(cfg, pixels=False)
+    _, actor, qvalue, _ = utils.make_sac_agent(cfg, env)
+    wanted, other = (torch.nn.ReLU, torch.nn.Tanh)[:: 1 if activation == "relu" else -1]
+    for net in (actor, qvalue):
+        kinds = [type(m) for m in net.modules()]
+        assert kinds.count(wanted) == 2 and other not in kinds
+    env.close()
+
+
 def test_demo_preset_composes_with_either_teacher():
     from hydra import compose, initialize_config_dir
 
