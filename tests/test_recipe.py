@@ -324,9 +324,7 @@ def test_reward_frame_before_is_the_frame_the_action_was_taken_on():
     assert (after["observation"] == data["next", "observation"]).all()
     steps = transitions(data, ("pixels",), pixels=True)
     assert ("next", "pixels") in steps.keys(True) and "pixels" not in steps
-    with pytest.raises(ValueError, match=r"reward\.frame"):
-        utils.reward_frame(tiny_cfg(**{"reward.frame": "during"}))
-    env.close()
+    env.close()  # a bad reward.frame is refused by validate_config (its one check)
 
 
 def wandb_records(run_dir: Path) -> dict[str, list]:

@@ -1,6 +1,7 @@
 # The CPU demo: PEBBLE + augmentation on MountainCar from a pixel reward model, a state
 # policy, 200 simulated labels. A run alone on 2 CPU cores: 5.0 min on an Intel Xeon with AMX
-# (299.5 s), 7.1-8.8 min on an AMD EPYC with AVX2 only (docs/recipe.md, per CPU kind).
+# (299.5 s), 4.8 min on an AMD EPYC with AVX2 only (285.8 s; that VM's speed drifts: 4.5-8.8
+# min measured across sessions; docs/recipe.md, per CPU kind).
 #   python recipes/pebble_aug.py --config-name demo [teacher=human] [reward.augment=false]
 defaults:
   - pebble_aug
@@ -26,7 +27,7 @@ replay_buffer:
   batch_size: 128
 policy:
   hidden: [128, 128]
-  activation: relu           # as B-Pref's SAC: a SAC update 17% cheaper than tanh on an AVX2 CPU
+  activation: relu           # B-Pref's SAC's; an update ~10% cheaper than tanh on an AVX2 CPU
 optim:
   utd_ratio: 0.5
   critic_reset: false        # PEBBLE's reset wiped the swinging policy in a prototype here
