@@ -55,7 +55,7 @@ study: install
 		cp runs/recovery/$$d/reward_recovery.png docs/img/reward_recovery_$$d.png; \
 		cp runs/recovery/$$d/returns.png docs/img/returns_$$d.png; \
 		if [ -f runs/recovery/$$d/distractor.csv ]; then \
-			cp runs/recovery/$$d/distractor.csv docs/data/distractor_$$d.csv; fi; \
+			cp runs/recovery/$$d/distractor.csv docs/data/distractor_$${d}_issue13.csv; fi; \
 	done
 
 # The demo's comparison (docs/results.md): Hydra multirun, two jobs at a time; finished
