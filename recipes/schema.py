@@ -23,7 +23,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from torchrl_pref._extras import require
-from torchrl_pref.envs import EPISODE_LENGTHS
+from torchrl_pref.envs import EPISODE_LENGTHS, episode_length
 from torchrl_pref.feedback.queries import SELECTORS
 from torchrl_pref.feedback.reward_trainer import SAMPLINGS
 from torchrl_pref.modules.precision import PRECISIONS
@@ -268,12 +268,17 @@ def validate_config(cfg: DictConfig) -> None:
             "reward.augment=true augments frames, but reward.input=state reads state vectors: "
             "set reward.augment=false (PEBBLE from states)."
         )
-    max_steps = cfg.env.max_steps
-    if max_steps is not None and (
-        not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1
+    for key, null in (
+        ("threads", "torch's default"),
+        ("reward.threads", "torch's default"),
+        ("env.max_steps", "the domain's limit"),
     ):
-        raise ValueError(f"env.max_steps must be null or an integer >= 1, got {max_steps!r}.")
-    length = min(EPISODE_LENGTHS[cfg.env.domain], max_steps or EPISODE_LENGTHS[cfg.env.domain])
+        value = OmegaConf.select(cfg, key)
+        if value is not None and (
+            not isinstance(value, int) or isinstance(value, bool) or value < 1
+        ):
+            raise ValueError(f"{key} must be null ({null}) or an integer >= 1, got {value!r}.")
+    length = episode_length(cfg.env.domain, cfg.env.max_steps)
     if cfg.pebble.segment > length:
         raise ValueError(
             f"pebble.segment={cfg.pebble.segment} is longer than an episode of {cfg.env.domain} "
@@ -297,14 +302,6 @@ def validate_config(cfg: DictConfig) -> None:
             f"collector.frames_per_batch={cfg.collector.frames_per_batch} must be a multiple of "
             f"collector.num_workers={workers} (each env steps the same number of times)."
         )
-    for key in ("threads", "reward.threads"):
-        threads = OmegaConf.select(cfg, key)
-        if threads is not None and (
-            not isinstance(threads, int) or isinstance(threads, bool) or threads < 1
-        ):
-            raise ValueError(
-                f"{key} must be null (torch's default) or an integer >= 1, got {threads!r}."
-            )
     every = cfg.reward.heldout_every
     if not isinstance(every, int) or isinstance(every, bool) or every < 0 or every == 1:
         raise ValueError(

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 from functools import partial
 from pathlib import Path
@@ -35,7 +34,8 @@ from torchrl_pref import (
 )
 from torchrl_pref._extras import require
 from torchrl_pref.checkpoints import RunCheckpoints
-from torchrl_pref.envs import EPISODE_LENGTHS, make_env
+from torchrl_pref.envs import episode_length as domain_episode_length
+from torchrl_pref.envs import make_env
 from torchrl_pref.feedback import critic_parameters
 from torchrl_pref.modules.exploration import HeldRandomPolicy, SeedStepsThenPolicy
 from torchrl_pref.record.evaluation import rollout_frames
@@ -87,7 +87,7 @@ def make_training_environment(cfg: DictConfig):
 
 def episode_length(cfg: DictConfig) -> int:
     """Steps of a full episode: the domain's, or ``env.max_steps`` if shorter."""
-    return min(EPISODE_LENGTHS[cfg.env.domain], cfg.env.max_steps or math.inf)
+    return domain_episode_length(cfg.env.domain, cfg.env.max_steps)
 
 
 # ---------------------------------------------------------------------------- agent

@@ -47,8 +47,18 @@ def append_hundred_pairs(path: str, first: int, go) -> None:
 
 
 def checkpoint_stores(capacity: int):
-    """The SAC buffer and trajectory store the checkpoint battery fills and checks."""
+    """The SAC buffer and trajectory store the checkpoint tests fill and check."""
     return sac_and_trajectory_stores(capacity, holdout_every=3)
+
+
+def collected(first: int, n: int, episode: int = 7):
+    """Steps ``first .. first + n - 1`` of the checkpoint tests, each saying which it is."""
+    return numbered_steps(first, n, FRAME, episode)
+
+
+def extend(rb, store, first: int, n: int) -> None:
+    """Those steps into both stores, as the recipe splits them."""
+    extend_both(rb, store, collected(first, n))
 
 
 def checkpoint_forever(run: str, capacity: int, batch: int, log: str) -> None:
@@ -58,7 +68,7 @@ def checkpoint_forever(run: str, capacity: int, batch: int, log: str) -> None:
     checkpoints = RunCheckpoints(run, capacity=capacity)
     first = checkpoints.load(rb, store)["frames"] if checkpoints.exists() else 0
     while True:
-        extend_both(rb, store, numbered_steps(first, batch, FRAME, 7))
+        extend(rb, store, first, batch)
         first += batch
         checkpoints.save({"frames": first}, rb, store)
         with open(log, "a") as f:

@@ -10,23 +10,13 @@ import time
 
 import pytest
 import torch
-from tensordict import TensorDict
 
 from tests import _processes as processes
 from tests import _writers as writers
-from tests._synthetic import extend_both, numbered_steps
-from tests._writers import FRAME
 from tests._writers import checkpoint_stores as stores
+from tests._writers import collected, extend
 from torchrl_pref.checkpoints import RunCheckpoints
 from torchrl_pref.data.integrity import IntegrityError, write_manifest
-
-
-def collected(first: int, n: int, episode: int = 7) -> TensorDict:
-    return numbered_steps(first, n, FRAME, episode)
-
-
-def extend(rb, store, first: int, n: int) -> None:
-    extend_both(rb, store, collected(first, n))
 
 
 def run_bytes(run_dir) -> int:

@@ -147,7 +147,11 @@ def tiny_cfg(**changes):
         ("pebble.segment", 5000, r"pebble\.segment=5000 is longer than an episode"),
         ("replay_buffer.size", 20, r"replay_buffer\.size=20 must hold at least one segment"),
         ("reward.lr", 0.0, r"reward\.lr"),
-        ("env.max_steps", 0, r"env\.max_steps must be null or an integer >= 1"),
+        (
+            "env.max_steps",
+            0,
+            r"env\.max_steps must be null \(the domain's limit\) or an integer >= 1",
+        ),
         ("env.max_steps", 5, r"pebble\.segment=50 is longer than an episode of mountaincar \(5 "),
         ("policy.activation", "gelu", r"policy\.activation must be one of \['relu', 'tanh'\]"),
         ("env.domain", "pong", r"env\.domain"),

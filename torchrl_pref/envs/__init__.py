@@ -5,8 +5,16 @@ from torchrl_pref.envs.domains import (
     DOMAINS,
     EPISODE_LENGTHS,
     TERMINATES_AT_GOAL,
+    episode_length,
     make_env,
     seed_everything,
 )
 
-__all__ = ["DOMAINS", "EPISODE_LENGTHS", "TERMINATES_AT_GOAL", "make_env", "seed_everything"]
+__all__ = [
+    "DOMAINS",
+    "EPISODE_LENGTHS",
+    "TERMINATES_AT_GOAL",
+    "episode_length",
+    "make_env",
+    "seed_everything",
+]

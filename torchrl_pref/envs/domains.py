@@ -55,6 +55,20 @@ EPISODE_LENGTHS = {"mountaincar": 999, "quadruped_walk": 1000, "sweep_into": 500
 TERMINATES_AT_GOAL = ("mountaincar",)
 
 
+def episode_length(domain: Domain, max_steps: int | None = None) -> int:
+    """Steps of a full episode of ``domain``: its time limit, or ``max_steps`` if sooner
+    (``make_env(max_steps=)``).
+
+    Examples:
+        >>> episode_length("mountaincar"), episode_length("mountaincar", max_steps=100)
+        (999, 100)
+        >>> episode_length("sweep_into", max_steps=2000)
+        500
+    """
+    limit = EPISODE_LENGTHS[domain]
+    return limit if max_steps is None else min(limit, max_steps)
+
+
 def _headless() -> None:
     # MuJoCo picks its GL backend when first imported: set it before that happens.
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
