@@ -70,16 +70,17 @@ from torchrl_pref.studies import EpisodeCache, episode_record
 from torchrl_pref.studies.aggregate import iqm_interval, labels_to_reach
 from torchrl_pref.studies.behaviours import EnergyPolicy, LinearPolicy, MetaWorldScriptedPolicy
 from torchrl_pref.studies.distractor import VIEWS, cued_pairs, heldout_views, with_visible_reward
-from torchrl_pref.studies.textures import cue_families
+from torchrl_pref.studies.textures import cue_families, luminance, textures
 from torchrl_pref.transforms.perturbations import ColourJitter, GaussianBlur, RandomOverlay
 
 
 class Variant(NamedTuple):
     """One arm of the study: MotionMaskAugment's ``perturbations`` (None: no
     augmentation), its ``sigmas`` (None: ``cfg.sigmas``), the gradient of L_I through
-    R(tau), and ``first_frame`` (``"keep"``: the paper's s_0)."""
+    R(tau), and ``first_frame`` (``"keep"``: the paper's s_0). ``perturbations`` may be
+    a function of the frames' ``[C, H, W]`` (a texture bank must match them)."""
 
-    perturbations: dict | None
+    perturbations: dict | Callable[[tuple], dict] | None
     sigmas: tuple | None = None
     through: bool = True
     first_frame: str = "keep"
@@ -87,11 +88,20 @@ class Variant(NamedTuple):
 
 BLUR, JITTER, OVERLAY = GaussianBlur(), ColourJitter(), RandomOverlay(alpha=0.5)
 
+
+def replacement(count: int, frame_shape) -> RandomOverlay:
+    """The static pixels replaced by one of ``count`` random textures ``frame_shape``
+    ``[C, H, W]`` (grey when ``C`` is 1), drawn from a seed no cue family uses."""
+    bank = textures(count, frame_shape[-1], seed=99)
+    return RandomOverlay(alpha=1.0, textures=luminance(bank) if frame_shape[0] == 1 else bank)
+
+
 #: ``moving`` is the paper's equation, ``static`` its prose; the ``static_*``
 #: perturbations go beyond the paper (a blur keeps colour and low frequencies), and
 #: ``*_first`` perturb a segment's first frame too (the paper keeps s_0, which leaves a
-#: static cue readable); ``moving_sigma3`` / ``moving_detached`` are ablations of choices
-#: the paper leaves open.
+#: static cue readable), ``static_replace_first`` swaps the static pixels for random
+#: textures that share nothing with any cue (SVEA's overlay at alpha 1);
+#: ``moving_sigma3`` / ``moving_detached`` are ablations of choices the paper leaves open.
 VARIANTS = {
     "none": Variant(None),
     "moving": Variant({"moving": [BLUR]}),
@@ -102,6 +112,9 @@ VARIANTS = {
     "static_first": Variant({"static": [BLUR]}, first_frame="static"),
     "static_blur_jitter_first": Variant({"static": [BLUR, JITTER]}, first_frame="static"),
     "static_overlay_first": Variant({"static": [OVERLAY]}, first_frame="static"),
+    "static_replace_first": Variant(
+        lambda shape: {"static": [replacement(64, shape)]}, first_frame="static"
+    ),
     "moving_sigma3": Variant({"moving": [BLUR]}, sigmas=(3.0,)),
     "moving_detached": Variant({"moving": [BLUR]}, through=False),
 }
@@ -227,9 +240,12 @@ def train(
     arm = VARIANTS[variant]
     augment = None
     if arm.perturbations is not None:
+        perturbations = arm.perturbations
+        if callable(perturbations):
+            perturbations = perturbations(tuple(frame_shape))
         augment = MotionMaskAugment(
             sigmas=tuple(arm.sigmas or cfg.sigmas),
-            perturbations=arm.perturbations,
+            perturbations=perturbations,
             first_frame=arm.first_frame,
         )
     loss = PreferenceLoss(

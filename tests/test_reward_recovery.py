@@ -150,3 +150,34 @@ def test_distractor_test_alone_writes_its_rows_and_table(tmp_path):
     assert not (tmp_path / "out" / "results.csv").exists()
     again = run_study(tmp_path, *extra)  # finished cells are not redone
     assert "distractor pattern" not in again
+
+
+def test_replacement_leaves_no_trace_of_the_scenery_and_keeps_the_agent():
+    """``static_replace_first``: every static pixel, the first frame's too, is a bank texture's."""
+    sys.path.insert(0, str(REPO / "recipes"))
+    from reward_recovery import VARIANTS
+    from tensordict import TensorDict
+
+    from torchrl_pref import MotionMaskAugment
+    from torchrl_pref.studies.textures import cue_families
+
+    cue, _, _ = cue_families("pattern", 1, 16)
+    for channels in (1, 3):
+        frames = cue[0, :channels].expand(2, 6, channels, 16, 16).clone()
+        for t in range(1, 6):
+            frames[:, t, :, 4:7, t : t + 3] = 255  # an agent that moves every step
+        arm = VARIANTS["static_replace_first"]
+        perturbations = arm.perturbations((channels, 16, 16))
+        bank = perturbations["static"][0].textures
+        assert bank.shape == (64, channels, 16, 16)
+        augment = MotionMaskAugment(
+            perturbations=perturbations, first_frame=arm.first_frame, mask_key="mask"
+        )
+        out = augment(TensorDict(pixels=frames, batch_size=[2, 6]))
+        aug, moving = out["pixels_aug"], out["mask"]
+        for b, t, k in ((0, 0, 0), (1, 3, 1), (0, 5, 0)):
+            static = ~moving[b, t].expand(channels, 16, 16)
+            matches = (aug[b, t, k][static] == bank[:, static]).all(-1)
+            assert matches.any(), (channels, b, t, k)  # one texture of the bank, wholly
+            if t > 0:
+                assert torch.equal(aug[b, t, k][~static], frames[b, t][~static])  # the agent

@@ -122,6 +122,17 @@ def cue_families(
     raise ValueError(f"Unknown cue kind {kind!r}; expected one of {CUE_KINDS}.")
 
 
+def luminance(texture: torch.Tensor) -> torch.Tensor:
+    """RGB textures ``[..., 3, H, W]`` uint8 as grey ``[..., 1, H, W]`` (ITU-R 601 weights).
+
+    Examples:
+        >>> luminance(torch.full((3, 2, 2), 100, dtype=torch.uint8))[0].tolist()
+        [[100, 100], [100, 100]]
+    """
+    weights = torch.tensor([0.299, 0.587, 0.114]).view(3, 1, 1)
+    return (texture.float() * weights).sum(-3, keepdim=True).round().to(torch.uint8)
+
+
 def composite(
     pixels: torch.Tensor, background: torch.Tensor, texture: torch.Tensor
 ) -> torch.Tensor:
@@ -143,8 +154,7 @@ def composite(
             f"texture {tuple(texture.shape)} and frames {tuple(pixels.shape)} differ in size."
         )
     if pixels.shape[-3] == 1:
-        weights = torch.tensor([0.299, 0.587, 0.114]).view(3, 1, 1)
-        texture = (texture.float() * weights).sum(-3, keepdim=True).round().to(torch.uint8)
+        texture = luminance(texture)
     if background.dim() == pixels.dim() - 1:
         background = background.unsqueeze(-3)
     return torch.where(background, texture.to(pixels.dtype), pixels)
