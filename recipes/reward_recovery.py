@@ -35,7 +35,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from functools import partial
+from functools import cache, partial
 from pathlib import Path
 from typing import NamedTuple
 
@@ -328,12 +328,19 @@ def score_reward(cfg, ensemble, heldout_pairs, heldout_episodes, generator) -> d
 # ----------------------------------------------------------------------- reports
 
 
+@cache
+def _iqm_interval(scores: tuple[float, ...]) -> tuple[float, float, float]:
+    # rliable's bootstrap takes seconds per call and the table and the figure ask for the
+    # same cells; seeded, so a repeat gives the same numbers.
+    return iqm_interval(list(scores), reps=5_000)
+
+
 def iqm_entries(group: list[dict], metrics: list[str]) -> dict:
     """``metric``, ``metric_low``, ``metric_high``: the IQM over ``group``'s runs and its
     95% stratified bootstrap interval, for each metric."""
     entries = {}
     for metric in metrics:
-        iqm, low, high = iqm_interval([g[metric] for g in group], reps=5_000)
+        iqm, low, high = _iqm_interval(tuple(g[metric] for g in group))
         entries[metric], entries[f"{metric}_low"], entries[f"{metric}_high"] = iqm, low, high
     return entries
 
@@ -556,39 +563,62 @@ def plot(summary: list[dict], out_dir: Path, domain: str) -> None:
 
 
 def plot_distractor(cued: list[dict], path: Path, domain: str) -> None:
-    """Held-out accuracy clean and with the cue inverted, per variant and lambda_I: one panel
-    per cue kind and strength (IQM and 95% interval over seeds)."""
+    """Held-out accuracy clean and with the cue inverted, per variant and lambda_I: a row
+    of panels per cue kind, a column per strength, each as wide as its arms (IQM and 95%
+    interval over seeds; labels: every budget but the smallest is named)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = sorted({(r["cue"], float(r["strength"])) for r in cued})
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 4.2), squeeze=False)
-    for ax, (cue, strength) in zip(axes[0], panels, strict=True):
+    cues = sorted({r["cue"] for r in cued})
+    strengths = sorted({float(r["strength"]) for r in cued})
+    smallest = min(int(r["budget"]) for r in cued)
+
+    def arm(r: dict) -> tuple:
+        return int(r["budget"]), list(VARIANTS).index(r["variant"]), float(r["lambda_inv"])
+
+    widths = [max(3, len({arm(r) for r in cued if float(r["strength"]) == s})) for s in strengths]
+    fig, axes = plt.subplots(
+        len(cues), len(strengths), squeeze=False, figsize=(2 + 0.45 * sum(widths), 4.2 * len(cues)),
+        gridspec_kw={"width_ratios": widths},
+    )  # fmt: skip
+    for ax, (cue, strength) in zip(
+        axes.flat, [(c, s) for c in cues for s in strengths], strict=True
+    ):
         mine = [r for r in cued if (r["cue"], float(r["strength"])) == (cue, strength)]
-        arms = sorted(
-            {(r["variant"], float(r["lambda_inv"])) for r in mine},
-            key=lambda a: (list(VARIANTS).index(a[0]), a[1]),
-        )
-        for j, (view, colour) in enumerate((("clean", "C0"), ("inverted", "C3"))):
-            for i, (variant, lam) in enumerate(arms):
-                group = [
-                    r for r in mine if (r["variant"], float(r["lambda_inv"])) == (variant, lam)
-                ]
-                entry = iqm_entries(group, [f"accuracy_{view}"])
+        arms = sorted({arm(r) for r in mine})
+        if not arms:
+            ax.set_visible(False)
+            continue
+        names = [list(VARIANTS)[v] for _, v, _ in arms]
+        for j, (view, colour, legend) in enumerate(
+            (("clean", "C0", "clean"), ("inverted", "C3", "cue inverted"))
+        ):
+            for i, key in enumerate(arms):
+                entry = iqm_entries([r for r in mine if arm(r) == key], [f"accuracy_{view}"])
                 y = entry[f"accuracy_{view}"]
                 err = [[y - entry[f"accuracy_{view}_low"]], [entry[f"accuracy_{view}_high"] - y]]
                 ax.bar(i + 0.4 * j - 0.2, y, 0.4, yerr=err, color=colour, capsize=2,
-                       label=f"cue {view}" if i == 0 else None)  # fmt: skip
+                       label=legend if i == 0 else None)  # fmt: skip
         ax.set_xticks(range(len(arms)))
-        ax.set_xticklabels([v if v == "none" else f"{v} {lam:g}" for v, lam in arms],
-                           rotation=70, fontsize=7)  # fmt: skip
+        ax.set_xticklabels(
+            [
+                (name if name == "none" else f"{name} {lam:g}")
+                + ("" if budget == smallest else f" ({budget} labels)")
+                for (budget, _, lam), name in zip(arms, names, strict=True)
+            ],
+            rotation=70, fontsize=7,
+        )  # fmt: skip
         ax.axhline(0.8, color="k", linestyle=":", linewidth=1)
         ax.set_ylim(0, 1)
-        ax.set_title(f"{cue} cue on {strength:.0%} of the pairs", fontsize=10)
+        title = (
+            f"{cue}: cue-free control" if strength == 0 else f"{cue} cue, {strength:.0%} of pairs"
+        )
+        ax.set_title(title, fontsize=9)
         ax.grid(axis="y", alpha=0.3)
-    axes[0][0].set_ylabel("held-out accuracy")
+    for row in axes:
+        row[0].set_ylabel("held-out accuracy")
     axes[0][0].legend(fontsize=7)
     fig.suptitle(f"The distractor test on {domain} (dotted: the 0.8 goal, cue inverted)")
     fig.tight_layout()
