@@ -60,37 +60,37 @@ def test_every_image_under_docs_is_shown_somewhere():
     assert not unused, unused
 
 
-def test_the_distractor_table_is_the_csv_s_iqms():
-    """Every cell of docs/data/distractor_mountaincar_tables.md is its runs' IQM (rliable's:
-    the 25%-trimmed mean over seeds), recomputed from docs/data/distractor_mountaincar.csv."""
+@pytest.mark.parametrize("domain", ["mountaincar", "sweep_into", "quadruped_walk"])
+def test_the_distractor_table_is_the_csv_s_iqms(domain):
+    """Every cell of docs/data/distractor_<domain>_tables.md is its runs' IQM (rliable's:
+    the 25%-trimmed mean over seeds), recomputed from docs/data/distractor_<domain>.csv."""
     import csv
 
     from scipy.stats import trim_mean
 
     data = REPO / "docs" / "data"
-    with open(data / "distractor_mountaincar.csv") as f:
+    with open(data / f"distractor_{domain}.csv") as f:
         runs = list(csv.DictReader(f))
     views = ["clean", "consistent", "neutral", "inverted"]
     rows = [
         line.split("|")[1:-1]
-        for line in (data / "distractor_mountaincar_tables.md").read_text().splitlines()
+        for line in (data / f"distractor_{domain}_tables.md").read_text().splitlines()
         if line.startswith("| colour") or line.startswith("| pattern")
     ]
-    assert len(rows) == len(
-        {(r["cue"], r["strength"], r["variant"], r["lambda_inv"]) for r in runs}
-    )
+
+    def key(r: dict) -> tuple:
+        return (
+            r["cue"],
+            f"{float(r['strength']):.0%}",
+            r["budget"],
+            r["variant"],
+            f"{float(r['lambda_inv']):g}",
+        )
+
+    assert len(rows) == len({key(r) for r in runs})
     for cells in rows:
-        cue, strength, _, variant, lam, seeds = (c.strip() for c in cells[:6])
-
-        def key(r: dict) -> tuple:
-            return (
-                r["cue"],
-                f"{float(r['strength']):.0%}",
-                r["variant"],
-                f"{float(r['lambda_inv']):g}",
-            )
-
-        group = [r for r in runs if key(r) == (cue, strength, variant, lam)]
+        cue, strength, budget, variant, lam, seeds = (c.strip() for c in cells[:6])
+        group = [r for r in runs if key(r) == (cue, strength, budget, variant, lam)]
         assert len(group) == int(seeds) == 5, cells
         for view, cell in zip(views, cells[7:11], strict=True):
             iqm = trim_mean([float(r[f"accuracy_{view}"]) for r in group], 0.25)
