@@ -21,7 +21,8 @@ distractor:
   variants: [none, moving, static, static_first, static_blur_jitter_first, static_overlay_first]
   lambdas: [0.6, 2, 5]
   cues: [colour, pattern]
-  strengths: [1.0, 0.8]     # the study ran 0.8 at lambdas=[2] only (CPU time)
+  strengths: [1.0, 0.8]     # the study ran 0.8 at lambdas=[2] only (CPU time); 0.0 is the
+                            # cue-free control (docs/results.md ran it with variants=[none])
   textures: 16
   use_action: false
   reward: env              # MountainCar: reward=height (its env reward is mostly the unseen fuel cost)
