@@ -485,6 +485,16 @@ def write_tables(
 DISTRACTOR_VIEWS = [f"accuracy_{v}" for v in VIEWS] + ["drop"]
 
 
+def distractor_group(r: dict) -> tuple:
+    """``(cue, strength, budget, variant's index in VARIANTS, lambda_I)`` of a distractor
+    run: the cell its table row and its bar average it into (issue 13's CSVs lack the first,
+    second and last columns: colour, 100%, 0.6)."""
+    return (
+        r.get("cue", "colour"), float(r.get("strength", 1.0)), int(r["budget"]),
+        list(VARIANTS).index(r["variant"]), float(r.get("lambda_inv", 0.6)),
+    )  # fmt: skip
+
+
 def distractor_table(cued: list[dict], domain: str) -> list[str]:
     """The distractor test's markdown table: one row per cue, strength, budget, variant and
     lambda_I (IQM over seeds [95% interval]), with the training rule under it."""
@@ -498,14 +508,8 @@ def distractor_table(cued: list[dict], domain: str) -> list[str]:
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
-    def key(r: dict) -> tuple:
-        return (
-            r.get("cue", "colour"), float(r.get("strength", 1.0)), int(r["budget"]),
-            list(VARIANTS).index(r["variant"]), float(r.get("lambda_inv", 0.6)),
-        )  # fmt: skip
-
-    for group_key in sorted({key(r) for r in cued}):
-        group = [r for r in cued if key(r) == group_key]
+    for group_key in sorted({distractor_group(r) for r in cued}):
+        group = [r for r in cued if distractor_group(r) == group_key]
         cue, strength, budget, variant, lam = group_key
         entry = iqm_entries(group, DISTRACTOR_VIEWS)
         values = " | ".join(interval_cell(entry, v) for v in DISTRACTOR_VIEWS)
@@ -571,14 +575,11 @@ def plot_distractor(cued: list[dict], path: Path, domain: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cues = sorted({r["cue"] for r in cued})
-    strengths = sorted({float(r["strength"]) for r in cued})
-    smallest = min(int(r["budget"]) for r in cued)
-
-    def arm(r: dict) -> tuple:
-        return int(r["budget"]), list(VARIANTS).index(r["variant"]), float(r["lambda_inv"])
-
-    widths = [max(3, len({arm(r) for r in cued if float(r["strength"]) == s})) for s in strengths]
+    groups = {distractor_group(r) for r in cued}
+    cues = sorted({g[0] for g in groups})
+    strengths = sorted({g[1] for g in groups})
+    smallest = min(g[2] for g in groups)
+    widths = [max(3, len({g[2:] for g in groups if g[1] == s})) for s in strengths]
     fig, axes = plt.subplots(
         len(cues), len(strengths), squeeze=False, figsize=(2 + 0.45 * sum(widths), 4.2 * len(cues)),
         gridspec_kw={"width_ratios": widths},
@@ -586,17 +587,18 @@ def plot_distractor(cued: list[dict], path: Path, domain: str) -> None:
     for ax, (cue, strength) in zip(
         axes.flat, [(c, s) for c in cues for s in strengths], strict=True
     ):
-        mine = [r for r in cued if (r["cue"], float(r["strength"])) == (cue, strength)]
-        arms = sorted({arm(r) for r in mine})
+        arms = sorted(g for g in groups if g[:2] == (cue, strength))
         if not arms:
             ax.set_visible(False)
             continue
-        names = [list(VARIANTS)[v] for _, v, _ in arms]
+        names = [list(VARIANTS)[g[3]] for g in arms]
         for j, (view, colour, legend) in enumerate(
             (("clean", "C0", "clean"), ("inverted", "C3", "cue inverted"))
         ):
             for i, key in enumerate(arms):
-                entry = iqm_entries([r for r in mine if arm(r) == key], [f"accuracy_{view}"])
+                entry = iqm_entries(
+                    [r for r in cued if distractor_group(r) == key], [f"accuracy_{view}"]
+                )
                 y = entry[f"accuracy_{view}"]
                 err = [[y - entry[f"accuracy_{view}_low"]], [entry[f"accuracy_{view}_high"] - y]]
                 ax.bar(i + 0.4 * j - 0.2, y, 0.4, yerr=err, color=colour, capsize=2,
@@ -606,7 +608,7 @@ def plot_distractor(cued: list[dict], path: Path, domain: str) -> None:
             [
                 (name if name == "none" else f"{name} {lam:g}")
                 + ("" if budget == smallest else f" ({budget} labels)")
-                for (budget, _, lam), name in zip(arms, names, strict=True)
+                for (_, _, budget, _, lam), name in zip(arms, names, strict=True)
             ],
             rotation=70, fontsize=7,
         )  # fmt: skip
