@@ -41,3 +41,21 @@ def pytest_unconfigure(config):
     import gc
 
     gc.collect()
+
+
+@pytest.fixture(params=["native_bf16", "no_native_bf16"])
+def bf16_branch(request, monkeypatch):
+    """Each of ``precision="auto"``'s hardware branches, whatever this machine has.
+
+    Forced through ``TORCHRL_PREF_NATIVE_BF16`` (what ``native_bf16`` reads first), so
+    subprocesses take the same branch, and by patching ``native_bf16`` itself; bf16 runs
+    emulated (slow, correct) where the CPU lacks it. The per-process choices are cleared
+    so each test decides afresh.
+    """
+    from torchrl_pref.modules import precision
+
+    native = request.param == "native_bf16"
+    monkeypatch.setenv("TORCHRL_PREF_NATIVE_BF16", "1" if native else "0")
+    monkeypatch.setattr(precision, "native_bf16", lambda device: native)
+    monkeypatch.setattr(precision, "_CHOICES", {})
+    return request.param

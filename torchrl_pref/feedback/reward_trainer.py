@@ -9,11 +9,17 @@ from typing import Literal, Protocol
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_pref.modules.precision import time_precisions
+from torchrl_pref.modules.reward import RewardEnsemble
 from torchrl_pref.objectives.preference import PreferenceLoss
 
 Sampling = Literal["permutation", "bootstrap"]
 SAMPLINGS = ("permutation", "bootstrap")
 STOP_RULES = ("original", "augmented")
+# Pairs per member in the precision measurement: enough frames per call for the kernels
+# a full batch runs (8 pairs of 50 steps: 800 frames and their augmented copies), at a
+# fraction of a step's cost.
+MEASURE_PAIRS = 8
 
 
 class PairSource(Protocol):
@@ -127,20 +133,82 @@ class RewardTrainer:
             [torch.randperm(n, generator=self.generator) for _ in range(self.num_members)]
         )
 
+    def _batch(self, pairs: PairSource, orders: torch.Tensor, step: int) -> TensorDictBase:
+        """Step ``step``'s pairs ``[E, batch_pairs]``, one slice per member, on the device."""
+        index = orders[:, step * self.batch_pairs : (step + 1) * self.batch_pairs]
+        return pairs[index.reshape(-1)].reshape(*index.shape).to(self._device())
+
+    def _ensemble(self) -> RewardEnsemble | None:
+        model = self.loss.reward_model
+        ensemble = getattr(model, "ensemble", model)
+        return ensemble if isinstance(ensemble, RewardEnsemble) else None
+
+    def measure_precisions(self, pairs: PairSource) -> dict[str, float]:
+        """Seconds of this trainer's own step in float32 and in bfloat16.
+
+        The step is what training pays for: the loss on a batch of ``pairs`` as
+        :meth:`epoch` draws it (dedupe, the augmentation and the augmented pairs
+        included; ``MEASURE_PAIRS`` pairs per member at most), forward and backward,
+        the two precisions interleaved
+        (:func:`~torchrl_pref.modules.precision.time_precisions`). The weights, the
+        optimiser and the trainer's and caller's random streams are left as they were.
+
+        Raises:
+            TypeError: the reward model is not a :class:`~torchrl_pref.RewardEnsemble`.
+        """
+        ensemble = self._ensemble()
+        if ensemble is None:
+            raise TypeError("only a RewardEnsemble's precision can be measured.")
+        n = min(len(pairs), self.batch_pairs, MEASURE_PAIRS)
+        batch = self._batch(pairs, torch.arange(n).expand(self.num_members, -1), 0)
+
+        def step(precision: str) -> None:
+            with ensemble.running_in(precision):
+                out = self.loss(batch)
+                (out["loss_ce"] + out["loss_inv"]).backward()
+            ensemble.zero_grad(set_to_none=True)
+
+        mode = ensemble.training
+        ensemble.train()
+        try:
+            return time_precisions(step, self._device())
+        finally:
+            ensemble.train(mode)
+
+    def resolve_precision(self, pairs: PairSource) -> str | None:
+        """Resolve the ensemble's ``precision="auto"`` by :meth:`measure_precisions`.
+
+        Called by :meth:`train`, so a run's choice is made on its first training, on
+        the run's pairs; a resolved or explicit precision is returned at no cost.
+
+        Returns:
+            the precision, or None for a reward model that is not a RewardEnsemble.
+        """
+        ensemble = self._ensemble()
+        if ensemble is None:
+            return None
+        n = min(len(pairs), self.batch_pairs, MEASURE_PAIRS)
+        segments = pairs[:n].get(self.loss.tensor_keys.segments)
+        shape = (
+            "train",
+            (self.num_members, n),
+            tuple(segments.batch_size),
+            None if self.loss.augment is None else repr(self.loss.augment),
+            self.loss.lambda_inv,
+        )
+        return ensemble.resolve_precision(lambda: self.measure_precisions(pairs), key=shape)
+
     def epoch(self, pairs: PairSource) -> dict[str, float]:
         """One pass over the pairs; the epoch's training accuracy and mean losses."""
         n = len(pairs)
         orders = self._orders(n)
-        device = self._device()
         correct = torch.zeros(self.num_members)
         decided = torch.zeros(self.num_members)
         correct_aug = torch.zeros(self.num_members)
         loss_ce = loss_inv = 0.0
         steps = math.ceil(n / self.batch_pairs)
         for step in range(steps):
-            index = orders[:, step * self.batch_pairs : (step + 1) * self.batch_pairs]
-            batch = pairs[index.reshape(-1)].reshape(*index.shape).to(device)
-            out = self.loss(batch)
+            out = self.loss(self._batch(pairs, orders, step))
             self.optimizer.zero_grad()
             (out["loss_ce"] + out["loss_inv"]).backward()
             self.optimizer.step()
@@ -173,6 +241,7 @@ class RewardTrainer:
         if len(pairs) == 0:
             raise ValueError("no labelled pairs to train the reward model on.")
         start = time.perf_counter()
+        self.resolve_precision(pairs)
         self.loss.reward_model.train()
         metrics: dict[str, float] = {}
         epochs = 0

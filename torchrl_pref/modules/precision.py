@@ -7,11 +7,17 @@ CPUs: most laptops and many cloud VMs) oneDNN emulates it, and the Nature CNN tr
 ``"auto"`` therefore decides in two steps:
 
 1. where the device reports no native bf16, float32, at no cost;
-2. otherwise a micro-measurement: forward + backward of the actual net on a small
-   batch, in both precisions, once per process for each (device, net shape, threads);
-   bf16 only when it is clearly faster (``BF16_MARGIN``).
+2. otherwise a measurement of both precisions, bf16 only when it is clearly faster
+   (``BF16_MARGIN``). :class:`~torchrl_pref.RewardTrainer` measures its own training
+   step on the run's pairs (what a run pays for); a net used before any training
+   measures its forward + backward on a small batch. Each choice is kept per process
+   and in a per-machine cache file (:func:`cache_path`), so the processes of one
+   machine agree, and an ensemble keeps the precision it resolved for the rest of its
+   life (and in its checkpoints and saved files).
 
-Whatever runs the convolutions, rewards and losses are computed in float32
+The measurement runs under ``torch.enable_grad()`` whatever the caller's autograd mode
+(``no_grad``, ``inference_mode``), and leaves the caller's random streams and threads
+as they were. Whatever runs the convolutions, rewards and losses are computed in float32
 (:class:`~torchrl_pref.RewardEnsemble` runs its head outside autocast).
 """
 
@@ -19,7 +25,10 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import json
 import logging
+import os
+import statistics
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -30,9 +39,12 @@ from torch import nn
 
 Precision = Literal["auto", "float32", "bfloat16"]
 PRECISIONS = ("auto", "float32", "bfloat16")
+RESOLVED = ("float32", "bfloat16")
 # bf16 must be at least this much faster than float32 to be chosen: float32 is exact
 # where bf16 rounds, so a tie goes to float32.
 BF16_MARGIN = 0.85
+CACHE_ENV = "TORCHRL_PREF_CACHE_DIR"
+NATIVE_BF16_ENV = "TORCHRL_PREF_NATIVE_BF16"
 
 log = logging.getLogger(__name__)
 _CHOICES: dict[tuple, str] = {}
@@ -41,10 +53,24 @@ _CHOICES: dict[tuple, str] = {}
 def native_bf16(device: str | torch.device) -> bool:
     """Whether ``device`` reports native bfloat16 kernels (not that they are faster).
 
+    ``TORCHRL_PREF_NATIVE_BF16=1`` (or ``0``) overrides what the hardware reports: the
+    test suite runs the branch the machine does not take by itself (on a CPU without
+    native bf16 the bf16 kernels are emulated there: slow, but correct).
+
     Examples:
         >>> native_bf16("cpu") in (True, False)
         True
     """
+    forced = os.environ.get(NATIVE_BF16_ENV, "")
+    if forced:
+        if forced not in ("0", "1"):
+            raise ValueError(f"{NATIVE_BF16_ENV} must be 0 or 1, got {forced!r}.")
+        return forced == "1"
+    return hardware_bf16(device)
+
+
+def hardware_bf16(device: str | torch.device) -> bool:
+    """What ``device`` itself reports (:func:`native_bf16` without the override)."""
     device = torch.device(device)
     if device.type == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported(including_emulation=False)
@@ -81,20 +107,62 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def _seconds(step: Callable[[], None], device: torch.device, repeats: int) -> float:
-    def sync() -> None:
+@contextlib.contextmanager
+def measuring(device: str | torch.device) -> Iterator[None]:
+    """Autograd on (whatever the caller's mode), the caller's random streams restored.
+
+    Examples:
+        >>> with torch.no_grad(), measuring("cpu"):
+        ...     torch.is_grad_enabled()
+        True
+        >>> torch.is_grad_enabled()
+        True
+    """
+    device = torch.device(device)
+    devices = [device] if device.type == "cuda" else []
+    threads = torch.get_num_threads()
+    try:
+        with (
+            torch.random.fork_rng(devices=devices),
+            torch.inference_mode(False),
+            torch.enable_grad(),
+        ):
+            yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def time_precisions(
+    step: Callable[[str], None], device: str | torch.device = "cpu", repeats: int = 3
+) -> dict[str, float]:
+    """Median seconds of ``step(precision)`` for float32 and bfloat16, measured interleaved.
+
+    Each precision runs once untimed (kernel choice, allocation), then ``repeats``
+    timed rounds alternate the two, so a drift of the machine's speed (another job,
+    a frequency change) falls on both. Runs under :func:`measuring`.
+
+    Examples:
+        >>> seconds = time_precisions(lambda precision: None, repeats=1)
+        >>> sorted(seconds)
+        ['bfloat16', 'float32']
+    """
+    device = torch.device(device)
+
+    def timed(precision: str) -> float:
+        start = time.perf_counter()
+        step(precision)
         if device.type == "cuda":
             torch.cuda.synchronize(device)
+        return time.perf_counter() - start
 
-    step()  # the first call picks kernels and allocates
-    sync()
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        step()
-        sync()
-        best = min(best, time.perf_counter() - start)
-    return best
+    times: dict[str, list[float]] = {p: [] for p in RESOLVED}
+    with measuring(device):
+        for precision in RESOLVED:
+            timed(precision)
+        for _ in range(repeats):
+            for precision in RESOLVED:
+                times[precision].append(timed(precision))
+    return {p: statistics.median(t) for p, t in times.items()}
 
 
 def measure_precisions(
@@ -103,12 +171,13 @@ def measure_precisions(
     extra_inputs: tuple[torch.Tensor, ...] = (),
     device: str | torch.device = "cpu",
     batch: int = 64,
-    repeats: int = 2,
+    repeats: int = 3,
     channels_last: bool = True,
 ) -> dict[str, float]:
     """Seconds of one forward + backward of a copy of ``net`` in each precision.
 
-    The copy leaves ``net`` and every random stream untouched (the frames are zeros).
+    The copy leaves ``net`` and every random stream untouched (the frames are zeros);
+    it runs with autograd on even inside ``torch.no_grad()``.
 
     Args:
         net: maps ``[N, C, H, W]`` float frames (and ``extra_inputs``) to ``[N]``.
@@ -116,40 +185,99 @@ def measure_precisions(
         extra_inputs: further inputs of batch ``batch`` (e.g. an action).
         device: where to measure.
         batch: frames per step.
-        repeats: timed steps per precision (the best is kept).
+        repeats: timed steps per precision (the median is kept).
         channels_last: lay the frames out as the ensemble does.
 
     Examples:
         >>> from torchrl_pref.modules.reward import PixelRewardNet
-        >>> times = measure_precisions(PixelRewardNet((1, 36, 36)), (1, 36, 36), batch=4)
+        >>> net = PixelRewardNet((1, 36, 36))
+        >>> with torch.no_grad():
+        ...     times = measure_precisions(net, (1, 36, 36), batch=4, repeats=1)
         >>> sorted(times)
         ['bfloat16', 'float32']
     """
     device = torch.device(device)
-    probe = copy.deepcopy(net).to(device)
-    frames = torch.zeros(batch, *frame_shape, device=device)
-    if channels_last:
-        frames = frames.contiguous(memory_format=torch.channels_last)
-    extra = tuple(x.to(device) for x in extra_inputs)
+    with measuring(device):
+        probe = copy.deepcopy(net).to(device)
+        frames = torch.zeros(batch, *frame_shape, device=device)
+        if channels_last:
+            frames = frames.contiguous(memory_format=torch.channels_last)
+        extra = tuple(x.to(device) for x in extra_inputs)
 
-    def step(dtype: torch.dtype | None) -> Callable[[], None]:
-        def run() -> None:
-            probe.zero_grad(set_to_none=True)
-            ctx = (
-                torch.autocast(device_type=device.type, dtype=dtype)
-                if dtype is not None
-                else contextlib.nullcontext()
+    def step(precision: str) -> None:
+        probe.zero_grad(set_to_none=True)
+        with torch.autocast(device.type, torch.bfloat16, enabled=precision == "bfloat16"):
+            out = probe(frames, *extra)
+        out.float().sum().backward()
+
+    return time_precisions(step, device, repeats)
+
+
+def cache_path() -> Path:
+    """The per-machine file of ``auto``'s choices: ``$TORCHRL_PREF_CACHE_DIR/precision.json``
+    (default ``$XDG_CACHE_HOME/torchrl_pref``, else ``~/.cache/torchrl_pref``).
+
+    Examples:
+        >>> cache_path().name
+        'precision.json'
+    """
+    root = os.environ.get(CACHE_ENV)
+    if not root:
+        base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+        root = Path(base) / "torchrl_pref"
+    return Path(root) / "precision.json"
+
+
+def _machine_key(device: torch.device, key: tuple) -> str:
+    """What a measurement depends on: the hardware, the kernels torch may use, the net."""
+    if device.type == "cpu":
+        hardware = [cpu_model(), cpu_capability(), os.environ.get("ONEDNN_MAX_CPU_ISA", "")]
+    else:
+        hardware = [torch.cuda.get_device_name(device)] if device.type == "cuda" else []
+    forced = os.environ.get(NATIVE_BF16_ENV, "")
+    parts = [device.type, *hardware, forced, torch.__version__, torch.get_num_threads(), *key]
+    return json.dumps([str(p) for p in parts])
+
+
+def _read_cache(path: Path) -> dict[str, str]:
+    try:
+        cache = json.loads(path.read_text())
+    except (OSError, ValueError):  # absent or damaged: measure again and rewrite it
+        return {}
+    if not isinstance(cache, dict):
+        return {}
+    return {k: v for k, v in cache.items() if isinstance(k, str) and v in RESOLVED}
+
+
+def _cached_choice(machine_key: str, decide: Callable[[], str]) -> str:
+    """``decide()`` once per machine and key: the cache file, read and written under a lock."""
+    from filelock import FileLock, Timeout
+
+    path = cache_path()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        lock = FileLock(str(path) + ".lock", timeout=600)
+        lock.acquire()
+    except (OSError, Timeout) as err:  # a read-only home: decide in this process alone
+        log.warning("precision cache %s unavailable (%s): measuring in this process", path, err)
+        return decide()
+    try:
+        cache = _read_cache(path)
+        if machine_key in cache:
+            log.info(
+                "precision='auto' chose %s (this machine's measurement, %s)",
+                cache[machine_key],
+                path,
             )
-            with ctx:
-                out = probe(frames, *extra)
-            out.float().sum().backward()
-
-        return run
-
-    return {
-        "float32": _seconds(step(None), device, repeats),
-        "bfloat16": _seconds(step(torch.bfloat16), device, repeats),
-    }
+            return cache[machine_key]
+        choice = cache[machine_key] = decide()
+        temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        with open(temporary, "x") as file:  # exclusive: never through an existing name
+            file.write(json.dumps(cache, indent=1, sort_keys=True))
+        os.replace(temporary, path)
+        return choice
+    finally:
+        lock.release()
 
 
 def resolve_precision(
@@ -161,19 +289,18 @@ def resolve_precision(
     """``"float32"`` or ``"bfloat16"`` for ``precision`` on ``device``.
 
     ``"auto"`` is float32 where the device has no native bf16; otherwise ``measure()``
-    (seconds per precision) decides, once per process and ``key``. Each choice is logged.
+    (seconds per precision, called with autograd on) decides, once per machine and
+    ``key`` (:func:`cache_path`). Each choice is logged.
 
     Args:
         precision: ``"auto"``, ``"float32"`` or ``"bfloat16"``.
         device: where the net runs.
         measure: returns ``{"float32": s, "bfloat16": s}``; without it, native bf16
             alone decides.
-        key: what the measurement depends on besides the device (net shape, ...).
+        key: what the measurement depends on besides the device (net shape, batch, ...).
 
     Examples:
         >>> resolve_precision("float32", "cpu")
-        'float32'
-        >>> resolve_precision("auto", "cpu", measure=lambda: {"float32": 1.0, "bfloat16": 3.0})
         'float32'
     """
     if precision not in PRECISIONS:
@@ -184,17 +311,29 @@ def resolve_precision(
     cache_key = (str(device), torch.get_num_threads(), *key)
     if cache_key in _CHOICES:
         return _CHOICES[cache_key]
-    if not native_bf16(device):
-        choice, why = "float32", "no native bfloat16"
-    elif measure is None:
-        choice, why = "bfloat16", "native bfloat16"
-    else:
-        seconds = measure()
-        ratio = seconds["bfloat16"] / seconds["float32"]
-        choice = "bfloat16" if ratio < BF16_MARGIN else "float32"
-        why = f"measured bf16/fp32 time {ratio:.2f}"
     where = f"CPU capability {cpu_capability()}" if device.type == "cpu" else str(device)
-    log.info("precision='auto' chose %s on %s (%s)", choice, where, why)
+    if not native_bf16(device):
+        choice = "float32"
+        log.info("precision='auto' chose float32 on %s (no native bfloat16)", where)
+    elif measure is None:
+        choice = "bfloat16"
+        log.info("precision='auto' chose bfloat16 on %s (native bfloat16)", where)
+    else:
+
+        def decide() -> str:
+            with measuring(device):
+                seconds = measure()
+            ratio = seconds["bfloat16"] / seconds["float32"]
+            chosen = "bfloat16" if ratio < BF16_MARGIN else "float32"
+            log.info(
+                "precision='auto' chose %s on %s (measured bf16/fp32 time %.2f)",
+                chosen,
+                where,
+                ratio,
+            )
+            return chosen
+
+        choice = _cached_choice(_machine_key(device, key), decide)
     _CHOICES[cache_key] = choice
     return choice
 

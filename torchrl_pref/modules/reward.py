@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Literal
 
 import torch
@@ -15,6 +16,7 @@ from torch import nn
 from torchrl_pref.modules.dedupe import unique_rows
 from torchrl_pref.modules.precision import (
     PRECISIONS,
+    RESOLVED,
     Precision,
     measure_precisions,
     resolve_precision,
@@ -241,6 +243,8 @@ class RewardEnsemble(nn.Module):
         self.encoder = encoder
         self.channels_last = channels_last
         self.dedupe = dedupe
+        # device -> the precision "auto" resolved there, kept for the ensemble's life
+        self._resolved: dict[str, str] = {}
         if self._reads_states:  # MLP members, nothing to lay out
             self.members = nn.ModuleList(
                 StateRewardNet(self.frame_shape[0], action_dim, hidden_dim)
@@ -292,40 +296,114 @@ class RewardEnsemble(nn.Module):
         return save_reward_model(self, directory, stats)
 
     @classmethod
-    def load(cls, directory, map_location=None) -> RewardEnsemble:
+    def load(cls, directory, map_location=None, precision: str | None = None) -> RewardEnsemble:
         """The ensemble :meth:`save` wrote (weights only, no pickle; a mismatched or
-        newer file is refused naming what differs)."""
+        newer file is refused naming what differs), in the precision it was trained in
+        unless ``precision`` says otherwise."""
         from torchrl_pref.modules.reward_file import load_reward_model
 
-        return load_reward_model(directory, map_location)[0]
+        return load_reward_model(directory, map_location, precision)[0]
+
+    def _device_name(self, device: str | torch.device | None) -> str:
+        if device is None:
+            device = next(self.parameters()).device
+        return str(torch.device(device))
+
+    def resolved_precision(self, device: str | torch.device | None = None) -> str | None:
+        """The precision the convolutions run in on ``device`` (default: the weights'),
+        or None while ``"auto"`` has not been resolved there.
+
+        Examples:
+            >>> RewardEnsemble((1, 36, 36), precision="bfloat16").resolved_precision()
+            'bfloat16'
+            >>> RewardEnsemble((1, 36, 36)).resolved_precision() is None
+            True
+        """
+        if self.precision != "auto":
+            return self.precision
+        if self._reads_states:  # small MLPs: bf16 would only round
+            return "float32"
+        return self._resolved.get(self._device_name(device))
+
+    def set_precision(self, precision: str, device: str | torch.device | None = None) -> None:
+        """Fix what ``"auto"`` runs in on ``device``: a resumed run's, or a saved model's.
+
+        Examples:
+            >>> ensemble = RewardEnsemble((1, 36, 36))
+            >>> ensemble.set_precision("float32")
+            >>> ensemble.compute_precision()
+            'float32'
+        """
+        if precision not in RESOLVED:
+            raise ValueError(f"precision must be one of {RESOLVED}, got {precision!r}.")
+        if self.precision != "auto" and precision != self.precision:
+            raise ValueError(
+                f"this ensemble was built with precision={self.precision!r}; it cannot run "
+                f"in {precision!r} (build it with precision='auto' to let it choose)."
+            )
+        if self.precision == "auto" and not self._reads_states:
+            self._resolved[self._device_name(device)] = precision
+
+    def resolve_precision(
+        self,
+        measure: Callable[[], dict[str, float]],
+        key: tuple = (),
+        device: str | torch.device | None = None,
+    ) -> str:
+        """Resolve ``"auto"`` on ``device`` with ``measure`` (seconds per precision of
+        the work that will run, :func:`~torchrl_pref.modules.precision.resolve_precision`);
+        an explicit or already resolved precision is returned as it is."""
+        resolved = self.resolved_precision(device)
+        if resolved is not None:
+            return resolved
+        device = self._device_name(device)
+        net = (self.frame_shape, self.action_dim, self.encoder, self.channels_last)
+        choice = resolve_precision("auto", device, measure=measure, key=(*net, *key))
+        self._resolved[device] = choice
+        return choice
+
+    @contextlib.contextmanager
+    def running_in(self, precision: str) -> Iterator[None]:
+        """Run in ``precision`` inside the block (to time it), whatever was resolved."""
+        device = self._device_name(None)
+        before = self._resolved.get(device)
+        self._resolved[device] = precision
+        original, self.precision = self.precision, "auto"
+        try:
+            yield
+        finally:
+            self.precision = original
+            if before is None:
+                del self._resolved[device]
+            else:
+                self._resolved[device] = before
 
     def compute_precision(self, device: str | torch.device | None = None) -> str:
         """The precision the convolutions run in on ``device`` (default: the weights').
 
-        ``"auto"`` is resolved once per process and net shape (a micro-measurement
-        where the device has native bf16); ``"float32"``/``"bfloat16"`` are returned
-        as given.
+        ``"auto"`` is resolved once for this ensemble and device: by
+        :class:`~torchrl_pref.RewardTrainer` on its first training step, or here, on a
+        first forward before any training, by timing a member's forward + backward
+        (under any autograd mode, ``torch.no_grad()`` included).
 
         Examples:
             >>> RewardEnsemble((1, 36, 36), precision="float32").compute_precision()
             'float32'
-            >>> RewardEnsemble((1, 36, 36)).compute_precision() in ("float32", "bfloat16")
+            >>> with torch.no_grad():
+            ...     RewardEnsemble((1, 36, 36)).compute_precision() in ("float32", "bfloat16")
             True
         """
-        if self.precision != "auto":  # every forward asks: no work where nothing is to pick
-            return self.precision
-        if self._reads_states:  # small MLPs: bf16 would only round
-            return "float32"
-        if device is None:
-            device = next(self.parameters()).device
+        resolved = self.resolved_precision(device)
+        if resolved is not None:  # every forward asks: no work where nothing is to pick
+            return resolved
+        device = self._device_name(device)
         extra = (torch.zeros(64, self.action_dim),) if self.action_dim else ()
-        return resolve_precision(
-            self.precision,
-            device,
-            measure=lambda: measure_precisions(
+        return self.resolve_precision(
+            lambda: measure_precisions(
                 self.members[0], self.frame_shape, extra, device, channels_last=self.channels_last
             ),
-            key=(self.frame_shape, self.action_dim, self.encoder, self.channels_last),
+            key=("net",),
+            device=device,
         )
 
     def _prepare(self, flat: torch.Tensor, precision: str) -> torch.Tensor:

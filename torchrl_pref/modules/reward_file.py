@@ -2,22 +2,24 @@
 normalisation a run applied, loadable in a fresh process without unpickling anything.
 
 A reward model directory holds ``config.json`` (``format_version``, the versions of
-torchrl_pref, torch and torchrl that wrote it, the constructor's arguments and the
-``(offset, scale)`` of the run's rewards), ``weights.pt`` (the state dict, read with
-``torch.load(weights_only=True)``) and ``manifest.json`` (each file's size and SHA-256,
-checked before anything is read).
+torchrl_pref, torch and torchrl that wrote it, the constructor's arguments, the
+``(offset, scale)`` of the run's rewards and the precision ``"auto"`` resolved to),
+``weights.pt`` (the state dict, read with ``torch.load(weights_only=True)``) and
+``manifest.json`` (each file's size and SHA-256, checked before anything is read).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import warnings
 from pathlib import Path
 
 import torch
 
 from torchrl_pref.data.formats import check_format, stamp
 from torchrl_pref.data.integrity import IntegrityError, read_json, verify_manifest, write_manifest
+from torchrl_pref.modules.precision import RESOLVED, native_bf16
 
 _FORMAT = "torchrl_pref.reward_model"
 
@@ -34,6 +36,8 @@ def save_reward_model(
         **stamp("reward model"),
         "class": type(ensemble).__name__,
         "kwargs": ensemble.config(),
+        # what "auto" chose where it was trained: a fresh process runs the same precision
+        "resolved_precision": ensemble.resolved_precision(),
         "stats": None if stats is None else [float(stats[0]), float(stats[1])],
     }
     (directory / "config.json").write_text(json.dumps(config, indent=1))
@@ -41,8 +45,14 @@ def save_reward_model(
     return directory
 
 
-def load_reward_model(directory: str | os.PathLike, map_location=None):
+def load_reward_model(
+    directory: str | os.PathLike, map_location=None, precision: str | None = None
+):
     """``(ensemble, stats)`` from a directory :func:`save_reward_model` wrote.
+
+    The ensemble runs in the precision it was trained in (``"auto"``'s choice there,
+    saved with it) unless ``precision`` (``"auto"``, ``"float32"``, ``"bfloat16"``)
+    says otherwise; a bf16 model loaded where bf16 is emulated says so in a warning.
 
     Raises:
         IntegrityError: a file is missing, damaged, of a newer format, or holds weights
@@ -63,8 +73,11 @@ def load_reward_model(directory: str | os.PathLike, map_location=None):
     )
     if config.get("class") != RewardEnsemble.__name__:
         raise IntegrityError(f"{directory}: unknown reward model class {config.get('class')!r}.")
+    kwargs = dict(config["kwargs"]) if isinstance(config.get("kwargs"), dict) else {}
+    if precision is not None:
+        kwargs["precision"] = precision
     try:
-        ensemble = RewardEnsemble(**config["kwargs"])
+        ensemble = RewardEnsemble(**kwargs)
     except (TypeError, ValueError) as err:
         raise IntegrityError(
             f"{directory / 'config.json'}: bad constructor arguments ({err})."
@@ -79,5 +92,21 @@ def load_reward_model(directory: str | os.PathLike, map_location=None):
         ) from err
     if map_location is not None:
         ensemble.to(map_location)
+    saved = config.get("resolved_precision")
+    if precision is None and saved is not None and ensemble.precision == "auto":
+        if saved not in RESOLVED:
+            raise IntegrityError(
+                f"{directory / 'config.json'}: resolved_precision must be one of {RESOLVED}, "
+                f"got {saved!r}."
+            )
+        ensemble.set_precision(saved)
+        device = next(ensemble.parameters()).device
+        if saved == "bfloat16" and not native_bf16(device):
+            warnings.warn(
+                f"{directory} was trained in bfloat16, which {device} emulates (slow); "
+                "load it with precision='float32' for speed (rewards then differ in "
+                "bf16's rounding).",
+                stacklevel=2,
+            )
     stats = config.get("stats")
     return ensemble, None if stats is None else (float(stats[0]), float(stats[1]))

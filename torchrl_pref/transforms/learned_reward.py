@@ -79,11 +79,18 @@ class LearnedReward(Transform):
         self.frame, self.reward_key = frame, reward_key
 
     @classmethod
-    def load(cls, directory: str | os.PathLike, map_location=None, **kwargs) -> LearnedReward:
-        """The reward a run saved (``run_dir/reward_model``), with its normalisation."""
+    def load(
+        cls,
+        directory: str | os.PathLike,
+        map_location=None,
+        precision: str | None = None,
+        **kwargs,
+    ) -> LearnedReward:
+        """The reward a run saved (``run_dir/reward_model``), with its normalisation, in
+        the precision it was trained in unless ``precision`` says otherwise."""
         from torchrl_pref.modules.reward_file import load_reward_model
 
-        ensemble, stats = load_reward_model(directory, map_location)
+        ensemble, stats = load_reward_model(directory, map_location, precision)
         return cls(ensemble, stats=stats, **kwargs)
 
     def _rewards(self, frames: TensorDictBase, actions: TensorDictBase) -> torch.Tensor:
