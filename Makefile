@@ -11,7 +11,7 @@ export PYOPENGL_PLATFORM ?= egl
 export SDL_VIDEODRIVER ?= dummy
 export WANDB_MODE ?= offline
 
-.PHONY: install demo picture test docs study demo-study curves lint format bench bench-reward bench-checkpoint bench-render bench-collection check-core check-precision clean
+.PHONY: install demo picture test docs study demo-study curves lint format bench bench-reward bench-checkpoint bench-render bench-collection check-core check-precision check-precision-branches clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -96,6 +96,17 @@ bench-reward: install
 # exits 1 if auto picks a precision 1.5x slower than the other (CI runs it).
 check-precision: install
 	ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2 $(BIN)/python benchmarks/reward.py --quick --check
+
+# The tests of every precision branch again, with this machine's native-bf16 answer
+# flipped (TORCHRL_PREF_NATIVE_BF16): an AVX2-only CPU runs the branch of native bf16 (and
+# of every bf16 GPU), emulated, and a bf16 CPU the float32-only one. CI runs it.
+PRECISION_TESTS := tests/test_precision.py tests/test_relabel.py tests/test_learned_reward.py \
+	tests/test_reward.py tests/test_reward_trainer.py tests/test_queries.py tests/test_scores.py
+check-precision-branches: install
+	TORCHRL_PREF_NATIVE_BF16=$$($(BIN)/python -c "from torchrl_pref.modules.precision import \
+	hardware_bf16; print(0 if hardware_bf16('cpu') else 1)") $(BIN)/python -m pytest -q \
+	$(PRECISION_TESTS) torchrl_pref/modules torchrl_pref/feedback \
+	tests/test_recipe.py::test_a_resume_runs_the_precision_its_run_chose
 
 bench-collection: install
 	$(BIN)/python benchmarks/collection.py --csv docs/data/collection_bench.csv \

@@ -21,11 +21,13 @@ DrQ encoder outside ``SACLoss``, random shifts); the reward model always sees pi
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import signal
 import sys
 import time
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -80,6 +82,8 @@ from torchrl_pref.record import evaluate_policy
 from torchrl_pref.record.video import write_query_clip
 from torchrl_pref.transforms.state_entropy import StateEntropyReward
 
+log = logging.getLogger(__name__)
+
 
 @dataclass
 class RunState:
@@ -96,6 +100,8 @@ class RunState:
     reward_stats: tuple[float, float] | None = None
     reward_train_s: float = 0.0
     critic_was_reset: bool = False
+    # what reward.precision=auto resolved to on the first round: a resume runs the same
+    reward_precision: str | None = None
 
     def state_dict(self) -> dict:
         return asdict(self)
@@ -208,8 +214,37 @@ class StopRequest:
         self.requested = True
 
 
+def close_on_exit(closing: ExitStack, close, *args) -> None:
+    """``close(*args)`` once the run ends, however it ends (a return, a crash, Ctrl-C).
+
+    Left open after a crash, a ``ParallelEnv``'s workers wait on their pipes for a command
+    while the interpreter's exit waits for them: the crash would hang. ``close`` must do
+    nothing when called again (the normal path closes first); an error in it is logged,
+    never raised over the error that ended the run.
+    """
+
+    def call() -> None:
+        try:
+            close(*args)
+        except Exception:
+            log.exception("closing with %s failed", getattr(close, "__qualname__", close))
+
+    closing.callback(call)
+
+
+def close_env(env) -> None:
+    if not env.is_closed:  # a local collector closes the env it stepped
+        env.close()
+
+
 @hydra.main(config_path="config", config_name="pebble_aug", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    with ExitStack() as closing:
+        train(cfg, closing)
+
+
+def train(cfg: DictConfig, closing: ExitStack) -> None:
+    """The run; each env, the collector and the teacher go on ``closing`` once built."""
     validate_config(cfg)  # before anything is collected, labelled or written
     if cfg.skip_finished and not cfg.resume and finished(Path(cfg.run_dir), cfg):
         print(f"{cfg.run_dir} already finished {cfg.collector.total_frames} frames: skipped")
@@ -226,9 +261,11 @@ def main(cfg: DictConfig) -> None:
 
     # ---------------------------------------------------------------- build
     train_env = make_training_environment(cfg)
+    close_on_exit(closing, close_env, train_env)
     goal = cfg.env.domain in TERMINATES_AT_GOAL
     # a state policy reads no frame: its evaluation renders none
     eval_env = make_environment(cfg, seed_offset=1000, pixels=cfg.policy.obs == "pixels")
+    close_on_exit(closing, close_env, eval_env)
     policy, actor, qvalue, encoder = make_sac_agent(cfg, train_env)
     entropy_encoder = make_entropy_encoder(cfg, train_env)
     entropy_key = ("next", "observation") if encoder is None else ("next", "entropy_features")
@@ -238,10 +275,9 @@ def main(cfg: DictConfig) -> None:
     frame = reward_frame(cfg)  # the frame r(s, a) reads; the store keeps it, slot for slot
     inputs = reward_input(cfg)  # that frame, or (reward.input=state) the state beside it
     ensemble = make_reward_model(cfg, train_env)
-    precision = ensemble.compute_precision()
-    print(f"reward nets in {precision} (reward.precision={cfg.reward.precision}, {cpu_kind()})")
     trainer = make_reward_trainer(cfg, ensemble)
     buffer, teacher = make_preference_buffer(cfg), make_teacher(cfg)
+    close_on_exit(closing, teacher.close)  # the human teacher's page: its server and database
     round_ = make_preference_round(cfg, store, buffer, teacher, trainer)
     entropy = StateEntropyReward(k=cfg.pebble.knn_k, standardise=cfg.pebble.entropy_standardise)
     state = RunState(next_eval=cfg.eval.interval, next_checkpoint=cfg.checkpoint.interval)
@@ -264,6 +300,8 @@ def main(cfg: DictConfig) -> None:
         for name, item in stateful.items():
             item.load_state_dict(saved[name])
         set_rng_state(saved["rng"])
+        if state.reward_precision is not None:  # one precision per run
+            ensemble.set_precision(state.reward_precision)
         logger = make_logger(cfg, saved.get("logger"))  # the same run, wandb's included
         print(f"resumed {run_dir} at frame {state.frames} ({len(buffer)} labels on disk)")
         kept = round_.catch_up()
@@ -279,6 +317,7 @@ def main(cfg: DictConfig) -> None:
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
 
     def checkpoint() -> None:
+        state.reward_precision = ensemble.resolved_precision()
         saved = {name: item.state_dict() for name, item in stateful.items()}
         if logger is not None:
             saved["logger"] = logger.state_dict()
@@ -297,6 +336,7 @@ def main(cfg: DictConfig) -> None:
         total_frames=remaining,
         random_frames=max(0, seed_end - state.frames),
     )
+    close_on_exit(closing, collector.shutdown)  # Ray's: its remote collectors and instance
     teacher.set_status(f"pre-training; the first queries come at frame {pretrain_end}")
     teacher.set_budget(teacher.counts.asked, cfg.pebble.max_feedback)
     if cfg.teacher.kind == "human":
@@ -353,6 +393,12 @@ def main(cfg: DictConfig) -> None:
                         f"{result.recovered} answers given while the run was away joined the buffer"
                     )
                 metrics.update(result.metrics)
+                if state.reward_precision is None and ensemble.resolved_precision():
+                    state.reward_precision = ensemble.resolved_precision()  # the first training's
+                    print(
+                        f"reward nets in {state.reward_precision} "
+                        f"(reward.precision={cfg.reward.precision}, {cpu_kind()})"
+                    )
                 state.reward_train_s += result.metrics.get("time/reward_train", 0.0)
                 save_query_clips(cfg, result.queries, round_.rounds - 1, logger)
                 if len(buffer):
@@ -438,7 +484,7 @@ def main(cfg: DictConfig) -> None:
         "feedback_s": round(times.get("feedback", 0.0), 1),
         "sac_s": round(times.get("sac", 0.0), 1),
         **cpu_kind(),
-        "reward_precision": precision,
+        "reward_precision": ensemble.resolved_precision() or "unused",
         "run_dir": str(run_dir.resolve()),
     }
     (run_dir / "summary.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(summary)))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 from functools import partial
 from pathlib import Path
@@ -275,7 +276,12 @@ def make_ray_collector(
         update_after_each_batch=True,
         postproc=drop_env_dim,
     )
-    collector.update_policy_weights_()
+    try:
+        collector.update_policy_weights_()
+    except BaseException:
+        with contextlib.suppress(Exception):  # the error raised is the one to see
+            collector.shutdown()  # its remote collectors, and the Ray instance it started
+        raise
     return collector
 
 
@@ -445,8 +451,10 @@ def record_eval_video(cfg: DictConfig, policy, logger, frames: int) -> Path:
     """One deterministic episode on a rendering eval env, as ``run_dir/videos`` mp4 and
     through the logger's ``log_video`` (``eval.video``)."""
     env = make_environment(cfg, seed_offset=1000, pixels=True)
-    pixels = rollout_frames(env, policy, episode_length(cfg), cfg.env.frame_stack)
-    env.close()
+    try:
+        pixels = rollout_frames(env, policy, episode_length(cfg), cfg.env.frame_stack)
+    finally:
+        env.close()
     path = Path(cfg.run_dir) / "videos" / f"eval_frame{frames}.mp4"
     return log_rollout_video(logger, pixels, "eval/video", frames, path)
 

@@ -579,6 +579,94 @@ def test_sigterm_writes_a_checkpoint(tmp_path):
     assert len(PreferenceBuffer(run_dir / "preferences")) == state["teacher"]["counts"]["labelled"]
 
 
+def crash_mid_run(tmp_path: Path, *overrides: str, start_s: float = 300):
+    """The recipe, crashing inside its loop: its exit status, its stderr, the seconds from the
+    error's report to its exit (past 60 s the test fails) and whether a process it started
+    outlived it (``left``).
+
+    ``run_dir/evaluations.csv`` is a directory: the evaluation at the end of pre-training
+    (frame 200 of ``TINY``, two batches collected) cannot be recorded and raises. The run
+    is a session of its own, so that a hang is killed with every process it started.
+    """
+    import contextlib
+    import signal
+    import time
+    from types import SimpleNamespace
+
+    run_dir = tmp_path / "run"
+    (run_dir / "evaluations.csv").mkdir(parents=True)
+    cmd = [sys.executable, str(REPO / "recipes" / "pebble_aug.py"), *TINY, *overrides]
+    cmd += [f"run_dir={run_dir}", f"hydra.run.dir={tmp_path / 'hydra'}"]
+    err_path = tmp_path / "stderr.txt"
+    with open(err_path, "w") as err, open(tmp_path / "stdout.txt", "w") as out:
+        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=out, stderr=err, start_new_session=True)
+    try:
+        deadline = time.monotonic() + start_s
+        while "IsADirectoryError" not in err_path.read_text() and proc.poll() is None:
+            assert time.monotonic() < deadline, f"no crash in {start_s} s: {err_path.read_text()}"
+            time.sleep(0.2)
+        crashed = time.monotonic()
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"still running 60 s after the crash:\n{err_path.read_text()[-3000:]}")
+        seconds = time.monotonic() - crashed
+        return SimpleNamespace(
+            returncode=proc.returncode,
+            err=err_path.read_text(),
+            seconds=seconds,
+            left=session_left(proc.pid),
+        )
+    finally:
+        with contextlib.suppress(ProcessLookupError):  # what a hang left behind
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def session_left(pid: int, wait_s: float = 10) -> bool:
+    """Whether a process of session ``pid`` is still alive ``wait_s`` seconds on."""
+    import time
+
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(pid, 0)
+        except ProcessLookupError:
+            return False
+        time.sleep(0.2)
+    return True
+
+
+# with Ray, a local cluster starts first (~2 min on 2 cores): opt-in; the local one stays
+@pytest.mark.parametrize("backend", ["local", pytest.param("ray", marks=pytest.mark.slow)])
+def test_a_crash_with_parallel_envs_exits_with_its_error(tmp_path, backend, request):
+    """A crash inside the loop closes the collector and the envs: ParallelEnv's workers (or
+    Ray's collectors) no longer keep the interpreter's exit waiting on them."""
+    overrides = ["collector.num_workers=2"]
+    if backend == "ray":
+        overrides += ray_overrides(request.getfixturevalue("ray_temp_dir"))
+    start_s = 480 if backend == "ray" else 300  # to the crash: Ray's start takes minutes
+    run = crash_mid_run(tmp_path, *overrides, start_s=start_s)
+    assert run.returncode != 0 and run.seconds < 60
+    assert f"IsADirectoryError: [Errno 21] Is a directory: '{tmp_path / 'run'}" in run.err
+    assert "record_evaluation" in run.err and "During handling" not in run.err  # unmasked
+    assert backend == "ray" or not run.left  # the env workers were joined, not orphaned
+
+
+def test_a_crash_with_the_human_teacher_exits_and_stops_its_page(tmp_path):
+    """The labelling page's server (a thread of the run) neither keeps the run alive after a
+    crash nor leaves its port taken."""
+    import re
+    import socket
+
+    run = crash_mid_run(tmp_path, "teacher=human", "teacher.port=0")
+    assert run.returncode != 0 and run.seconds < 60 and not run.left
+    assert "IsADirectoryError" in run.err
+    out = (tmp_path / "stdout.txt").read_text()
+    (port,) = re.findall(r"labelling page: http://127\.0\.0\.1:(\d+)/", out)
+    with socket.socket() as s:
+        assert s.connect_ex(("127.0.0.1", int(port))) != 0  # nothing serves it any more
+
+
 @pytest.mark.parametrize(
     "preset, expected",
     [
@@ -784,3 +872,53 @@ def test_the_slurm_launcher_config_composes():
     launcher = cfg.hydra.launcher
     assert launcher._target_.endswith("SlurmLauncher")
     assert (launcher.partition, launcher.gpus_per_node, launcher.cpus_per_task) == ("gpu", 1, 8)
+
+
+MEASURED = """
+import runpy, sys
+import torchrl_pref.feedback.reward_trainer as trainer
+# what the measurement of this test's machine says: bf16 {bf16}x float32's time
+trainer.time_precisions = lambda step, device, repeats=3: {{"float32": 1.0, "bfloat16": {bf16}}}
+sys.argv = [{script!r}, *{argv!r}]
+runpy.run_path({script!r}, run_name="__main__")
+"""
+
+
+def run_measured(tmp_path: Path, bf16: float, *argv: str) -> subprocess.CompletedProcess:
+    """The recipe on the native-bf16 branch, where its step measured bf16 at ``bf16``x."""
+    script = str(REPO / "recipes" / "pebble_aug.py")
+    code = MEASURED.format(bf16=bf16, script=script, argv=list(argv))
+    env = {**os.environ, "TORCHRL_PREF_NATIVE_BF16": "1"}
+    env["TORCHRL_PREF_CACHE_DIR"] = str(tmp_path / f"cache_{bf16}")  # each decides afresh
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=600, cwd=tmp_path,
+        env=env,
+    )  # fmt: skip
+
+
+def test_a_resume_runs_the_precision_its_run_chose(tmp_path):
+    """One precision per run, on the native-bf16 branch every bf16 GPU takes: the first round
+    measures (bf16 faster here), a resume whose machine would now pick float32 keeps bf16,
+    and the saved reward says so. Measured before (471306d, a Zen 5 CPU): the resume's first
+    relabel measured again under no_grad and crashed."""
+    run_dir = tmp_path / "run"
+    argv = [*TINY, "checkpoint.interval=200", f"run_dir={run_dir}"]
+    first = run_measured(tmp_path, 0.5, *argv, f"hydra.run.dir={tmp_path / 'h1'}")
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert "reward nets in bfloat16" in first.stdout
+    assert yaml.safe_load((run_dir / "summary.yaml").read_text())["reward_precision"] == "bfloat16"
+    again = [*TINY, "collector.total_frames=600", f"resume={run_dir}"]
+    resumed = run_measured(tmp_path, 3.0, *again, f"hydra.run.dir={tmp_path / 'h2'}")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
+    assert summary["frames"] == 600 and summary["reward_precision"] == "bfloat16"
+    saved = json.loads((run_dir / "reward_model" / "config.json").read_text())
+    assert saved["resolved_precision"] == "bfloat16"
+    # a fresh run on the same machine would have chosen the other: the test can tell
+    fresh = run_measured(tmp_path, 3.0, *TINY, f"run_dir={tmp_path / 'fresh'}",
+                         f"hydra.run.dir={tmp_path / 'h3'}")  # fmt: skip
+    assert fresh.returncode == 0, fresh.stderr[-3000:]
+    assert (
+        yaml.safe_load((tmp_path / "fresh" / "summary.yaml").read_text())["reward_precision"]
+        == "float32"
+    )

@@ -187,16 +187,14 @@ class RewardTrainer:
         ensemble = self._ensemble()
         if ensemble is None:
             return None
-        n = min(len(pairs), self.batch_pairs, MEASURE_PAIRS)
-        segments = pairs[:n].get(self.loss.tensor_keys.segments)
-        shape = (
-            "train",
-            (self.num_members, n),
-            tuple(segments.batch_size),
-            None if self.loss.augment is None else repr(self.loss.augment),
-            self.loss.lambda_inv,
-        )
-        return ensemble.resolve_precision(lambda: self.measure_precisions(pairs), key=shape)
+
+        def key() -> tuple:  # read only where a measurement may be needed
+            n = min(len(pairs), self.batch_pairs, MEASURE_PAIRS)
+            segments = pairs[torch.arange(n)].get(self.loss.tensor_keys.segments)
+            augment = None if self.loss.augment is None else repr(self.loss.augment)
+            return ("train", self.num_members, *segments.batch_size, augment, self.loss.lambda_inv)
+
+        return ensemble.resolve_precision(lambda: self.measure_precisions(pairs), key=key)
 
     def epoch(self, pairs: PairSource) -> dict[str, float]:
         """One pass over the pairs; the epoch's training accuracy and mean losses."""

@@ -284,7 +284,7 @@ def resolve_precision(
     precision: Precision,
     device: str | torch.device,
     measure: Callable[[], dict[str, float]] | None = None,
-    key: tuple = (),
+    key: tuple | Callable[[], tuple] = (),
 ) -> str:
     """``"float32"`` or ``"bfloat16"`` for ``precision`` on ``device``.
 
@@ -297,7 +297,8 @@ def resolve_precision(
         device: where the net runs.
         measure: returns ``{"float32": s, "bfloat16": s}``; without it, native bf16
             alone decides.
-        key: what the measurement depends on besides the device (net shape, batch, ...).
+        key: what the measurement depends on besides the device (net shape, batch, ...),
+            or a function giving it (called only where a measurement may be needed).
 
     Examples:
         >>> resolve_precision("float32", "cpu")
@@ -308,33 +309,29 @@ def resolve_precision(
     if precision != "auto":
         return precision
     device = torch.device(device)
+    where = f"CPU capability {cpu_capability()}" if device.type == "cpu" else str(device)
+    if not native_bf16(device):
+        log.info("precision='auto' chose float32 on %s (no native bfloat16)", where)
+        return "float32"
+    if measure is None:
+        log.info("precision='auto' chose bfloat16 on %s (native bfloat16)", where)
+        return "bfloat16"
+    key = key() if callable(key) else key
     cache_key = (str(device), torch.get_num_threads(), *key)
     if cache_key in _CHOICES:
         return _CHOICES[cache_key]
-    where = f"CPU capability {cpu_capability()}" if device.type == "cpu" else str(device)
-    if not native_bf16(device):
-        choice = "float32"
-        log.info("precision='auto' chose float32 on %s (no native bfloat16)", where)
-    elif measure is None:
-        choice = "bfloat16"
-        log.info("precision='auto' chose bfloat16 on %s (native bfloat16)", where)
-    else:
 
-        def decide() -> str:
-            with measuring(device):
-                seconds = measure()
-            ratio = seconds["bfloat16"] / seconds["float32"]
-            chosen = "bfloat16" if ratio < BF16_MARGIN else "float32"
-            log.info(
-                "precision='auto' chose %s on %s (measured bf16/fp32 time %.2f)",
-                chosen,
-                where,
-                ratio,
-            )
-            return chosen
+    def decide() -> str:
+        with measuring(device):
+            seconds = measure()
+        ratio = seconds["bfloat16"] / seconds["float32"]
+        chosen = "bfloat16" if ratio < BF16_MARGIN else "float32"
+        log.info(
+            "precision='auto' chose %s on %s (measured bf16/fp32 time %.2f)", chosen, where, ratio
+        )
+        return chosen
 
-        choice = _cached_choice(_machine_key(device, key), decide)
-    _CHOICES[cache_key] = choice
+    choice = _CHOICES[cache_key] = _cached_choice(_machine_key(device, key), decide)
     return choice
 
 

@@ -347,7 +347,7 @@ class RewardEnsemble(nn.Module):
     def resolve_precision(
         self,
         measure: Callable[[], dict[str, float]],
-        key: tuple = (),
+        key: tuple | Callable[[], tuple] = (),
         device: str | torch.device | None = None,
     ) -> str:
         """Resolve ``"auto"`` on ``device`` with ``measure`` (seconds per precision of
@@ -358,7 +358,11 @@ class RewardEnsemble(nn.Module):
             return resolved
         device = self._device_name(device)
         net = (self.frame_shape, self.action_dim, self.encoder, self.channels_last)
-        choice = resolve_precision("auto", device, measure=measure, key=(*net, *key))
+
+        def full_key() -> tuple:
+            return (*net, *(key() if callable(key) else key))
+
+        choice = resolve_precision("auto", device, measure=measure, key=full_key)
         self._resolved[device] = choice
         return choice
 

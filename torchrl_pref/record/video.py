@@ -130,7 +130,13 @@ def log_rollout_video(
         if not getattr(torchrl_wandb, "_has_moviepy", False):
             import wandb
 
-            logger.experiment.log({tag: wandb.Video(str(path), format="mp4")})
+            # With moviepy, torchrl's log_video files the video under its group's step
+            # ("eval/step" beside "eval/video", as every scalar): the same here, or the
+            # video lands at wandb's row count instead of `step`.
+            prefix, sep, _ = tag.rpartition("/")
+            step_key = f"{prefix}{sep}step"
+            logger.experiment.define_metric(tag, step_metric=step_key)
+            logger.experiment.log({tag: wandb.Video(str(path), format="mp4"), step_key: step})
             return path
     logger.log_video(tag, pixels.unsqueeze(0), step=step)
     return path

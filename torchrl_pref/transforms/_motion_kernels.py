@@ -19,7 +19,7 @@ import contextlib
 import math
 import mmap
 import threading
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from functools import lru_cache
 from typing import NamedTuple
 
@@ -270,6 +270,35 @@ def _augment_numba(cur, ref, ref_idx, sigmas, sizes, threshold, plan, want_mask)
     return out, (mask.unsqueeze(1) if want_mask else None)
 
 
+# cuDNN's (conv, RNN) float32 settings that torch's legacy switch ``allow_tf32`` gives
+_LEGACY_TF32 = {("tf32", "tf32"): True, ("none", "none"): False}
+
+
+@contextlib.contextmanager
+def ieee_float32_convolutions(device: torch.device) -> Iterator[None]:
+    """cuDNN's float32 convolutions in IEEE float32 inside the block, where ``device`` is CUDA.
+
+    On Ampere and later GPUs cuDNN runs float32 convolutions in TF32 by default (a
+    10-bit mantissa): the blur of a 0-255 float frame then differs from the CPU
+    kernels' by up to ~0.12, and 5e-4 on a [0, 1] frame. Switched with torch's
+    ``cudnn.allow_tf32`` (a per-op setting of the newer API would make every read of
+    ``allow_tf32`` raise meanwhile), then put back as it was. Elsewhere nothing changes.
+    """
+    if device.type != "cuda":
+        yield
+        return
+    cudnn = torch.backends.cudnn
+    before = (cudnn.conv.fp32_precision, cudnn.rnn.fp32_precision)
+    cudnn.allow_tf32 = False
+    try:
+        yield
+    finally:
+        if before in _LEGACY_TF32:
+            cudnn.allow_tf32 = _LEGACY_TF32[before]
+        else:  # set per op by the user: put each back
+            cudnn.conv.fp32_precision, cudnn.rnn.fp32_precision = before
+
+
 def _blur_torch(frames: torch.Tensor, sigmas, sizes) -> torch.Tensor:
     """Separable reflect-101 blur of float frames ``[N, C, H, W]`` -> ``[N, K, C, H, W]``."""
     n, c, h, w = frames.shape
@@ -278,10 +307,11 @@ def _blur_torch(frames: torch.Tensor, sigmas, sizes) -> torch.Tensor:
     k, size = taps.shape
     r = size // 2
     planes = frames.reshape(n * c, 1, h, w)
-    vertical = F.conv2d(F.pad(planes, (0, 0, r, r), mode="reflect"), taps.view(k, 1, size, 1))
-    both = F.conv2d(
-        F.pad(vertical, (r, r, 0, 0), mode="reflect"), taps.view(k, 1, 1, size), groups=k
-    )
+    with ieee_float32_convolutions(frames.device):  # the CPU kernels' float32, not TF32
+        vertical = F.conv2d(F.pad(planes, (0, 0, r, r), mode="reflect"), taps.view(k, 1, size, 1))
+        both = F.conv2d(
+            F.pad(vertical, (r, r, 0, 0), mode="reflect"), taps.view(k, 1, 1, size), groups=k
+        )
     return both.view(n, c, k, h, w).transpose(1, 2)
 
 
