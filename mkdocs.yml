@@ -17,6 +17,7 @@ nav:
       - The PEBBLE recipe: recipe.md
       - Labelling in the browser: human_labelling.md
       - Scaling out: scaling.md
+      - Hardware branches and their tests: hardware_branches.md
   - File formats: formats.md
   - Results: results.md
   - API reference:

@@ -123,3 +123,116 @@ def test_episode_reward_is_the_return_so_far_and_restarts_with_the_episode():
     first = int(done[0]) + 1  # the first episode's steps
     assert torch.allclose(total[:first].squeeze(-1), reward[:first].cumsum(0), atol=1e-3)
     assert torch.allclose(total[first].squeeze(-1), reward[first], atol=1e-5)  # a new episode
+
+
+# ----------------------------------------------- the GL backend the machine offers, forced
+class FakeEGL:
+    """OpenGL.EGL's calls that ``_restore_egl_context`` makes, on a fake current context."""
+
+    EGL_NO_CONTEXT, EGL_DRAW, EGL_READ = "no context", "draw", "read"
+
+    class EGLError(Exception):
+        pass
+
+    def __init__(self, context, refuse: bool = False) -> None:
+        self.current, self.refuse, self.made_current = context, refuse, []
+
+    def eglGetCurrentDisplay(self):
+        return "display"
+
+    def eglGetCurrentContext(self):
+        return self.current
+
+    def eglGetCurrentSurface(self, which):
+        return f"{which} surface"
+
+    def eglMakeCurrent(self, display, draw, read, context):
+        self.made_current.append((display, draw, read, context))
+        if self.refuse:  # the context belonged to an env closed since
+            raise self.EGLError("EGL_BAD_CONTEXT")
+        self.current = context
+
+
+@pytest.fixture
+def fake_egl(monkeypatch):
+    import OpenGL
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+
+    def install(context, refuse=False):
+        egl = FakeEGL(context, refuse)
+        monkeypatch.setattr(OpenGL, "EGL", egl, raising=False)  # `from OpenGL import EGL`
+        return egl
+
+    return install
+
+
+def test_egl_the_context_current_before_a_render_is_current_after_it(fake_egl):
+    from torchrl_pref.envs.domains import _restore_egl_context
+
+    egl = fake_egl("dm_control's context")
+    with _restore_egl_context():
+        egl.current = "Meta-World's renderer"  # mujoco.Renderer makes its own current
+    assert egl.current == "dm_control's context"
+    assert egl.made_current == [("display", "draw surface", "read surface", egl.current)]
+    with pytest.raises(RuntimeError, match="render failed"), _restore_egl_context():
+        egl.current = "another"
+        raise RuntimeError("render failed")
+    assert egl.current == "dm_control's context"  # restored on the way out of an error too
+
+
+def test_egl_nothing_is_restored_where_no_context_was_current(fake_egl):
+    from torchrl_pref.envs.domains import _restore_egl_context
+
+    egl = fake_egl(FakeEGL.EGL_NO_CONTEXT)
+    with _restore_egl_context():
+        egl.current = "Meta-World's renderer"
+    assert egl.made_current == [] and egl.current == "Meta-World's renderer"
+
+
+def test_egl_a_context_that_cannot_be_made_current_again_is_let_go(fake_egl):
+    from torchrl_pref.envs.domains import _restore_egl_context
+
+    egl = fake_egl("a closed env's context", refuse=True)
+    with _restore_egl_context():
+        pass
+    assert len(egl.made_current) == 1  # tried once, the EGLError swallowed
+
+
+@pytest.mark.parametrize("backend", ["osmesa", "glfw"])
+def test_without_egl_the_context_guard_never_touches_egl(monkeypatch, backend):
+    """MuJoCo on OSMesa (no GPU driver) or GLFW: PyOpenGL's EGL is not even imported."""
+    import sys
+
+    import OpenGL
+
+    from torchrl_pref.envs.domains import _restore_egl_context
+
+    monkeypatch.setenv("MUJOCO_GL", backend)
+    monkeypatch.delattr(OpenGL, "EGL", raising=False)
+    monkeypatch.setitem(sys.modules, "OpenGL.EGL", None)  # importing it raises ImportError
+    ran = False
+    with _restore_egl_context():
+        ran = True
+    assert ran
+
+
+@pytest.mark.parametrize(
+    "preset, expected",
+    [({}, ("egl", "egl")), ({"MUJOCO_GL": "osmesa"}, ("osmesa", "osmesa")),
+     ({"MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "osmesa"}, ("egl", "osmesa"))],
+)  # fmt: skip
+def test_headless_defaults_follow_the_gl_backend_a_machine_sets(monkeypatch, preset, expected):
+    """Unset: EGL for MuJoCo and PyOpenGL alike; a machine's own MUJOCO_GL (OSMesa where
+    there is no GPU driver) is kept, and PyOpenGL follows it unless it is set too."""
+    from torchrl_pref.envs.domains import _headless
+
+    for name in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "SDL_VIDEODRIVER"):
+        monkeypatch.delenv(name, raising=False)
+    for name, value in preset.items():
+        monkeypatch.setenv(name, value)
+    _headless()
+    import os
+
+    assert (os.environ["MUJOCO_GL"], os.environ["PYOPENGL_PLATFORM"]) == expected
+    assert os.environ["SDL_VIDEODRIVER"] == "dummy"

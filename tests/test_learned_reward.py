@@ -161,16 +161,13 @@ class TestLearnedReward:
             LearnedReward(ensemble, frame="during")
 
 
-@pytest.mark.parametrize("native", [True, False], ids=["native-bf16", "emulated-bf16"])
-def test_a_fresh_auto_ensemble_rewards_a_no_grad_rollout_on_either_kind_of_cpu(
-    monkeypatch, tmp_path, native
-):
+def test_a_fresh_auto_ensemble_rewards_a_no_grad_rollout_on_either_kind_of_cpu(bf16_branch):
     """A collector steps the env under ``torch.no_grad()``: the transform's first step
     resolves an untrained ``"auto"`` ensemble there, measuring where bf16 is native
-    (forced here on any CPU), float32 elsewhere, and rewards in what it chose."""
-    from tests._hardware import force_native_bf16, twin_in
+    (forced here on any CPU), float32 elsewhere, and rewards in what it chose (with
+    the action it reads)."""
+    from tests._hardware import twin_in
 
-    force_native_bf16(monkeypatch, native, tmp_path / "cache")
     torch.manual_seed(2)
     fresh = RewardEnsemble(FRAME, action_dim=2, num_members=2, feature_dim=32, hidden_dim=16)
     env = TransformedEnv(Square(), LearnedReward(fresh, STATS))
@@ -178,7 +175,8 @@ def test_a_fresh_auto_ensemble_rewards_a_no_grad_rollout_on_either_kind_of_cpu(
     with torch.no_grad():
         rollout = env.rollout(6)
     chosen = fresh.compute_precision()
-    assert chosen == "float32" if not native else chosen in ("float32", "bfloat16")
+    native = bf16_branch == "native_bf16"
+    assert chosen in (("float32", "bfloat16") if native else ("float32",))
     expected = mean_reward(twin_in(fresh, chosen), rollout["pixels"], rollout["action"])
     torch.testing.assert_close(rollout["next", "reward"], expected, rtol=0, atol=1e-6)
 
@@ -241,16 +239,3 @@ def test_a_saved_reward_in_a_fresh_process_rewards_a_collector_as_relabel_does(t
     relabel(rb, store, RewardEnsemble.load(model))
     relabelled = (rb[:]["next", "reward"] - STATS[0]) / STATS[1]
     torch.testing.assert_close(batch["next", "reward"], relabelled, rtol=0, atol=1e-6)
-
-
-def test_a_fresh_auto_ensemble_rewards_an_env_on_either_bf16_branch(bf16_branch):
-    """An env steps its transforms under no_grad: the first forward resolves ``auto`` there."""
-    torch.manual_seed(0)
-    fresh = RewardEnsemble(FRAME, num_members=2, feature_dim=32, hidden_dim=16).eval()
-    env = TransformedEnv(Square(), LearnedReward(fresh, STATS))
-    with torch.no_grad():
-        rollout = env.rollout(5)
-    assert torch.isfinite(rollout["next", "reward"]).all()
-    expected = ("float32",) if bf16_branch == "no_native_bf16" else ("float32", "bfloat16")
-    assert fresh.resolved_precision() in expected
-    check_env_specs(env)

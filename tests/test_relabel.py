@@ -9,6 +9,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_pref import RewardEnsemble, TrajectoryStore, ensemble_rewards, relabel
 from torchrl_pref.data.steps import segment_steps, transitions  # the recipe's contract
+from torchrl_pref.modules.precision import RESOLVED
 
 
 def steps(n: int, start: int = 0) -> TensorDict:
@@ -87,21 +88,20 @@ def test_a_store_ahead_of_the_buffer_is_refused(wrapped):
         relabel(rb, store, ensemble)
 
 
-@pytest.mark.parametrize("native", [True, False], ids=["native-bf16", "emulated-bf16"])
 def test_relabel_under_no_grad_with_a_fresh_auto_ensemble_on_either_kind_of_cpu(
-    wrapped, monkeypatch, tmp_path, native
+    wrapped, bf16_branch
 ):
     """The recipe's first relabelling can meet an ensemble no training resolved (a resumed
     run's, a loaded one): ``auto`` then decides inside relabel's no-grad inference, by
-    measuring where bf16 is native (forced here on any CPU), float32 elsewhere."""
-    from tests._hardware import force_native_bf16, twin_in
+    measuring where bf16 is native (forced here on any CPU), float32 elsewhere; the
+    rewards written are those of the precision it chose."""
+    from tests._hardware import twin_in
 
     rb, store, ensemble, data = wrapped
-    force_native_bf16(monkeypatch, native, tmp_path / "cache")
     with torch.no_grad():
         _, stats = relabel(rb, store, ensemble, normalise=True)
     chosen = ensemble.compute_precision()
-    assert chosen == "float32" if not native else chosen in ("float32", "bfloat16")
+    assert chosen in (("float32",) if bf16_branch == "no_native_bf16" else RESOLVED)
     order = torch.cat([torch.arange(100, 150), torch.arange(50, 100)])  # slot -> step
     expected = (ensemble_rewards(twin_in(ensemble, chosen), data[order]) - stats[0]) / stats[1]
     torch.testing.assert_close(rb[:]["next", "reward"].squeeze(-1), expected, rtol=0, atol=1e-5)
@@ -117,15 +117,3 @@ def test_torchrl_storage_set_on_written_slots_keeps_len():
     rb.extend(TensorDict({("next", "reward"): torch.zeros(30, 1)}, [30]))
     rb.storage.set(torch.arange(30), TensorDict({("next", "reward"): torch.ones(30, 1)}, [30]))
     assert len(rb) == 30
-
-
-def test_relabel_with_a_fresh_auto_ensemble_on_either_bf16_branch(wrapped, bf16_branch):
-    """relabel runs under no_grad: an ensemble's first forward resolves ``auto`` there."""
-    rb, store, _, _ = wrapped
-    ensemble = RewardEnsemble((1, 16, 16), action_dim=1, num_members=2, encoder="drq")
-    assert ensemble.resolved_precision() is None
-    relabel(rb, store, ensemble)
-    assert ensemble.resolved_precision() in (
-        ("float32",) if bf16_branch == "no_native_bf16" else ("float32", "bfloat16")
-    )
-    assert torch.isfinite(rb[:]["next", "reward"]).all()

@@ -74,3 +74,51 @@ def test_render_benchmark_writes_its_ratios(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     rows = out.read_text().splitlines()
     assert rows[0].startswith("renderer,size,steps_per_s,speedup") and len(rows) == 4
+
+
+def load_benchmark(monkeypatch, name: str):
+    """``benchmarks/<name>.py`` as a module (its sys.path insert undone after the test)."""
+    import importlib.util
+
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    path = REPO / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"benchmark_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize(
+    "auto, bf16_seconds, code",
+    [
+        ("bfloat16", 0.5, 0),  # a CPU with native bf16 (AMX): auto took the faster
+        ("float32", 2.0, 0),  # an AVX2-only CPU: bf16 emulated, auto kept float32
+        ("bfloat16", 2.0, 1),  # auto took bf16 where it is emulated: the check fails
+        ("float32", 0.5, 1),  # auto left a 2x faster bf16 unused: the check fails
+    ],
+)
+def test_the_precision_check_fails_where_auto_picked_the_slower(
+    monkeypatch, capsys, auto, bf16_seconds, code
+):
+    """``make check-precision`` (CI) on either kind of CPU, forced: what auto chose and the
+    two precisions' training times are the machine's; the exit code says whether the pick
+    ran within 1.5x of the other."""
+    bench = load_benchmark(monkeypatch, "reward")
+
+    class Chosen(bench.RewardEnsemble):
+        def compute_precision(self, device=None):
+            return auto if self.precision == "auto" else self.precision
+
+    seconds = {"float32": 1.0, "bfloat16": bf16_seconds}
+    monkeypatch.setattr(bench, "RewardEnsemble", Chosen)
+    monkeypatch.setattr(bench, "train_step_fn", lambda ensemble, data, augment=None: ensemble)
+
+    def timed(fn, repeats):  # a training step's seconds in its ensemble's precision
+        return seconds[fn.compute_precision()] if isinstance(fn, Chosen) else 1.0
+
+    monkeypatch.setattr(bench, "timed", timed)
+    monkeypatch.setattr(sys, "argv", ["reward.py", "--quick", "--check"])
+    assert bench.main() == code
+    out = capsys.readouterr().out
+    assert f"auto (chose {auto})" in out and f"auto chose {auto}" in out
+    assert ("FAIL: auto's pick" in out) == bool(code)

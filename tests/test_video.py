@@ -58,3 +58,72 @@ def test_clip_is_h264_and_decodes_to_the_frames_written(tmp_path):
 def test_write_mp4_rejects_odd_sizes(tmp_path):
     with pytest.raises(ValueError, match="even"):
         write_mp4(np.zeros((2, 5, 6, 3), np.uint8), tmp_path / "x.mp4")
+
+
+# ------------------------------------ the video's way into wandb: moviepy installed or not
+class WandbLogger:
+    """What log_rollout_video reads of torchrl's WandbLogger (it goes by the class name)."""
+
+    def __init__(self) -> None:
+        self.videos, self.rows, self.metrics = [], [], {}
+        logger = self
+
+        class Experiment:
+            def log(self, row, **kwargs):
+                logger.rows.append((row, kwargs))
+
+            def define_metric(self, name, step_metric=None):
+                logger.metrics[name] = step_metric
+
+        self.experiment = Experiment()
+
+    def log_video(self, tag, video, step=None):
+        self.videos.append((tag, tuple(video.shape), step))
+
+
+class FakeVideo:
+    def __init__(self, data, format=None):
+        self.data, self.format = data, format
+
+
+@pytest.fixture
+def fake_wandb(monkeypatch):
+    import sys
+    import types
+
+    from torchrl.record.loggers import wandb as torchrl_wandb
+
+    monkeypatch.setitem(sys.modules, "wandb", types.SimpleNamespace(Video=FakeVideo))
+
+    def with_moviepy(installed: bool):
+        monkeypatch.setattr(torchrl_wandb, "_has_moviepy", installed, raising=False)
+
+    return with_moviepy
+
+
+@pytest.mark.parametrize("tag, step_key", [("eval/video", "eval/step"), ("video", "step")])
+def test_without_moviepy_wandb_gets_the_mp4_at_the_run_s_step(tmp_path, fake_wandb, tag, step_key):
+    """torchrl's log_video needs moviepy (not a dependency): the mp4 goes to wandb itself,
+    filed under the group's step as torchrl files every scalar ("eval/step": frames)."""
+    from torchrl_pref.record.video import log_rollout_video
+
+    fake_wandb(False)
+    logger = WandbLogger()
+    path = log_rollout_video(logger, torch.zeros(6, 1, 8, 8, dtype=torch.uint8), tag, 1200,
+                             tmp_path / "eval.mp4")  # fmt: skip
+    assert logger.videos == [] and len(logger.rows) == 1
+    row, kwargs = logger.rows[0]
+    assert set(row) == {tag, step_key} and row[step_key] == 1200 and kwargs == {}
+    assert row[tag].data == str(path) and row[tag].format == "mp4" and path.stat().st_size > 0
+    assert logger.metrics == {tag: step_key}
+
+
+def test_with_moviepy_wandb_gets_the_frames_through_torchrl(tmp_path, fake_wandb):
+    from torchrl_pref.record.video import log_rollout_video
+
+    fake_wandb(True)
+    logger = WandbLogger()
+    pixels = torch.zeros(6, 1, 8, 8, dtype=torch.uint8)
+    path = log_rollout_video(logger, pixels, "eval/video", 1200, tmp_path / "eval.mp4")
+    assert logger.rows == [] and logger.videos == [("eval/video", (1, 6, 1, 8, 8), 1200)]
+    assert path.stat().st_size > 0  # the mp4 is written either way
