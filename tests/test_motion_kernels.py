@@ -302,3 +302,25 @@ def test_the_torch_blur_asks_for_ieee_float32_on_the_frames_device(monkeypatch):
     plan = Plan((True, False), (False, False), draw_parameters({}, cur, 1))
     augment_frames(cur, cur, torch.tensor([-1, 0]), (1.0,), (7,), 0.0, plan, False, "torch")
     assert asked == [torch.device("cpu"), torch.device("meta")]
+
+
+def test_a_second_process_reads_numba_s_compiled_kernel_from_its_disk_cache():
+    """The kernel was compiled in every process (14 s) while its cache file was written and
+    never read (a kernel made by calling a function); now the second process loads it."""
+    import subprocess
+    import sys
+
+    script = (
+        "import torch; from tensordict import TensorDict\n"
+        "from torchrl_pref import MotionMaskAugment\n"
+        "from torchrl_pref.transforms import _motion_kernels as k\n"
+        "f = torch.randint(0, 256, (1, 4, 1, 36, 36), dtype=torch.uint8)\n"
+        "MotionMaskAugment(sigmas=(1.0,))(TensorDict(pixels=f, batch_size=[1, 4]))\n"
+        "s = k._numba_kernel().stats; print(len(s.cache_hits), len(s.cache_misses))\n"
+    )
+    runs = [
+        subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+        for _ in range(2)
+    ]
+    hits, misses = map(int, runs[1].stdout.split())
+    assert hits >= 1 and misses == 0, [r.stdout for r in runs]
