@@ -8,6 +8,16 @@ TORCH_SPEC="${TORCH_SPEC:-torch==2.13.0}"
 work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT
 .venv/bin/python -m build --sdist --wheel --outdir "$work/dist" . >/dev/null
+# the project's own venv builds it too, without isolation (setuptools alone, no "wheel")
+.venv/bin/python -m build --no-isolation --sdist --wheel --outdir "$work/dist_no_isolation" . >/dev/null
+rm -rf build torchrl_pref.egg-info
+# what the package index shows and accepts: the long description renders, the metadata holds
+.venv/bin/twine check --strict "$work"/dist/* "$work"/dist_no_isolation/*
+# the sdist holds the package and what builds it, not tests that cannot run without the repo
+if tar tzf "$work"/dist/*.tar.gz | grep -E "/(tests|recipes)/|/conftest.py$"; then
+  echo "the sdist ships tests or recipes it cannot run" >&2
+  exit 1
+fi
 "$PYTHON" -m venv "$work/venv"
 "$work/venv/bin/python" -m pip install --quiet --upgrade pip
 "$work/venv/bin/python" -m pip install --quiet "$TORCH_SPEC"

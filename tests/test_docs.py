@@ -108,3 +108,23 @@ def test_the_perturbations_example_runs(tmp_path):
     done = run_example(check, tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.strip().splitlines()[-1] == "(2, 5, 2, 3, 16, 16) True"  # s_0 perturbed too
+
+
+def test_the_readme_s_links_work_on_the_package_index():
+    """The README is the package's long description: on PyPI a relative link is broken.
+    Every link is absolute, and each into this repository names a file that exists."""
+    import re
+
+    blob = "https://github.com/torchrl-pref/torchrl_pref/blob/main/"
+    raw = "https://raw.githubusercontent.com/torchrl-pref/torchrl_pref/main/"
+    links = re.findall(r"\]\(([^)\s]+)\)", (REPO / "README.md").read_text())
+    assert links
+    relative = [link for link in links if not link.startswith(("https://", "http://"))]
+    assert not relative, relative
+    ours = [link for link in links if link.startswith((blob, raw))]
+    missing = [
+        link
+        for link in ours
+        if not (REPO / link.removeprefix(blob).removeprefix(raw).split("#")[0]).exists()
+    ]
+    assert not missing, missing
