@@ -25,6 +25,7 @@ from torchrl_pref import (
     RewardTrainer,
 )
 from torchrl_pref.modules import precision as precision_module
+from torchrl_pref.modules import reward as reward_module
 from torchrl_pref.modules.precision import (
     RESOLVED,
     cache_path,
@@ -34,8 +35,13 @@ from torchrl_pref.modules.precision import (
     time_precisions,
 )
 from torchrl_pref.modules.reward import PixelRewardNet
+from torchrl_pref.transforms.perturbations import ColourJitter
 
 FRAME = (1, 36, 36)
+
+
+def must_not_measure(*args, **kwargs):
+    pytest.fail("measured again")
 
 
 @pytest.fixture(autouse=True)
@@ -55,7 +61,9 @@ def pairs(n: int = 6, steps: int = 4, seed: int = 0) -> TensorDict:
 
 
 def trainer_for(ensemble: RewardEnsemble, augment: bool = True) -> RewardTrainer:
-    loss = PreferenceLoss(ensemble, augment=MotionMaskAugment(sigmas=(1.0,)) if augment else None)
+    # the jitter draws from torch's global generator: a measurement that moved it would show
+    jitter = MotionMaskAugment(sigmas=(1.0,), perturbations={"static": [ColourJitter()]})
+    loss = PreferenceLoss(ensemble, augment=jitter if augment else None)
     optimizer = torch.optim.Adam(ensemble.parameters(), lr=1e-3)
     return RewardTrainer(loss, optimizer, batch_pairs=4, max_epochs=2, stop_accuracy=None, seed=0)
 
@@ -185,7 +193,8 @@ def test_measurement_leaves_the_net_and_the_caller_alone(mode):
 def test_time_precisions_interleaves_the_two():
     calls = []
     time_precisions(calls.append, repeats=2)
-    assert calls == ["float32", "bfloat16"] * 3  # one untimed each, then alternating
+    # one untimed each, then rounds that alternate which precision goes first
+    assert calls == ["float32", "bfloat16", "float32", "bfloat16", "bfloat16", "float32"]
 
 
 @pytest.mark.parametrize("mode", ["no_grad", "inference_mode"])
@@ -209,9 +218,7 @@ def test_an_ensemble_keeps_its_precision_whatever_the_threads(monkeypatch):
     ensemble.resolve_precision(lambda: {"float32": 1.0, "bfloat16": 0.5})
     before = torch.get_num_threads()
     monkeypatch.setattr(precision_module, "_CHOICES", {})
-    monkeypatch.setattr(
-        precision_module, "measure_precisions", lambda *a, **k: pytest.fail("measured again")
-    )
+    monkeypatch.setattr(reward_module, "measure_precisions", must_not_measure)
     try:
         torch.set_num_threads(1 if before > 1 else 2)
         with torch.no_grad():
@@ -263,7 +270,8 @@ def test_the_trainer_s_measurement_times_the_loss_it_trains(monkeypatch):
     seconds = trainer.measure_precisions(pairs(12))
     assert set(seconds) == set(RESOLVED)
     # per member, the trainer's batch (capped at MEASURE_PAIRS), in each precision in turn
-    assert seen == [("float32", (2, 4)), ("bfloat16", (2, 4))] * 4
+    f32, bf16 = ("float32", (2, 4)), ("bfloat16", (2, 4))
+    assert seen == [f32, bf16, f32, bf16, bf16, f32, f32, bf16]
     assert ensemble.resolved_precision() is None  # measuring decides nothing by itself
 
 
@@ -272,9 +280,7 @@ def test_a_saved_model_loads_in_the_precision_it_was_trained_in(tmp_path, monkey
     ensemble = RewardEnsemble(FRAME, num_members=1, feature_dim=32, hidden_dim=16)
     ensemble.set_precision("bfloat16")
     ensemble.save(tmp_path / "model")
-    monkeypatch.setattr(
-        precision_module, "measure_precisions", lambda *a, **k: pytest.fail("measured again")
-    )
+    monkeypatch.setattr(reward_module, "measure_precisions", must_not_measure)
     assert RewardEnsemble.load(tmp_path / "model").resolved_precision() == "bfloat16"
     reward = LearnedReward.load(tmp_path / "model")
     assert reward.ensemble.resolved_precision() == "bfloat16"
@@ -286,7 +292,7 @@ def test_a_saved_model_loads_in_the_precision_it_was_trained_in(tmp_path, monkey
 
 
 def test_processes_of_one_machine_agree(tmp_path):
-    """Three fresh processes, one machine cache: the first measures, the others read it."""
+    """Three fresh processes at once, one machine cache: one measures, the others read it."""
     script = textwrap.dedent(
         """
         import torch
@@ -298,12 +304,14 @@ def test_processes_of_one_machine_agree(tmp_path):
         """
     )
     env = {**os.environ, precision_module.NATIVE_BF16_ENV: "1"}
-    choices = [
-        subprocess.run(
-            [sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True
-        ).stdout.strip()
+    # started together: they meet at the cache's lock, one measures, the others read
+    processes = [
+        subprocess.Popen([sys.executable, "-c", script], env=env, stdout=subprocess.PIPE, text=True)
         for _ in range(3)
     ]
+    choices = [p.communicate(timeout=300)[0].strip() for p in processes]
+    assert all(p.returncode == 0 for p in processes)
+    assert len(json.loads(cache_path().read_text())) == 1  # one measurement, one entry
     assert len(set(choices)) == 1 and choices[0] in RESOLVED, choices
     assert cache_path().exists()
 
@@ -333,3 +341,59 @@ def test_bf16_keeps_reward_differences_below_its_rounding():
     rewards = ensemble(frames)[:, 0]
     # bf16 has 8 bits of mantissa: outputs rounded to it would take few distinct values
     assert rewards.unique().numel() > rewards.to(torch.bfloat16).unique().numel()
+
+
+def test_a_frozen_auto_ensemble_resolves_under_no_grad(bf16_branch):
+    """A shipped reward is frozen (requires_grad=False): its first forward still measures."""
+    ensemble = RewardEnsemble(FRAME, num_members=1, feature_dim=32, hidden_dim=16)
+    ensemble.requires_grad_(False)
+    with torch.no_grad():
+        rewards = ensemble(torch.zeros(2, *FRAME, dtype=torch.uint8))
+    assert torch.isfinite(rewards).all() and ensemble.resolved_precision() in RESOLVED
+    assert not any(p.requires_grad for p in ensemble.parameters())
+
+
+def test_nets_of_other_sizes_never_share_a_choice(monkeypatch):
+    monkeypatch.setenv(precision_module.NATIVE_BF16_ENV, "1")
+    calls = []
+
+    def measure(name, seconds):
+        return lambda: calls.append(name) or seconds
+
+    big = RewardEnsemble(FRAME, num_members=1, feature_dim=32, hidden_dim=16)
+    small = RewardEnsemble(FRAME, num_members=2, feature_dim=8, hidden_dim=4, dedupe=False)
+    assert big.resolve_precision(measure("big", {"float32": 1.0, "bfloat16": 0.5})) == "bfloat16"
+    assert small.resolve_precision(measure("small", {"float32": 1.0, "bfloat16": 3.0})) == "float32"
+    assert calls == ["big", "small"]
+
+
+def test_one_device_has_one_name():
+    ensemble = RewardEnsemble(FRAME, num_members=1, feature_dim=32, hidden_dim=16)
+    ensemble.set_precision("bfloat16", device="cpu:0")
+    assert ensemble.resolved_precision() == ensemble.resolved_precision("cpu") == "bfloat16"
+
+
+def test_a_cache_that_cannot_be_written_costs_a_measurement_not_the_run(monkeypatch, caplog):
+    monkeypatch.setenv(precision_module.NATIVE_BF16_ENV, "1")
+    cache_path().mkdir(parents=True)  # a directory where the file goes
+    with caplog.at_level("WARNING", logger="torchrl_pref.modules.precision"):
+        assert resolve_precision("auto", "cpu", lambda: {"float32": 1.0, "bfloat16": 0.5}) == (
+            "bfloat16"
+        )
+    assert "not written" in caplog.text
+    assert not [p for p in cache_path().parent.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_a_cache_planted_as_a_link_is_not_read(monkeypatch, tmp_path):
+    monkeypatch.setenv(precision_module.NATIVE_BF16_ENV, "1")
+    planted = tmp_path / "planted.json"
+    resolve_precision("auto", "cpu", lambda: {"float32": 1.0, "bfloat16": 0.5}, key=("k",))
+    planted.write_text(cache_path().read_text().replace("bfloat16", "float32"))
+    cache_path().unlink()
+    cache_path().symlink_to(planted)
+    monkeypatch.setattr(precision_module, "_CHOICES", {})
+    calls = []
+    choice = resolve_precision(
+        "auto", "cpu", lambda: calls.append(1) or {"float32": 1.0, "bfloat16": 0.5}, key=("k",)
+    )
+    assert choice == "bfloat16" and calls == [1]  # measured: the planted file was not read

@@ -192,7 +192,7 @@ class RewardTrainer:
             n = min(len(pairs), self.batch_pairs, MEASURE_PAIRS)
             segments = pairs[torch.arange(n)].get(self.loss.tensor_keys.segments)
             augment = None if self.loss.augment is None else repr(self.loss.augment)
-            return ("train", self.num_members, *segments.batch_size, augment, self.loss.lambda_inv)
+            return ("train", *segments.batch_size, augment, self.loss.lambda_inv)
 
         return ensemble.resolve_precision(lambda: self.measure_precisions(pairs), key=key)
 

@@ -29,6 +29,7 @@ import json
 import logging
 import os
 import statistics
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -138,8 +139,8 @@ def time_precisions(
     """Median seconds of ``step(precision)`` for float32 and bfloat16, measured interleaved.
 
     Each precision runs once untimed (kernel choice, allocation), then ``repeats``
-    timed rounds alternate the two, so a drift of the machine's speed (another job,
-    a frequency change) falls on both. Runs under :func:`measuring`.
+    timed rounds alternate the two (each going first in turn), so a drift of the
+    machine's speed (another job, a frequency change) falls on both. Runs under :func:`measuring`.
 
     Examples:
         >>> seconds = time_precisions(lambda precision: None, repeats=1)
@@ -159,8 +160,8 @@ def time_precisions(
     with measuring(device):
         for precision in RESOLVED:
             timed(precision)
-        for _ in range(repeats):
-            for precision in RESOLVED:
+        for r in range(repeats):  # each precision goes first in turn
+            for precision in RESOLVED if r % 2 == 0 else RESOLVED[::-1]:
                 times[precision].append(timed(precision))
     return {p: statistics.median(t) for p, t in times.items()}
 
@@ -198,7 +199,8 @@ def measure_precisions(
     """
     device = torch.device(device)
     with measuring(device):
-        probe = copy.deepcopy(net).to(device)
+        # a frozen net (requires_grad=False: a shipped reward) is timed as it trains
+        probe = copy.deepcopy(net).to(device).requires_grad_(True)
         frames = torch.zeros(batch, *frame_shape, device=device)
         if channels_last:
             frames = frames.contiguous(memory_format=torch.channels_last)
@@ -240,6 +242,8 @@ def _machine_key(device: torch.device, key: tuple) -> str:
 
 
 def _read_cache(path: Path) -> dict[str, str]:
+    if path.is_symlink():  # planted: neither read nor written through (replaced below)
+        return {}
     try:
         cache = json.loads(path.read_text())
     except (OSError, ValueError):  # absent or damaged: measure again and rewrite it
@@ -249,8 +253,25 @@ def _read_cache(path: Path) -> dict[str, str]:
     return {k: v for k, v in cache.items() if isinstance(k, str) and v in RESOLVED}
 
 
+def _write_cache(path: Path, cache: dict[str, str]) -> None:
+    """``cache`` into ``path`` atomically, through a fresh temporary file (never a link)."""
+    fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as file:
+            file.write(json.dumps(cache, indent=1, sort_keys=True))
+        os.replace(temporary, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(temporary)
+        raise
+
+
 def _cached_choice(machine_key: str, decide: Callable[[], str]) -> str:
-    """``decide()`` once per machine and key: the cache file, read and written under a lock."""
+    """``decide()`` once per machine and key: the cache file, read and written under a lock.
+
+    A cache that cannot be locked, read or written (a read-only home, a full disk, a
+    directory in its place) costs a measurement in this process, never the run.
+    """
     from filelock import FileLock, Timeout
 
     path = cache_path()
@@ -258,7 +279,7 @@ def _cached_choice(machine_key: str, decide: Callable[[], str]) -> str:
         path.parent.mkdir(parents=True, exist_ok=True)
         lock = FileLock(str(path) + ".lock", timeout=600)
         lock.acquire()
-    except (OSError, Timeout) as err:  # a read-only home: decide in this process alone
+    except (OSError, Timeout) as err:
         log.warning("precision cache %s unavailable (%s): measuring in this process", path, err)
         return decide()
     try:
@@ -271,10 +292,10 @@ def _cached_choice(machine_key: str, decide: Callable[[], str]) -> str:
             )
             return cache[machine_key]
         choice = cache[machine_key] = decide()
-        temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        with open(temporary, "x") as file:  # exclusive: never through an existing name
-            file.write(json.dumps(cache, indent=1, sort_keys=True))
-        os.replace(temporary, path)
+        try:
+            _write_cache(path, cache)
+        except OSError as err:
+            log.warning("precision cache %s not written (%s): the choice holds here", path, err)
         return choice
     finally:
         lock.release()
@@ -324,7 +345,7 @@ def resolve_precision(
     def decide() -> str:
         with measuring(device):
             seconds = measure()
-        ratio = seconds["bfloat16"] / seconds["float32"]
+        ratio = seconds["bfloat16"] / max(seconds["float32"], 1e-12)
         chosen = "bfloat16" if ratio < BF16_MARGIN else "float32"
         log.info(
             "precision='auto' chose %s on %s (measured bf16/fp32 time %.2f)", chosen, where, ratio

@@ -305,9 +305,13 @@ class RewardEnsemble(nn.Module):
         return load_reward_model(directory, map_location, precision)[0]
 
     def _device_name(self, device: str | torch.device | None) -> str:
-        if device is None:
-            device = next(self.parameters()).device
-        return str(torch.device(device))
+        """One name per device: ``"cpu"`` (also ``"cpu:0"``), ``"cuda:0"`` (also ``"cuda"``)."""
+        device = next(self.parameters()).device if device is None else torch.device(device)
+        if device.type == "cpu":
+            return "cpu"
+        if device.index is None and device.type == "cuda":
+            device = torch.device("cuda", torch.cuda.current_device())
+        return str(device)
 
     def resolved_precision(self, device: str | torch.device | None = None) -> str | None:
         """The precision the convolutions run in on ``device`` (default: the weights'),
@@ -357,7 +361,8 @@ class RewardEnsemble(nn.Module):
         if resolved is not None:
             return resolved
         device = self._device_name(device)
-        net = (self.frame_shape, self.action_dim, self.encoder, self.channels_last)
+        # everything the constructor decides: two nets of other sizes never share a choice
+        net = tuple(sorted((k, str(v)) for k, v in self.config().items() if k != "precision"))
 
         def full_key() -> tuple:
             return (*net, *(key() if callable(key) else key))
