@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import shutil
 import signal
 import sys
 import time
@@ -68,16 +69,20 @@ from utils import (
     make_training_environment,
     make_trajectory_store,
     record_eval_video,
+    refuse_links_in_run,
     reward_frame,
     reward_input,
+    start_fresh,
 )
 
 from torchrl_pref import ensemble_rewards, random_shift, relabel, reward_scores
 from torchrl_pref.checkpoints import rng_state, set_rng_state
+from torchrl_pref.data.integrity import refuse_symlinks, safe_write_text
 from torchrl_pref.data.steps import segment_steps, streams_and_steps, transitions
 from torchrl_pref.envs import TERMINATES_AT_GOAL, seed_everything
 from torchrl_pref.feedback import reset_critic
-from torchrl_pref.modules.precision import cpu_kind, num_threads
+from torchrl_pref.feedback.relabel import check_finite_rewards
+from torchrl_pref.modules.precision import cpu_kind, native_bf16, num_threads
 from torchrl_pref.record import evaluate_policy
 from torchrl_pref.record.video import write_query_clip
 from torchrl_pref.transforms.state_entropy import StateEntropyReward
@@ -102,6 +107,9 @@ class RunState:
     critic_was_reset: bool = False
     # what reward.precision=auto resolved to on the first round: a resume runs the same
     reward_precision: str | None = None
+    # the final evaluation, checkpointed before the reward model and the summary are
+    # written: a run killed after it finishes from there (nothing evaluated twice)
+    final_eval: dict[str, float] | None = None
 
     def state_dict(self) -> dict:
         return asdict(self)
@@ -139,6 +147,13 @@ def relabel_replay_buffer(cfg, rb, store, ensemble) -> tuple[float, tuple[float,
     )
 
 
+def new_step_rewards(ensemble, data, inputs, stats) -> torch.Tensor:
+    """The learned reward of newly collected steps ``[N]``, as relabelling normalised the
+    buffer's; a non-finite one (a diverged model) is refused before any reaches SAC."""
+    rewards = ensemble_rewards(ensemble, data, inputs, "action", stats=stats)
+    return check_finite_rewards(rewards, "learned rewards of new steps")
+
+
 def save_query_clips(cfg, queries, round_index: int, logger) -> list[Path]:
     """The round's first ``logger.query_videos`` queries as side-by-side mp4 clips.
 
@@ -149,7 +164,9 @@ def save_query_clips(cfg, queries, round_index: int, logger) -> list[Path]:
         label = queries["label"][i].item()
         name = f"round{round_index:03d}_pair{i}_label{label:g}.mp4"
         pixels = queries["segments", "pixels"][i]
-        paths.append(write_query_clip(pixels, Path(cfg.run_dir) / "queries" / name))
+        run_dir = Path(cfg.run_dir)
+        path = refuse_symlinks(run_dir / "queries" / name, run_dir)  # never through a link
+        paths.append(write_query_clip(pixels, path))
     if paths and cfg.logger.backend == "wandb":
         import wandb
 
@@ -237,15 +254,59 @@ def close_env(env) -> None:
         env.close()
 
 
+def resume_precision(cfg: DictConfig, ensemble, precision: str) -> None:
+    """The reward nets of a resumed run in the precision the run chose (one per run)."""
+    if cfg.reward.precision not in ("auto", precision):
+        raise ValueError(
+            f"reward.precision={cfg.reward.precision}: {cfg.resume} ran its reward nets in "
+            f"{precision}; a resume keeps it (leave reward.precision at auto or {precision})."
+        )
+    ensemble.set_precision(precision)
+    if precision == "bfloat16" and not native_bf16(cfg.device):
+        log.warning(
+            "%s ran in bfloat16, which %s emulates: the resumed run keeps it, 5-20x slower "
+            "in reward training than float32 here",
+            cfg.resume,
+            cfg.device,
+        )
+
+
+def forget_hydra_files(cfg: DictConfig) -> None:
+    """Remove the run directory Hydra made for a run that is refused before it starts.
+
+    Hydra writes its log and composed config (``hydra.run.dir``: ``run_dir/hydra``)
+    before the recipe reads the config; a refused config must leave no run directory.
+    Only a directory holding nothing but this job's Hydra files goes.
+    """
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return
+    hydra_dir = Path(HydraConfig.get().runtime.output_dir)
+    home = hydra_dir.parent
+    ours = {".hydra", f"{HydraConfig.get().job.name}.log"}
+    if hydra_dir.name != "hydra" or hydra_dir.is_symlink() or home.is_symlink():
+        return
+    if {p.name for p in home.iterdir()} == {"hydra"} and {
+        p.name for p in hydra_dir.iterdir()
+    } <= ours:
+        shutil.rmtree(home)
+
+
 @hydra.main(config_path="config", config_name="pebble_aug", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    try:
+        validate_config(cfg)  # before anything is collected, labelled or written
+    except Exception:
+        forget_hydra_files(cfg)
+        raise
     with ExitStack() as closing:
         train(cfg, closing)
 
 
 def train(cfg: DictConfig, closing: ExitStack) -> None:
-    """The run; each env, the collector and the teacher go on ``closing`` once built."""
-    validate_config(cfg)  # before anything is collected, labelled or written
+    """The run (its config validated); each env, the collector and the teacher go on
+    ``closing`` once built."""
     if cfg.skip_finished and not cfg.resume and finished(Path(cfg.run_dir), cfg):
         print(f"{cfg.run_dir} already finished {cfg.collector.total_frames} frames: skipped")
         return
@@ -257,6 +318,11 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
         if not make_checkpoints(cfg, Path(cfg.resume)).exists():
             raise FileNotFoundError(f"resume={cfg.resume}: no checkpoint to resume from there.")
     run_dir = Path(cfg.run_dir)
+    # before anything is written: no link inside the run (run_dir itself may be one), and
+    # a fresh start never evicts a run's labels unless told to (overwrite=true)
+    refuse_links_in_run(run_dir)
+    if not cfg.resume:
+        start_fresh(run_dir, cfg.overwrite)
     run_dir.mkdir(parents=True, exist_ok=True)
 
     # ---------------------------------------------------------------- build
@@ -301,7 +367,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
             item.load_state_dict(saved[name])
         set_rng_state(saved["rng"])
         if state.reward_precision is not None:  # one precision per run
-            ensemble.set_precision(state.reward_precision)
+            resume_precision(cfg, ensemble, state.reward_precision)
         logger = make_logger(cfg, saved.get("logger"))  # the same run, wandb's included
         print(f"resumed {run_dir} at frame {state.frames} ({len(buffer)} labels on disk)")
         kept = round_.catch_up()
@@ -314,7 +380,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
     else:
         logger = make_logger(cfg)
     # written once the run is known to start (a refused resume leaves the old one)
-    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    safe_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg), run_dir)
 
     def checkpoint() -> None:
         state.reward_precision = ensemble.resolved_precision()
@@ -326,17 +392,19 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
     seed_end = cfg.collector.init_random_frames
     pretrain_end = seed_end + cfg.pebble.unsupervised_frames
     remaining = cfg.collector.total_frames - state.frames
+    collector = ()  # no frame left to collect: the run's end (a kill came after its last batch)
     if remaining <= 0:
-        print(f"nothing to do: {run_dir} already holds {state.frames} frames")
-        return
-    collector = make_collector(
-        cfg,
-        train_env,
-        policy,
-        total_frames=remaining,
-        random_frames=max(0, seed_end - state.frames),
-    )
-    close_on_exit(closing, collector.shutdown)  # Ray's: its remote collectors and instance
+        print(f"no frame left to collect: {run_dir} holds {state.frames}; finishing the run")
+    else:
+        state.final_eval = None  # a run resumed past its end evaluates its new end
+        collector = make_collector(
+            cfg,
+            train_env,
+            policy,
+            total_frames=remaining,
+            random_frames=max(0, seed_end - state.frames),
+        )
+        close_on_exit(closing, collector.shutdown)  # Ray's: its remote collectors and instance
     teacher.set_status(f"pre-training; the first queries come at frame {pretrain_end}")
     teacher.set_budget(teacher.counts.asked, cfg.pebble.max_feedback)
     if cfg.teacher.kind == "human":
@@ -359,11 +427,8 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
             if not cfg.reward.learned:  # the ceiling: SAC on the true reward
                 steps["next", "reward"] = steps["true_reward"]
             elif round_.rounds:
-                steps["next", "reward"] = (
-                    ensemble_rewards(ensemble, data, inputs, "action", stats=state.reward_stats)
-                    .unsqueeze(-1)
-                    .to(steps.device)
-                )
+                rewards = new_step_rewards(ensemble, data, inputs, state.reward_stats)
+                steps["next", "reward"] = rewards.unsqueeze(-1).to(steps.device)
             rb.extend(steps)
         done = data["next", "done"].squeeze(-1)
         if done.any():
@@ -394,7 +459,8 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
                     )
                 metrics.update(result.metrics)
                 if state.reward_precision is None and ensemble.resolved_precision():
-                    state.reward_precision = ensemble.resolved_precision()  # the first training's
+                    # the first training's measurement (or, had no label come, the net's)
+                    state.reward_precision = ensemble.resolved_precision()
                     print(
                         f"reward nets in {state.reward_precision} "
                         f"(reward.precision={cfg.reward.precision}, {cpu_kind()})"
@@ -448,18 +514,22 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
             print(f"stopped at frame {frames}; resume with resume={run_dir}")
             break
     bar.close()
-    collector.shutdown()
+    if remaining > 0:
+        collector.shutdown()
     teacher.set_status("the run has finished")
     teacher.close()
     final = None
     if not stop.requested:
-        final = evaluate_policy(eval_env, policy, cfg.eval.final_episodes, goal)
-        record_evaluation(run_dir, state.frames, "final", final)
-        if cfg.eval.video and logger is not None:  # after the score: it changes no number
-            video = record_eval_video(cfg, policy, logger, state.frames)
-            print(f"evaluation video: {video}")
-        log_metrics(logger, {f"{k}_final": v for k, v in final.items()}, state.frames)
-        checkpoint()
+        if state.final_eval is None:  # else: evaluated before a kill, in the checkpoint
+            final = evaluate_policy(eval_env, policy, cfg.eval.final_episodes, goal)
+            record_evaluation(run_dir, state.frames, "final", final)
+            if cfg.eval.video and logger is not None:  # after the score: it changes no number
+                video = record_eval_video(cfg, policy, logger, state.frames)
+                print(f"evaluation video: {video}")
+            log_metrics(logger, {f"{k}_final": v for k, v in final.items()}, state.frames)
+            state.final_eval = final
+        final = state.final_eval
+        checkpoint()  # then the reward model and the summary: a resume writes them again
         if cfg.reward.learned and round_.rounds:  # for any TorchRL pipeline: LearnedReward.load
             ensemble.save(run_dir / "reward_model", stats=state.reward_stats)
     if not train_env.is_closed:  # a local collector closes the env it stepped
@@ -487,7 +557,8 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
         "reward_precision": ensemble.resolved_precision() or "unused",
         "run_dir": str(run_dir.resolve()),
     }
-    (run_dir / "summary.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(summary)))
+    # whole or absent (finished() reads it), and never through a link (summary.yaml.tmp new)
+    safe_write_text(run_dir / "summary.yaml", OmegaConf.to_yaml(OmegaConf.create(summary)), run_dir)
     print("summary:", summary)
     print(describe_run(summary, cfg))
 

@@ -13,6 +13,8 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_pref.data.integrity import safe_append_text
+
 #: How tables and messages name each arm of the demo study.
 ARM_NAMES = {
     "aug_moving": "PEBBLE + augmentation (moving)",
@@ -55,13 +57,11 @@ def write_csv(path: Path, rows: list[dict], columns=None) -> None:
 
 def record_evaluation(run_dir: Path, frames: int, kind: str, evaluation: dict) -> None:
     """Append an evaluation to ``run_dir/evaluations.csv``, whatever the logger backend."""
-    path = run_dir / "evaluations.csv"
-    new = not path.exists()
-    with open(path, "a") as f:
-        if new:
-            f.write("frames,kind,return,success\n")
-        success = evaluation.get("eval/success", "")
-        f.write(f"{frames},{kind},{evaluation['eval/return']},{success}\n")
+    path = Path(run_dir) / "evaluations.csv"
+    header = "" if path.exists() else "frames,kind,return,success\n"
+    success = evaluation.get("eval/success", "")
+    row = f"{frames},{kind},{evaluation['eval/return']},{success}\n"
+    safe_append_text(path, header + row, run_dir)  # a link there is refused, never followed
 
 
 def read_evaluations(run_dir: Path) -> dict[str, list[tuple[int, float]]]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -35,6 +36,7 @@ from torchrl_pref import (
 )
 from torchrl_pref._extras import require
 from torchrl_pref.checkpoints import RunCheckpoints
+from torchrl_pref.data.integrity import IntegrityError, refuse_links_under, refuse_symlinks
 from torchrl_pref.envs import episode_length as domain_episode_length
 from torchrl_pref.envs import make_env
 from torchrl_pref.feedback import critic_parameters
@@ -44,6 +46,20 @@ from torchrl_pref.record.video import log_rollout_video
 
 if TYPE_CHECKING:
     from torchrl.collectors.distributed import RayCollector
+
+
+def run_home(resume: str | None, run_dir: str | None) -> str:
+    """The directory a run lives in (``resume`` if given, else ``run_dir``): where Hydra's
+    own files go (``hydra.run.dir``), so nothing lands in ``./outputs``."""
+    home = resume or run_dir
+    if not home:
+        raise ValueError("run_dir must be a non-empty path (got an empty one, and no resume).")
+    return str(home)
+
+
+# resolved as Hydra composes, before the recipe runs: registered at import
+if not OmegaConf.has_resolver("run_home"):
+    OmegaConf.register_new_resolver("run_home", run_home)
 
 # ----------------------------------------------------------------------------- envs
 
@@ -375,9 +391,11 @@ def make_trajectory_store(cfg: DictConfig) -> TrajectoryStore:
 
 
 def make_preference_buffer(cfg: DictConfig) -> PreferenceBuffer:
-    path = Path(cfg.run_dir) / "preferences"
-    try:
-        return PreferenceBuffer(path, capacity=max(cfg.pebble.max_feedback, 1))
+    run_dir = Path(cfg.run_dir)
+    try:  # inside the run: a link at preferences/ (or in it) is refused, never written through
+        return PreferenceBuffer(
+            run_dir / "preferences", capacity=max(cfg.pebble.max_feedback, 1), root=run_dir
+        )
     except ValueError as err:
         raise ValueError(
             f"pebble.max_feedback={cfg.pebble.max_feedback} does not match the run's "
@@ -426,8 +444,25 @@ def make_logger(cfg: DictConfig, state_dict: dict | None = None):
             "project": cfg.logger.project,
             "config": OmegaConf.to_container(cfg, resolve=True),
         }
+    exp_name = cfg.logger.exp_name
     if state_dict is not None:  # the run directory may have moved since: log inside it
         state_dict = {**state_dict, "log_dir": log_dir}
+        exp_name = state_dict.get("exp_name", exp_name)
+    if backend in ("csv", "tensorboard"):  # the name is a directory under run_dir/logs
+        experiment = Path(log_dir) / str(exp_name)
+        source = "the checkpoint's logger state" if state_dict is not None else "logger.exp_name"
+        try:
+            refuse_links_under(experiment, cfg.run_dir)
+        except ValueError as err:  # absolute, or climbing out with '..'
+            raise IntegrityError(
+                f"{source} names the experiment {exp_name!r}, which would log outside "
+                f"{log_dir} ({err}): refused."
+            ) from err
+        if experiment.parent != Path(log_dir):
+            raise IntegrityError(
+                f"{source} names the experiment {exp_name!r}: a name of one directory under "
+                f"{log_dir} is expected."
+            )
     logger = get_logger(
         backend,
         logger_name=log_dir,
@@ -455,11 +490,91 @@ def record_eval_video(cfg: DictConfig, policy, logger, frames: int) -> Path:
         pixels = rollout_frames(env, policy, episode_length(cfg), cfg.env.frame_stack)
     finally:
         env.close()
-    path = Path(cfg.run_dir) / "videos" / f"eval_frame{frames}.mp4"
+    run_dir = Path(cfg.run_dir)
+    path = refuse_symlinks(run_dir / "videos" / f"eval_frame{frames}.mp4", run_dir)
     return log_rollout_video(logger, pixels, "eval/video", frames, path)
 
 
 # ---------------------------------------------------------------------- checkpoints
+
+
+#: What the recipe writes inside a run directory; ``overwrite=true`` removes these.
+RUN_ENTRIES = (
+    "config.yaml",
+    "config.yaml.tmp",
+    "summary.yaml",
+    "summary.yaml.tmp",
+    "evaluations.csv",
+    "checkpoint",
+    "checkpoint.old",
+    "checkpoint.tmp",
+    "stores",
+    "preferences",
+    "human",
+    "queries",
+    "videos",
+    "logs",
+    "reward_model",
+    "reward_model.old",
+)
+#: Those that say a directory holds a run, whose labels a fresh start would evict.
+RUN_MARKERS = ("checkpoint", "checkpoint.old", "preferences", "summary.yaml", "human")
+#: The links wandb makes in its directory (``run_dir/logs/wandb``), replaced, never written
+#: through: these three, and each run's ``logs/debug-core.log`` (to wandb's cache).
+WANDB_LINKS = ("latest-run", "debug.log", "debug-internal.log")
+
+
+def refuse_links_in_run(run_dir: Path) -> None:
+    """Before a run writes anything: no symbolic link at or under any entry it writes.
+
+    A link planted at ``config.yaml``, ``summary.yaml``, ``evaluations.csv``, ``queries/``,
+    ``videos/``, ``reward_model/``, a log CSV, a file of ``preferences/`` ... would make the
+    run write outside its directory; each is refused by name instead. ``run_dir`` itself,
+    or a directory above it, may be a link (a run on another disk). wandb's own links
+    (:data:`WANDB_LINKS`) are left to it.
+
+    Raises:
+        IntegrityError: naming the first link found.
+    """
+    run_dir = Path(run_dir)
+    wandb = run_dir / "logs" / "wandb"
+
+    def wandbs(link: Path) -> bool:
+        if link.parent == wandb:
+            return link.name in WANDB_LINKS
+        return link.name == "debug-core.log" and link.parent.parent.parent == wandb
+
+    for name in RUN_ENTRIES:
+        path = run_dir / name
+        if path.exists() or path.is_symlink():
+            refuse_links_under(path, run_dir, allowed=wandbs)
+
+
+def start_fresh(run_dir: Path, overwrite: bool) -> None:
+    """A fresh start (no ``resume=``) into ``run_dir``: refused when it holds a run
+    (:data:`RUN_MARKERS`), whose labels the new run would evict, unless ``overwrite``,
+    which removes what the recipe wrote there (:data:`RUN_ENTRIES`, nothing else) first.
+
+    Raises:
+        FileExistsError: naming what the directory holds, and the two ways on.
+    """
+    run_dir = Path(run_dir)
+    held = [n for n in RUN_MARKERS if (run_dir / n).exists() or (run_dir / n).is_symlink()]
+    if not held:
+        return
+    if not overwrite:
+        raise FileExistsError(
+            f"{run_dir} holds a run ({', '.join(held)}): a fresh start would evict its labels "
+            f"and replace its checkpoints. Continue it with resume={run_dir}, or start over "
+            "with overwrite=true (which deletes that run's files first)."
+        )
+    for name in RUN_ENTRIES:
+        path = refuse_symlinks(run_dir / name, run_dir)
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+    print(f"overwrite=true: the run in {run_dir} ({', '.join(held)}) was removed")
 
 
 def make_checkpoints(cfg: DictConfig, run_dir: Path) -> RunCheckpoints:

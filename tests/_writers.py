@@ -83,3 +83,34 @@ def _slow_episode(index: int):
 def fill_episode_cache(directory: str) -> None:
     """Fills an episode cache with numbered episodes, a little slowly."""
     EpisodeCache(directory).fill(10_000, _slow_episode, lambda i: f"b{i}", log=None)
+
+
+def small_reward_ensemble():
+    """A reward ensemble of a few kB (two DrQ members on 16x16 frames), in float32."""
+    from torchrl_pref import RewardEnsemble
+
+    return RewardEnsemble(
+        (3, 16, 16), num_members=2, encoder="drq", precision="float32", feature_dim=8, hidden_dim=8
+    )
+
+
+def numbered_reward_model(ensemble, number: int):
+    """``ensemble`` marked as save ``number``: its first weight filled with it."""
+    import torch
+
+    with torch.no_grad():
+        next(ensemble.parameters()).fill_(float(number))
+    return ensemble
+
+
+def save_reward_models_forever(directory: str, first: int, log: str, ready) -> None:
+    """Saves the ensemble as model ``first``, ``first + 1``, ... (stats ``(number, 1)`` and
+    its first weight say which), logging each number once its save returned."""
+    ensemble = small_reward_ensemble()
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    ready.set()
+    number = first
+    while True:
+        numbered_reward_model(ensemble, number).save(directory, stats=(float(number), 1.0))
+        os.write(fd, f"{number}\n".encode())
+        number += 1

@@ -14,6 +14,7 @@ from tensordict import TensorDict
 from tests import _processes as processes
 from tests import _writers as writers
 from tests._synthetic import numbered_episode
+from torchrl_pref.data.integrity import IntegrityError
 from torchrl_pref.envs import make_env
 from torchrl_pref.studies import EpisodeCache, episode_record
 
@@ -109,3 +110,16 @@ def test_episode_record_of_a_real_rollout_holds_what_the_study_reads():
     assert record["is_init"].sum() == 1 and record["is_init"][0]
     assert record["goal"].dtype == torch.bool and not record["goal"].any()
     assert json.dumps(record["true_reward"].tolist())  # plain floats
+
+
+def test_a_link_planted_at_the_config_s_temporary_file_is_never_written_through(tmp_path):
+    """Measured before: a new cache wrote its config through a link at ``config.json.tmp``
+    (a file created outside), then moved the link into place as its config."""
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (tmp_path / "cache").mkdir()
+    (tmp_path / "cache" / "config.json.tmp").symlink_to(outside / "config.json")
+    with pytest.raises(IntegrityError, match=r"config\.json\.tmp is a symbolic link"):
+        EpisodeCache(tmp_path / "cache", {"domain": "toy"})
+    assert list(outside.iterdir()) == []
+    assert not (tmp_path / "cache" / "config.json").exists()

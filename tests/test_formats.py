@@ -136,3 +136,27 @@ def test_every_json_the_package_writes_carries_its_version(tmp_path):
         content = json.loads(path.read_text())
         assert content["format_version"] >= 1, path
         assert set(content["versions"]) == {"torchrl_pref", "torch", "torchrl"}, path
+
+
+def test_a_migration_backs_the_database_up_through_no_link(tmp_path):
+    """The copy a migration makes first (``labels.sqlite.v0.bak``) is a file of its own.
+    Measured before: SQLite followed a link planted at that name and wrote the copy of every
+    answer outside the run."""
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    path = tmp_path / "human" / "labels.sqlite"
+    LabelDB(path).close()
+    with sqlite3.connect(path) as conn:  # a database of before sessions
+        conn.execute("DROP TABLE leases")
+        conn.execute("ALTER TABLE answers DROP COLUMN session")
+        conn.execute("PRAGMA user_version=0")
+    backup = path.with_name("labels.sqlite.v0.bak")
+    backup.symlink_to(outside / "answers.sqlite")
+    with pytest.raises(IntegrityError, match=rf"{backup} is a symbolic link"):
+        LabelDB(path)
+    assert list(outside.iterdir()) == []
+    backup.unlink()
+    LabelDB(path).close()  # migrated, after a copy of its own
+    assert backup.is_file() and not backup.is_symlink()
+    with sqlite3.connect(backup) as conn:
+        assert conn.execute("PRAGMA user_version").fetchone() == (0,)

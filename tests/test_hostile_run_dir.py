@@ -1,15 +1,21 @@
-"""A hostile run directory: every file the package reads from a run, damaged five ways.
+"""A hostile run directory: every file the package reads from a run, damaged seven ways.
 
 A run directory (checkpoints and their stores, the preference buffer, the labelling
-database and query archive, an episode cache) is built once with the package's own
-writers. Then, for every file and directory in it, one at a time: truncated, one byte
-flipped, replaced by a pickle that would create a marker file, replaced by a symlink
-to a directory outside the run, moved outside and linked back (the bytes intact),
-deleted. Each damaged copy is opened as a resume opens
-it (and written once more, as the next checkpoint writes and prunes). Every case must
-leave no marker, change nothing outside the run (hashed), and give either what was
-saved (the newest or the previous checkpoint: a verified fallback) or an error that
-names the damaged file.
+database and query archive, an episode cache, a saved reward model) is built once with
+the package's own writers. Then, for every file and directory in it, one at a time:
+truncated, one byte flipped, replaced by a pickle that would create a marker file,
+replaced by a symlink to a directory outside the run, moved outside and linked back (the
+bytes intact), deleted, replaced by a dangling link (to a name outside, which writing
+through it would create). Each damaged copy is opened as a resume opens it and written
+once more, as the resumed run writes (a checkpoint that prunes, labels appended, a round
+published, an episode cached, the reward model saved again). Every case must leave no
+marker, change nothing outside the run (hashed), and give either what was saved (the
+newest or the previous checkpoint: a verified fallback) or an error that names the
+damaged file.
+
+The recipe's own files get the same through a resume (one small run, then a resume of a
+copy with a link planted at one of them): each link is refused by name before anything is
+written (``test_a_resume_writes_through_no_link_planted_in_its_run``).
 """
 
 from __future__ import annotations
@@ -29,8 +35,9 @@ from tensordict import TensorDict
 from torchrl.data import TensorDictReplayBuffer
 
 from tests._synthetic import extend_both, numbered_steps, sac_and_trajectory_stores
-from torchrl_pref import PreferenceBuffer, TrajectoryStore
+from torchrl_pref import PreferenceBuffer, RewardEnsemble, TrajectoryStore
 from torchrl_pref.checkpoints import RunCheckpoints
+from torchrl_pref.data.integrity import IntegrityError, write_manifest
 from torchrl_pref.labelling.clips import QueryArchive
 from torchrl_pref.labelling.db import LabelDB
 from torchrl_pref.studies import EpisodeCache
@@ -80,8 +87,19 @@ def build_run(run: Path) -> None:
     QueryArchive(run / "human" / "queries").save_round(0, pairs(0, 2).select("segments"))
     cache = EpisodeCache(run / "episodes", {"domain": "toy"})
     for first in (0, 4):
-        episode = TensorDict(true_reward=torch.arange(first, first + 4.0), batch_size=[4])
-        cache.append(episode, behaviour="random")
+        cache.append(episode_from(first), behaviour="random")
+    reward_ensemble().save(run / "reward_model", stats=(0.5, 2.0))
+
+
+def episode_from(first: int) -> TensorDict:
+    return TensorDict(true_reward=torch.arange(first, first + 4.0), batch_size=[4])
+
+
+def reward_ensemble() -> RewardEnsemble:
+    torch.manual_seed(0)
+    return RewardEnsemble(
+        (3, 16, 16), num_members=2, encoder="drq", precision="float32", feature_dim=8, hidden_dim=8
+    )
 
 
 def open_checkpoints(run: Path):
@@ -97,7 +115,8 @@ def open_checkpoints(run: Path):
 
 
 def open_preferences(run: Path):
-    buffer = PreferenceBuffer(run / "preferences")
+    buffer = PreferenceBuffer(run / "preferences", root=run)
+    buffer.extend(pairs(5, 2))  # the next round's labels
     return len(buffer), buffer[:]["label"].tolist(), buffer[:]["segments", "pixels"].sum().item()
 
 
@@ -107,14 +126,30 @@ def open_human(run: Path):
     teacher = HumanTeacher(run / "human", serve=False)
     try:
         pixels = teacher.archive.load_round(0)["segments", "pixels"].sum().item()
-        return teacher.db.round_labels(0), pixels
+        labels = teacher.db.round_labels(0)
+        # what the next round writes: its queries archived, then published
+        teacher.archive.save_round(1, pairs(2, 2).select("segments"))
+        teacher.db.publish(round_index=1, segment_ids=[(20, 30), (25, 35)], length=3)
+        again = teacher.archive.load_round(1)["segments", "pixels"].sum().item()
+        return labels, pixels, again
     finally:
         teacher.close()
 
 
 def open_episodes(run: Path):
     cache = EpisodeCache(run / "episodes", {"domain": "toy"})
-    return [episode["true_reward"].tolist() for episode in cache.episodes()]
+    episodes = [episode["true_reward"].tolist() for episode in cache.episodes()]
+    cache.append(episode_from(8), behaviour="random")  # the fill goes on
+    return episodes
+
+
+def open_reward_model(run: Path):
+    from torchrl_pref.modules.reward_file import load_reward_model
+
+    ensemble, stats = load_reward_model(run / "reward_model")
+    weights = sum(p.sum().item() for p in ensemble.parameters())
+    ensemble.save(run / "reward_model", stats=stats)  # a resumed run saves it again
+    return stats, weights
 
 
 READERS = {
@@ -122,6 +157,7 @@ READERS = {
     "preferences": open_preferences,
     "human": open_human,
     "episodes": open_episodes,
+    "reward_model": open_reward_model,
 }
 
 
@@ -192,11 +228,14 @@ def damage(path: Path, how: str, outside: Path, marker: Path) -> None:
         path.symlink_to(moved, target_is_directory=moved.is_dir())
     elif how == "deleted":
         shutil.rmtree(path) if path.is_dir() else path.unlink()
+    elif how == "dangling":  # writing through it (O_CREAT) would create a file outside
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+        path.symlink_to(outside / "dangling")
     else:
         raise AssertionError(how)
 
 
-DAMAGES = ("truncated", "flipped", "pickle", "symlink", "relinked", "deleted")
+DAMAGES = ("truncated", "flipped", "pickle", "symlink", "relinked", "deleted", "dangling")
 
 
 def without_transient_files(run: Path) -> None:
@@ -249,8 +288,11 @@ def names(relative: Path) -> list[str]:
     ("relative", "how"), CASES, ids=[f"{stable_name(r)}:{h}" for r, h in CASES]
 )
 def test_a_damaged_run_file_gives_what_was_saved_or_an_error_naming_it(
-    template, tmp_path, relative, how
+    template, tmp_path, relative, how, monkeypatch
 ):
+    # what is written, not its durability (the kill batteries' subject): without fsync the
+    # ~500 cases take a seventh of the time on this disk (a reward model's save: 0.3 s)
+    monkeypatch.setattr(os, "fsync", lambda fd: None)
     source, clean, previous = template
     root = tmp_path
     run, outside = root / "run", root / "outside"
@@ -285,3 +327,89 @@ def test_a_damaged_run_file_gives_what_was_saved_or_an_error_naming_it(
             fallback = name == "checkpoint" and outcome == previous
             shorter = name == "episodes" and outcome == clean[name][: len(outcome)]
             assert outcome == clean[name] or fallback or shorter, outcome
+
+
+# ------------------------------------------------------------ the recipe, resumed
+#: What a resume of the recipe writes, and how a link is planted there: the file's bytes
+#: moved outside and linked back, or (a name written only for a moment) a dangling link.
+RECIPE_LINKS = {
+    "config.yaml": "relinked",
+    "summary.yaml": "relinked",
+    "evaluations.csv": "relinked",
+    "queries": "relinked",
+    "videos": "relinked",
+    "reward_model": "relinked",
+    "logs/pebble_aug/scalars/train/alpha.csv": "relinked",
+    "preferences/meta.json.tmp": "dangling",
+    "summary.yaml.tmp": "dangling",
+}
+# a round left for the resume (16 of 24 labels at frame 300), and its final video
+RECIPE_RUN = ["pebble.max_feedback=24", "eval.video=true"]
+
+
+@pytest.fixture(scope="module")
+def recipe_run(tmp_path_factory):
+    """One small run of the recipe, stopped at frame 300 with a checkpoint."""
+    from tests.test_recipe import run_recipe
+
+    return run_recipe(tmp_path_factory.mktemp("recipe"), *RECIPE_RUN, "collector.total_frames=300")
+
+
+def resume_recipe(run_dir: Path) -> None:
+    """``resume=run_dir`` to frame 400 (another round, the final evaluation and its video,
+    the reward model, the summary), in this process: a refusal comes before any env."""
+    from tests.test_recipe import train_in_process
+
+    train_in_process(*RECIPE_RUN, f"resume={run_dir}")
+
+
+def plant_link(path: Path, how: str, outside: Path) -> None:
+    if how == "relinked":
+        moved = outside / path.name
+        shutil.move(path, moved)
+        path.symlink_to(moved, target_is_directory=moved.is_dir())
+    else:
+        path.symlink_to(outside / "dangling")
+
+
+@pytest.mark.parametrize("relative", sorted(RECIPE_LINKS))
+def test_a_resume_writes_through_no_link_planted_in_its_run(recipe_run, tmp_path, relative):
+    """Measured before: the resume wrote through every one of these links (the labels' new
+    meta.json, the config, the evaluations, the clips, the video, the model, the logs and the
+    summary all landed outside the run)."""
+    run, outside = tmp_path / "run", tmp_path / "outside"
+    shutil.copytree(recipe_run, run, symlinks=True)
+    outside.mkdir()
+    assert (run / relative).exists() or RECIPE_LINKS[relative] == "dangling", relative
+    plant_link(run / relative, RECIPE_LINKS[relative], outside)
+    before, inside = digest(tmp_path, skip=run), digest(run, skip=run / "none")
+    refused = None
+    try:
+        resume_recipe(run)
+    except IntegrityError as err:
+        refused = err
+    assert digest(tmp_path, skip=run) == before, "the resume wrote outside the run"
+    assert refused is not None and str(run / relative) in str(refused), refused
+    assert digest(run, skip=run / "none") == inside, "the resume wrote before it refused"
+
+
+def test_a_checkpoint_s_logger_state_cannot_send_the_logs_outside_the_run(recipe_run, tmp_path):
+    """The CSV logger's name comes back from ``checkpoint/state.pt`` on resume: an absolute
+    one joined under ``run_dir/logs`` is that path. Measured before: every scalar of the
+    resumed run went to it."""
+    run, outside = tmp_path / "run", tmp_path / "outside"
+    shutil.copytree(recipe_run, run, symlinks=True)
+    outside.mkdir()
+    state = torch.load(run / "checkpoint" / "state.pt", weights_only=True)
+    state["logger"]["exp_name"] = str(outside / "logs")
+    torch.save(state, run / "checkpoint" / "state.pt")
+    write_manifest(run / "checkpoint")  # a checkpoint that verifies
+    before, inside = digest(tmp_path, skip=run), digest(run, skip=run / "none")
+    refused = None
+    try:
+        resume_recipe(run)
+    except IntegrityError as err:
+        refused = err
+    assert digest(tmp_path, skip=run) == before, "the resume logged outside the run"
+    assert refused is not None and repr(str(outside / "logs")) in str(refused), refused
+    assert digest(run, skip=run / "none") == inside

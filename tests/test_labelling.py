@@ -3,7 +3,14 @@
 import base64
 import hashlib
 import json
+import os
+import resource
+import socket
 import sqlite3
+import subprocess
+import sys
+import threading
+import time
 
 import httpx2
 import pytest
@@ -400,3 +407,287 @@ def test_a_busy_port_is_named_in_the_error(tmp_path):
             LabelServer(db, archive, port=first.port)
     finally:
         first.stop()
+
+
+# ------------------------------------------- issue 38: numbers, the database, slow clients
+
+
+def raw_answer(client, query_id, shown_at: str):
+    """An answer whose ``shown_at`` is the JSON text ``shown_at`` (NaN and Infinity
+    included: Python's JSON reads them)."""
+    body = f'{{"query_id": {query_id}, "choice": "left", "annotator": "ada", "shown_at": '
+    body += f"{shown_at}}}"
+    return client.post("/api/answer", content=body, headers={"Content-Type": "application/json"})
+
+
+@pytest.mark.parametrize(
+    "shown_at",
+    ["NaN", "Infinity", "-Infinity", "1e400", "-1e400", "100000000000000000000", "-1", "1e11",
+     "true", "[1]", '"1"'],
+)  # fmt: skip
+def test_non_finite_or_out_of_range_times_are_400_naming_the_field(setup, shown_at):
+    """Measured before: NaN, +-Infinity and 1e400 were saved (the JSONL export then carried
+    Infinity), ``true`` was saved as 1.0 and 10**20 was a 500 (SQLite's OverflowError)."""
+    db, archive, client = setup
+    queries, _ = publish_round(db, archive, n=1)
+    reply = raw_answer(client, queries[0].id, shown_at)
+    assert reply.status_code == 400, reply.text
+    assert "shown_at must be a finite number of seconds" in reply.json()["error"]
+    assert reply.headers["X-Content-Type-Options"] == "nosniff"
+    assert db.round_labels(0) == {0: []} and db.export("jsonl") == ""
+    assert raw_answer(client, queries[0].id, "1700000000.25").status_code == 200
+
+
+def strict_json(line: str):
+    def refuse(constant):
+        raise ValueError(f"{constant} is not JSON (RFC 8259)")
+
+    return json.loads(line, parse_constant=refuse)
+
+
+def test_exports_are_strict_json_even_of_times_an_older_version_stored(setup):
+    db, archive, client = setup
+    queries, _ = publish_round(db, archive, n=2)
+    assert answer(client, queries[0].id, shown_at=5.0).status_code == 200
+    assert answer(client, queries[1].id, annotator="bob", shown_at=6.0).status_code == 200
+    raw = sqlite3.connect(db.path)  # what the server stored before it checked times
+    with raw:
+        raw.execute("UPDATE answers SET shown_at = 1e999 WHERE query_id = ?", (queries[0].id,))
+    raw.close()
+    lines = client.get("/api/export", params={"format": "jsonl"}).text.splitlines()
+    assert [strict_json(line)["shown_at"] for line in lines] == [None, 6.0]
+    rows = client.get("/api/export", params={"format": "csv"}).text.splitlines()
+    assert "inf" not in rows[1].lower() and rows[2].split(",")[9] == "6.0"
+    with pytest.raises(AnswerError, match="shown_at must be a finite number"):
+        db.answer(queries[1].id, "cy", "left", shown_at=float("inf"))  # Python callers too
+
+
+def test_an_emptied_database_beside_published_rounds_is_refused(tmp_path):
+    """Measured before: labels.sqlite truncated to 0 bytes opened as a new database, and the
+    next publish overwrote round_00000.pt (its answers would be asked for again)."""
+    from torchrl_pref import HumanTeacher
+    from torchrl_pref.data.integrity import IntegrityError
+
+    from .test_teachers_human import make_pairs
+
+    root = tmp_path / "human"
+    teacher = HumanTeacher(root, serve=False)
+    teacher.publish(make_pairs())
+    teacher.close()
+    frames = (root / "queries" / "round_00000.pt").read_bytes()
+    (root / "labels.sqlite").write_bytes(b"")
+    with pytest.raises(IntegrityError, match=r"labels\.sqlite is missing or empty but"):
+        HumanTeacher(root, serve=False)
+    assert (root / "labels.sqlite").stat().st_size == 0  # left as it was found
+    assert (root / "queries" / "round_00000.pt").read_bytes() == frames
+    serve = [sys.executable, "-m", "torchrl_pref.labelling", "serve", str(root), "--port", "0"]
+    done = subprocess.run(serve, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "labels.sqlite does not exist or is empty" in done.stderr
+
+
+def test_a_database_older_than_its_rounds_is_refused_before_any_overwrite(tmp_path):
+    """An older copy of labels.sqlite restored (one round published, the rounds after it on
+    disk): its next publish would overwrite round_00001.pt. A round saved but never
+    published (the run killed in between) is still written again."""
+    from torchrl_pref import HumanTeacher
+    from torchrl_pref.data.integrity import IntegrityError
+
+    from .test_teachers_human import make_pairs
+
+    root = tmp_path / "human"
+    teacher = HumanTeacher(root, serve=False)
+    teacher.publish(make_pairs())
+    teacher.close()
+    old = (root / "labels.sqlite").read_bytes()
+    teacher = HumanTeacher(root, serve=False)
+    teacher.publish(make_pairs())
+    teacher.publish(make_pairs())
+    teacher.close()
+    frames = {p.name: p.read_bytes() for p in (root / "queries").glob("round_*.pt")}
+    (root / "labels.sqlite").write_bytes(old)
+    with pytest.raises(IntegrityError, match=r"labels\.sqlite has published 1 round.*round_00002"):
+        HumanTeacher(root, serve=False)
+    assert {p.name: p.read_bytes() for p in (root / "queries").glob("round_*.pt")} == frames
+    # a round saved, never published: written again by the next publish
+    (root / "queries" / "round_00001.pt").unlink()
+    (root / "queries" / "round_00002.pt").unlink()
+    (root / "queries" / "round_00002.json").unlink()
+    teacher = HumanTeacher(root, serve=False)
+    assert teacher.publish(make_pairs()) == 1
+    teacher.close()
+
+
+def test_a_newer_format_database_is_refused_without_a_byte_written(tmp_path):
+    """Measured before: the refused file had been switched to WAL mode first (its header
+    rewritten, -wal and -shm files made beside it)."""
+    from torchrl_pref.data.integrity import IntegrityError
+
+    path = tmp_path / "labels.sqlite"
+    LabelDB(path).close()
+    raw = sqlite3.connect(path)
+    raw.execute("PRAGMA journal_mode=DELETE")
+    raw.execute("PRAGMA user_version=99")
+    raw.close()
+    before, listing = path.read_bytes(), sorted(os.listdir(tmp_path))
+    with pytest.raises(IntegrityError, match="label database of format 99"):
+        LabelDB(path)
+    assert path.read_bytes() == before and sorted(os.listdir(tmp_path)) == listing
+    raw = sqlite3.connect(path)
+    assert raw.execute("PRAGMA journal_mode").fetchone() == ("delete",)
+    raw.close()
+
+
+HALF_REQUEST = b"GET /api/next?annotator=x HTTP/1.1\r\nHost: localhost\r\n"  # no blank line
+
+
+def half_sent(port: int, data: bytes = HALF_REQUEST) -> socket.socket:
+    sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+    sock.sendall(data)
+    return sock
+
+
+def closed_after(sock: socket.socket, opened: float, deadline: float) -> float | None:
+    """Seconds from ``opened`` until the server closed ``sock`` (None: still open at
+    ``deadline``, a ``time.monotonic()``); what it sent first (a 408) is read and dropped."""
+    try:
+        while time.monotonic() < deadline:
+            sock.settimeout(max(0.01, deadline - time.monotonic()))
+            if not sock.recv(4096):
+                return time.monotonic() - opened
+    except (TimeoutError, BlockingIOError):
+        return None
+    except ConnectionResetError:
+        return time.monotonic() - opened
+    finally:
+        sock.close()
+    return None
+
+
+def test_half_sent_requests_are_dropped_within_the_read_timeout(tmp_path):
+    """Measured before: a connection that sent half a request was held for ever (uvicorn has
+    no read timeout; its keep-alive timer starts after a first answer), one that sent a
+    byte every 0.1 s too."""
+    db, archive = LabelDB(tmp_path / "l.sqlite"), QueryArchive(tmp_path / "q")
+    publish_round(db, archive, n=1)
+    server = LabelServer(db, archive, port=0, token="", read_timeout_s=1.0).start()
+    try:
+        opened = time.monotonic()
+        halves = [half_sent(server.port) for _ in range(20)]
+        dribbler = half_sent(server.port, b"G")
+
+        def dribble():
+            for byte in b"ET / HTTP/1.1\r\nHost: localhost\r\n":
+                time.sleep(0.1)
+                try:
+                    dribbler.send(bytes([byte]))
+                except OSError:
+                    return
+
+        threading.Thread(target=dribble, daemon=True).start()
+        with httpx2.Client(base_url=f"http://127.0.0.1:{server.port}", timeout=10) as client:
+            started = time.monotonic()
+            assert client.get("/api/next", params={"annotator": "ada"}).status_code == 200
+            assert time.monotonic() - started < 0.5  # served at once beside them
+            first = half_sent(server.port, b"GET / HTTP/1.1\r\nHost: localhost\r\n")
+            assert first.recv(12) in (b"", b"HTTP/1.1 408")  # a 408, then closed
+            first.close()
+        closed = [closed_after(s, opened, deadline=opened + 4.0) for s in [*halves, dribbler]]
+        assert all(c is not None and c < 1.0 + 2.0 for c in closed), closed
+    finally:
+        server.stop()
+
+
+def test_a_flood_of_half_sent_requests_cannot_lock_a_labeller_out(tmp_path):
+    """The page's server run as a person runs it, at ``ulimit -n 256``, and 400 connections
+    that each sent half a request. Measured before: past ~250 the server could accept no
+    connection (EMFILE) and a labeller's request was never answered."""
+    db = LabelDB(tmp_path / "human" / "labels.sqlite")
+    publish_round(db, QueryArchive(tmp_path / "human" / "queries"), n=1)
+    db.close()
+
+    def low_limit():  # ulimit -n 256 in the server's process
+        _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (256, hard))
+
+    cmd = [sys.executable, "-m", "torchrl_pref.labelling", "serve", str(tmp_path / "human")]
+    cmd += ["--port", "0", "--token", ""]
+    server = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, preexec_fn=low_limit
+    )
+    try:
+        line = server.stdout.readline()
+        assert line.startswith("labelling page: "), line
+        port = int(line.split()[2].rsplit(":", 1)[1].strip("/"))
+        flood = [half_sent(port) for _ in range(400)]
+        with httpx2.Client(base_url=f"http://127.0.0.1:{port}", timeout=5) as client:
+            started = time.monotonic()
+            reply = client.get("/api/next", params={"annotator": "ada"})
+            assert reply.status_code == 200 and reply.json()["query"] is not None
+            assert time.monotonic() - started < 3.0
+        for sock in flood:
+            sock.close()
+        assert server.poll() is None  # still serving
+    finally:
+        server.kill()
+        server.wait(10)
+
+
+def test_a_clip_being_rendered_blocks_no_other_request(tmp_path, monkeypatch):
+    """Measured before: a clip rendered on the server's event loop (~1.6 s for a real one)
+    and every other request waited for it."""
+    import torchrl_pref.labelling.clips as clips
+
+    real, rendering = clips.write_query_clip, threading.Event()
+
+    def slow_render(*args, **kwargs):
+        rendering.set()
+        time.sleep(2.0)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(clips, "write_query_clip", slow_render)
+    db, archive = LabelDB(tmp_path / "l.sqlite"), QueryArchive(tmp_path / "q")
+    queries, _ = publish_round(db, archive, n=1)
+    server = LabelServer(db, archive, port=0, token="").start()
+    base, got = f"http://127.0.0.1:{server.port}", {}
+
+    def fetch_clip():
+        with httpx2.Client(timeout=30) as client:
+            got["clip"] = client.get(f"{base}/clips/{queries[0].id}")
+
+    try:
+        fetching = threading.Thread(target=fetch_clip)
+        fetching.start()
+        assert rendering.wait(10)
+        started = time.monotonic()
+        with httpx2.Client(base_url=base, timeout=30) as client:
+            assert client.get("/api/next", params={"annotator": "ada"}).status_code == 200
+            assert client.get("/").status_code == 200
+        waited = time.monotonic() - started
+        fetching.join(30)
+        assert waited < 1.0, f"{waited:.2f} s behind the clip being rendered"
+        assert got["clip"].status_code == 200 and got["clip"].content[4:8] == b"ftyp"
+    finally:
+        server.stop()
+
+
+def test_the_archive_s_temporary_files_are_never_written_through_a_link(tmp_path):
+    """A round's pairs and digest go to temporary files created by the archive. Measured
+    before: links planted at ``round_00000.tmp`` and ``round_00000.json.tmp`` took the
+    pairs and the digest outside, and became the archive's files."""
+    from torchrl_pref.data.integrity import IntegrityError
+
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    archive = QueryArchive(tmp_path / "queries")
+    pixels = torch.zeros(2, 2, 3, 1, 16, 16, dtype=torch.uint8)
+    pairs = TensorDict({("segments", "pixels"): pixels}, [2])
+    for name in ("round_00000.tmp", "round_00000.json.tmp"):
+        link = tmp_path / "queries" / name
+        link.symlink_to(outside / name)
+        with pytest.raises(IntegrityError, match=rf"{name} is a symbolic link"):
+            archive.save_round(0, pairs)
+        assert list(outside.iterdir()) == []
+        link.unlink()
+    archive.save_round(0, pairs)
+    saved = QueryArchive(tmp_path / "queries").load_round(0)
+    assert torch.equal(saved["segments", "pixels"], pixels)

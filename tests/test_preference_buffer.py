@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import signal
 import time
 from pathlib import Path
@@ -268,3 +269,71 @@ def test_appends_wrap_and_evict_with_any_number_of_spare_slots(tmp_path, spare):
         assert pairs["seq"].tolist() == list(range(max(0, start + 3 - 4), start + 3))
         assert_intact(pairs)
     assert json.loads((tmp_path / "meta.json").read_text())["slots"] == 4 + spare
+
+
+def plant(path: Path, how: str, outside: Path) -> None:
+    """A link at ``path``: its bytes moved outside and linked back, or a dangling one."""
+    if how == "relinked":
+        moved = outside / path.name
+        os.replace(path, moved)
+        path.symlink_to(moved, target_is_directory=moved.is_dir())
+    else:
+        if path.exists():
+            path.unlink()
+        path.symlink_to(outside / "dangling")
+
+
+def outside_files(outside: Path) -> dict[str, bytes]:
+    return {str(p): p.read_bytes() for p in sorted(outside.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize(
+    "name, how",
+    [
+        ("meta.json.tmp", "dangling"),
+        ("lock", "dangling"),
+        ("checksums", "relinked"),
+        ("data", "relinked"),
+        ("data/segments", "relinked"),
+        ("data/label.memmap", "relinked"),
+    ],
+)
+def test_a_link_planted_in_a_buffer_is_refused_by_name_and_never_written_through(
+    tmp_path, name, how
+):
+    """Resumed with a link in it, the buffer refuses it before it writes. Measured before: a
+    dangling ``lock`` or ``meta.json.tmp`` was created outside (and meta.json became the
+    link), the labels and checksums of the next append were written into the moved files."""
+    prefs, outside = tmp_path / "prefs", tmp_path / "outside"
+    outside.mkdir()
+    PreferenceBuffer(prefs, capacity=10).extend(make_pairs(0, 3))
+    plant(prefs / name, how, outside)
+    before = outside_files(outside)
+    with pytest.raises(IntegrityError, match=re.escape(str(prefs / name))):
+        PreferenceBuffer(prefs).extend(make_pairs(3, 2))
+    assert outside_files(outside) == before and not (outside / "dangling").exists()
+
+
+def test_a_temporary_file_planted_while_open_is_never_written_through(tmp_path):
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    buffer = PreferenceBuffer(tmp_path / "prefs", capacity=10)
+    buffer.extend(make_pairs(0, 3))
+    plant(tmp_path / "prefs" / "meta.json.tmp", "dangling", outside)
+    with pytest.raises(IntegrityError, match=r"meta\.json\.tmp is a symbolic link"):
+        buffer.extend(make_pairs(3, 2))
+    assert not (outside / "dangling").exists()
+    (tmp_path / "prefs" / "meta.json.tmp").unlink()
+    assert len(PreferenceBuffer(tmp_path / "prefs")) == 3  # the refused append left nothing
+
+
+def test_a_buffer_inside_a_run_refuses_a_link_at_its_directory(tmp_path):
+    """``root=run_dir`` (the recipe's): a relinked ``preferences/`` is refused; the buffer's
+    directory alone (no root) may be a link, as a run directory may."""
+    run, outside = tmp_path / "run", tmp_path / "outside"
+    outside.mkdir()
+    PreferenceBuffer(run / "preferences", capacity=10, root=run).extend(make_pairs(0, 3))
+    plant(run / "preferences", "relinked", outside)
+    with pytest.raises(IntegrityError, match=re.escape(str(run / "preferences"))):
+        PreferenceBuffer(run / "preferences", root=run)
+    assert len(PreferenceBuffer(run / "preferences")) == 3

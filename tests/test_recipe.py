@@ -6,6 +6,7 @@ import csv
 import json
 import math
 import os
+import re
 import shutil
 import struct
 import subprocess
@@ -160,6 +161,7 @@ def tiny_cfg(**changes):
         ("collector.num_workers", 0, r"collector\.num_workers"),
         ("collector.backend", "spark", r"collector\.backend must be one of \['local', 'ray'\]"),
         ("reward.input", "state", r"reward\.augment=true augments frames"),
+        ("teacher.bogus", 1, r"teacher\.bogus is not a key of teacher=simulated"),
         (
             "collector.num_workers",
             3,
@@ -174,71 +176,223 @@ def test_bad_config_values_are_refused_naming_the_key(key, value, match):
         schema.validate_config(cfg)
 
 
-#: Keys by rule, as validate_config states them (the rule's words are in the error).
-INTEGER_KEYS = {
-    "collector.total_frames": 1,
-    "pebble.segment": 1,
-    "reward.members": 1,
-    "pebble.max_feedback": 0,
-    "optim.reset_updates": 0,
-    "eval.final_episodes": 1,
-}
-UNIT_KEYS = ["optim.lr", "reward.lr", "optim.tau", "optim.gamma"]
-FINITE_KEYS = {
-    "reward.lambda_inv": 0.0,
-    "optim.min_alpha": 0.0,
-    "optim.alpha_init": None,
-    "reward.stop_accuracy": None,
-    "teacher.equal_threshold": 0.0,
-}
-CHOICE_KEYS = ["pebble.selector", "reward.region", "reward.sampling", "reward.precision",
-               "policy.obs", "logger.backend", "teacher.preset", "env.domain",
-               "collector.backend"]  # fmt: skip
+def human_cfg(**changes):
+    """``tiny_cfg`` with ``teacher=human``."""
+    from omegaconf import OmegaConf
+
+    cfg = tiny_cfg()
+    cfg.teacher = OmegaConf.load(REPO / "recipes" / "config" / "teacher" / "human.yaml")
+    for key, value in changes.items():
+        OmegaConf.update(cfg, key, value)
+    return cfg
 
 
-def _not_a_number():
-    from hypothesis import strategies as st
+def schema_rules():
+    """Every key the schema holds -> (its type, its rule, a config of its teacher kind)."""
+    import importlib
 
-    return st.one_of(st.text(max_size=4), st.booleans(), st.lists(st.integers(), max_size=2))
-
-
-def _bad_value(key):
-    from hypothesis import strategies as st
-
-    if key in INTEGER_KEYS:
-        low = INTEGER_KEYS[key]
-        return st.one_of(st.integers(max_value=low - 1), st.floats(), _not_a_number())
-    if key in UNIT_KEYS:
-        outside = st.floats().filter(lambda v: not 0 < v <= 1)
-        return st.one_of(outside, st.integers(max_value=0), _not_a_number())
-    low = FINITE_KEYS[key]
-    below = st.floats(max_value=0.0 if low is None else -1e-9, allow_nan=False)
-    return st.one_of(st.sampled_from([math.nan, math.inf, -math.inf]), below, st.text(max_size=4))
+    sys.path.insert(0, str(REPO / "recipes"))  # recipe_module's (defined below; collection)
+    schema = importlib.import_module("schema")
+    keys = {k: (*v, tiny_cfg) for k, v in schema.schema_keys().items()}
+    for kind, make in (("simulated", tiny_cfg), ("human", human_cfg)):
+        for key, (hint, rule) in schema.schema_keys(schema.TEACHERS[kind], "teacher.").items():
+            keys[f"{key}@{kind}" if key == "teacher.kind" else key] = (hint, rule, make)
+    return keys
 
 
-@pytest.mark.parametrize("key", [*INTEGER_KEYS, *UNIT_KEYS, *FINITE_KEYS, *CHOICE_KEYS])
-def test_random_bad_values_are_refused_naming_the_key(key):
+def bad_values(hint, rule) -> list:
+    """Values ``rule`` refuses for a key of type ``hint``: past each bound, NaN and the
+    infinities, the wrong types, texts outside the choices or the lengths, bad items."""
+    schema = recipe_module("schema")
+    base, nullable = schema._unwrap(hint)
+    origin = getattr(base, "__origin__", None)
+    bad = [] if nullable else [None]
+    if base is bool:
+        return [*bad, 1, 0, "true", [True]]
+    if base in (int, float):
+        bad += ["1", [1], True, math.nan, math.inf, -math.inf]
+        step = 1 if base is int else max(1e-6, abs(rule.high) * 1e-9)
+        bad += [rule.low if rule.open_low else rule.low - step, rule.high + step]
+        return bad + ([1.5, float(rule.low + 1)] if base is int else [])
+    if base is str:
+        bad += [3, True, ["x"]]
+        if rule.choices is not None:
+            return [*bad, "bogus", "", rule.choices[0].upper() + "x"]
+        low, high = rule.length
+        return [*bad, "x" * (high + 1), *([""] if low >= 1 else [])]
+    if origin is list:
+        (item,) = base.__args__
+        good = rule.items.low + (1 if rule.items.open_low else 0)
+        low, high = rule.length
+        bad += ["x", [good] * (high + 1), [good, "x"], [good, rule.items.high * 2]]
+        bad += [[good, math.nan]] if item is float else [[good, 1.5]]
+        return bad + ([[]] if low >= 1 else [])
+    if origin is dict:
+        return [*bad, "x", [1], {"num_cpus": -1}, {"num_cpus": math.nan}, {"a": {"b": -2}}]
+    raise AssertionError(f"no bad values for {hint}")
+
+
+def test_every_schema_field_has_a_rule():
+    """One home per key: every field of the schema (and of each teacher's) carries its
+    bounds, choices or lengths, and says what null means where null is allowed."""
+    schema = recipe_module("schema")
+    assert schema.missing_rules() == []
+    for kind, teacher in schema.TEACHERS.items():
+        assert schema.missing_rules(teacher, "teacher.") == [], kind
+    # every key of the YAML is a field (Hydra checks pebble_aug.yaml; the teachers' here)
+    from omegaconf import OmegaConf
+
+    for kind, teacher in schema.TEACHERS.items():
+        yaml_keys = set(OmegaConf.load(REPO / "recipes" / "config" / "teacher" / f"{kind}.yaml"))
+        assert yaml_keys == {f.name for f in schema.fields(teacher)}, kind
+    assert set(schema.CHOICES["teacher.kind"]) == {"simulated", "human"}
+
+
+@pytest.fixture
+def roomy_machine(monkeypatch):
+    """Memory and disk left unchecked (their rule has its own test): tests of other rules
+    pass on any machine."""
+    schema = recipe_module("schema")
+    monkeypatch.setattr(schema, "available_memory", lambda: (None, None))
+    monkeypatch.setattr(schema, "free_disk", lambda path: (path, 10**15))
+
+
+@pytest.mark.parametrize("key", sorted(schema_rules()))
+def test_every_key_refuses_what_its_rule_refuses_naming_the_key(key, roomy_machine):
+    """Each key, each side of its rule (replaces the lists of keys by rule kept here)."""
+    schema = recipe_module("schema")
+    hint, rule, make = schema_rules()[key]
+    name = key.split("@")[0]
+    from omegaconf import OmegaConf
+
+    schema.validate_config(make())  # the tiny config itself passes
+    for value in bad_values(hint, rule):
+        cfg = make()
+        OmegaConf.update(cfg, name, value, merge=False)  # replaced, never merged into
+        with pytest.raises(ValueError, match=rf"^{re.escape(name)} must be "):
+            schema.validate_config(cfg)
+
+
+@pytest.mark.parametrize(
+    "key", ["collector.total_frames", "pebble.segment", "optim.lr", "reward.lambda_inv",
+            "reward.stop_accuracy", "teacher.equal_threshold", "reward.sigmas"],
+)  # fmt: skip
+def test_random_bad_values_are_refused_naming_the_key(key, roomy_machine):
     from hypothesis import given, settings
     from hypothesis import strategies as st
 
     schema = recipe_module("schema")
-    values = (
-        st.text(max_size=8).filter(lambda v: v not in _choices(key))
-        if key in CHOICE_KEYS
-        else _bad_value(key)
-    )
+    hint, rule, make = schema_rules()[key]
 
     @settings(max_examples=25, deadline=None)
-    @given(values)
-    def refused(value):
-        with pytest.raises(ValueError, match=key.replace(".", r"\.")):
-            schema.validate_config(tiny_cfg(**{key: value}))
+    @given(st.one_of(st.floats(), st.integers(), st.text(max_size=4), st.booleans()))
+    def checked(value):
+        base, _ = schema._unwrap(hint)
+        try:
+            schema.check_key(key, value, hint, rule)
+        except ValueError as err:
+            assert str(err).startswith(f"{key} must be ")
+            with pytest.raises(ValueError, match=rf"^{re.escape(key)} must be "):
+                schema.validate_config(make(**{key: value}))
+        else:  # accepted: of its type, finite, within its bounds
+            assert isinstance(value, int | float) and not isinstance(value, bool)
+            assert base is float or isinstance(value, int)
+            assert math.isfinite(value) and rule.low <= value <= rule.high
 
-    refused()
+    checked()
 
 
 def _choices(key):
     return recipe_module("schema").CHOICES[key]
+
+
+#: Overrides that had no bound (issue 38): they failed late after making the run dir
+#: (numpy's seed, the reward CNN, the device, the port, an allocation), hung (utd_ratio,
+#: episodes, the teacher's wait) or ran as something else (run_dir='' in the working
+#: directory, a stop accuracy never reached, resume='' a fresh start).
+UNBOUNDED = [
+    "run_dir=''", "resume=''", "seed=-1", "arm_name=''", "device=bogus", "device=cuda:7",
+    "threads=100000", "env.size=10", "env.size=1000000", "env.frame_stack=0",
+    "env.max_steps=1000000000", "replay_buffer.size=1000000000000",
+    "replay_buffer.size=100000000", "replay_buffer.batch_size=1000000000",
+    "collector.total_frames=100000000,collector.frames_per_batch=10000000",
+    "collector.frames_per_batch=400,collector.num_workers=400",
+    "collector.random_action_repeat=1000000000", "policy.hidden=[]",
+    "policy.hidden=[100000000]", "policy.feature_dim=0", "optim.utd_ratio=1e12",
+    "optim.utd_ratio=nan", "optim.utd_ratio=0", "optim.alpha_init=1e300",
+    "pebble.large_batch=1000000", "pebble.knn_k=100000", "pebble.max_feedback=10000000",
+    "reward.members=1000000", "reward.stop_accuracy=2.0", "reward.batch_pairs=100000000",
+    "reward.heldout_pairs=1000000000", "reward.sigmas=[1e9]", "reward.lambda_inv=1e300",
+    "eval.final_episodes=1000000000", "eval.episodes=1000000000", "logger.query_videos=-1",
+    "logger.exp_name=''", "logger.exp_name=../elsewhere", "logger.project=''",
+    "teacher=human,teacher.port=70000", "teacher=human,teacher.timeout_s=inf",
+    "teacher=human,teacher.answers_per_query=0", "teacher=human,teacher.host=''",
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("override", UNBOUNDED)
+def test_unbounded_overrides_are_refused_before_the_run_dir_exists(tmp_path, override, monkeypatch):
+    """The recipe's own ``train`` (in this process: ``train_in_process``), each override
+    refused naming its key before anything is built or written."""
+    *before, override = override.split(",")
+    key = override.split("=")[0]
+    run_dir = tmp_path / "run"
+    run_dir_override = [] if key == "run_dir" else [f"run_dir={run_dir}"]
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)  # run_dir='' would write here
+    with pytest.raises(ValueError, match=rf"{re.escape(key)}(=\S+)? (must|needs|fills)"):
+        train_in_process(*before, *run_dir_override, override)
+    assert not run_dir.exists() and list(cwd.iterdir()) == []
+
+
+def test_sizes_beyond_this_machine_s_memory_or_disk_are_refused_naming_the_key(monkeypatch):
+    """Each buffer's bytes against the memory (all at once: RAM + swap; what the run fills:
+    what is available now) and the labels' against the disk; measured before: sizes of
+    10**6 to 10**12 failed at allocation, after the run directory was made."""
+    schema = recipe_module("schema")
+    # pebble_aug.yaml's defaults fill ~4.9 GB: 0.65 of frames in the replay buffer, 2.1 of
+    # candidate pairs (100 queries x large_batch 10), 2.2 of a training batch as float32
+    gb = 10**9
+    monkeypatch.setattr(schema, "available_memory", lambda: (6 * gb, 12 * gb))
+    monkeypatch.setattr(schema, "free_disk", lambda path: (path, 10**15))
+    schema.validate_config(tiny_cfg())  # the defaults fit
+    cases = [
+        ({"replay_buffer.size": 10**6}, r"replay_buffer\.size=1000000 needs 21\.7 GB .* at once"),
+        ({"env.size": 512}, r"replay_buffer\.size=100000 needs 78\.7 GB .*env\.size=512"),
+        ({"collector.total_frames": 10**5, "collector.frames_per_batch": 10**5},
+         r"collector\.frames_per_batch=100000 fills 4\.3 GB"),
+        ({"collector.total_frames": 10**6, "replay_buffer.size": 200000},
+         r"replay_buffer\.size=200000 fills 4\.3 GB"),
+        ({"pebble.large_batch": 30}, r"pebble\.large_batch=30 fills 6\.4 GB"),
+        ({"reward.batch_pairs": 1000}, r"reward\.batch_pairs=1000 needs 16\.9 GB"),
+    ]  # fmt: skip
+    for changes, match in cases:
+        with pytest.raises(ValueError, match=match):
+            schema.validate_config(tiny_cfg(**changes))
+    monkeypatch.setattr(schema, "free_disk", lambda path: (path, 10**6))
+    with pytest.raises(ValueError, match=r"pebble\.max_feedback=1000: the 400 labelled pairs"):
+        schema.validate_config(tiny_cfg())
+    schema.validate_config(tiny_cfg(**{"reward.learned": False}))  # asks for no label
+
+
+@pytest.mark.parametrize(
+    "preset, overrides",
+    [("pebble_aug", []), ("pebble_aug", ["teacher=human"]), ("demo", []),
+     ("demo", ["teacher=human"]), ("demo_study", ["arm=pebble"]), ("mountaincar", []),
+     ("quadruped_walk", []), ("sweep_into", [])],
+)  # fmt: skip
+def test_every_preset_follows_the_rules(preset, overrides, monkeypatch):
+    """The shipped configs pass every rule (the sizes checked against a machine big enough
+    for the GPU-scale ones)."""
+    from hydra import compose, initialize_config_dir
+
+    schema = recipe_module("schema")
+    monkeypatch.setattr(schema, "available_memory", lambda: (None, None))
+    monkeypatch.setattr(schema, "free_disk", lambda path: (path, 10**15))
+    with initialize_config_dir(str(REPO / "recipes" / "config"), version_base="1.3"):
+        cfg = compose(config_name=preset, overrides=overrides)
+    schema.validate_config(cfg)
 
 
 @pytest.mark.parametrize(
@@ -251,7 +405,7 @@ def test_bad_overrides_are_refused_before_the_run_dir_exists(tmp_path, override)
     """Measured before: these made the run dir (and preferences/meta.json) or ran with NaNs.
     Types and unknown keys fail as Hydra composes (the schema), the rest in validate_config."""
     run_dir = tmp_path / "run"
-    result = subprocess.run(
+    result = subprocess.run(  # Hydra's own files where they go (run_dir/hydra): removed
         [sys.executable, str(REPO / "recipes" / "pebble_aug.py"), f"run_dir={run_dir}", override],
         capture_output=True, text=True, cwd=tmp_path, timeout=300,
     )  # fmt: skip
@@ -280,6 +434,32 @@ def test_a_resume_after_labels_outlived_their_checkpoint_asks_for_none_again(tmp
     assert torch.equal(after.entry(("segments", "observation")), observations)
     summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
     assert summary["asked"] == summary["labels"] == 16 and summary["frames"] == 400
+
+
+def test_a_kill_after_the_final_checkpoint_is_finished_by_a_resume(tmp_path):
+    """Killed after the run's last checkpoint, before the reward model and the summary were
+    written. Measured before: resume= said "nothing to do", and neither was ever written."""
+    run_dir = run_recipe(tmp_path, "collector.total_frames=300", "checkpoint.interval=100")
+    summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
+    evaluations = (run_dir / "evaluations.csv").read_text()
+    # the kill: the final checkpoint was written, nothing after it
+    shutil.rmtree(run_dir / "reward_model")
+    (run_dir / "summary.yaml").unlink()
+    run_recipe(tmp_path, f"resume={run_dir}", "collector.total_frames=300")
+    again = yaml.safe_load((run_dir / "summary.yaml").read_text())
+    assert (run_dir / "reward_model" / "config.json").exists()
+    for key in ("frames", "final_eval_return", "asked", "labels", "equal_labels"):
+        assert again[key] == summary[key], key
+    assert (run_dir / "evaluations.csv").read_text() == evaluations  # evaluated once
+    # killed before the final evaluation: its checkpoint is the last batch's
+    shutil.rmtree(run_dir / "checkpoint")
+    (run_dir / "checkpoint.old").rename(run_dir / "checkpoint")
+    shutil.rmtree(run_dir / "reward_model")
+    (run_dir / "summary.yaml").unlink()
+    run_recipe(tmp_path, f"resume={run_dir}", "collector.total_frames=300")
+    again = yaml.safe_load((run_dir / "summary.yaml").read_text())
+    assert again["final_eval_return"] is not None and again["frames"] == 300
+    assert (run_dir / "reward_model" / "config.json").exists()
 
 
 def test_resume_of_a_directory_without_a_run_writes_nothing(tmp_path):
@@ -877,8 +1057,11 @@ def test_the_slurm_launcher_config_composes():
 MEASURED = """
 import runpy, sys
 import torchrl_pref.feedback.reward_trainer as trainer
-# what the measurement of this test's machine says: bf16 {bf16}x float32's time
-trainer.time_precisions = lambda step, device, repeats=3: {{"float32": 1.0, "bfloat16": {bf16}}}
+import torchrl_pref.modules.reward as reward
+# what either measurement (the trainer's step, the net's) of this test's machine says
+seconds = {{"float32": 1.0, "bfloat16": {bf16}}}
+trainer.time_precisions = lambda step, device, repeats=3: seconds
+reward.measure_precisions = lambda *args, **kwargs: seconds
 sys.argv = [{script!r}, *{argv!r}]
 runpy.run_path({script!r}, run_name="__main__")
 """
@@ -914,6 +1097,11 @@ def test_a_resume_runs_the_precision_its_run_chose(tmp_path):
     assert summary["frames"] == 600 and summary["reward_precision"] == "bfloat16"
     saved = json.loads((run_dir / "reward_model" / "config.json").read_text())
     assert saved["resolved_precision"] == "bfloat16"
+    # a resume that names another precision is refused by its key
+    longer = [*TINY, "collector.total_frames=700", f"resume={run_dir}"]
+    other = run_measured(tmp_path, 3.0, *longer, "reward.precision=float32",
+                         f"hydra.run.dir={tmp_path / 'h4'}")  # fmt: skip
+    assert other.returncode != 0 and "reward.precision=float32" in other.stderr
     # a fresh run on the same machine would have chosen the other: the test can tell
     fresh = run_measured(tmp_path, 3.0, *TINY, f"run_dir={tmp_path / 'fresh'}",
                          f"hydra.run.dir={tmp_path / 'h3'}")  # fmt: skip
@@ -922,3 +1110,151 @@ def test_a_resume_runs_the_precision_its_run_chose(tmp_path):
         yaml.safe_load((tmp_path / "fresh" / "summary.yaml").read_text())["reward_precision"]
         == "float32"
     )
+
+
+def train_in_process(*overrides: str) -> None:
+    """The recipe's ``main`` in this process (its config validated, then ``train``), on
+    ``TINY`` and ``overrides``: for what it refuses before it builds an env or writes a byte."""
+    from contextlib import ExitStack
+
+    from hydra import compose, initialize_config_dir
+
+    recipe = recipe_module("pebble_aug")
+    with initialize_config_dir(str(REPO / "recipes" / "config"), version_base="1.3"):
+        cfg = compose(config_name="pebble_aug", overrides=[*TINY, *overrides])
+    recipe_module("schema").validate_config(cfg)
+    with ExitStack() as closing:
+        recipe.train(cfg, closing)
+
+
+def tree(root: Path) -> dict[str, bytes]:
+    """Every name under ``root`` and its bytes (a link: its target)."""
+    return {
+        str(p.relative_to(root)): os.readlink(p).encode() if p.is_symlink()
+        else p.read_bytes() if p.is_file() else b"/"
+        for p in sorted(root.rglob("*"))
+    }  # fmt: skip
+
+
+def a_run_holding(run_dir: Path, held: str) -> None:
+    """``run_dir`` holding one thing a run leaves (labels: a buffer of the TINY budget)."""
+    from tests._synthetic import make_pairs
+
+    run_dir.mkdir(parents=True)
+    if held == "preferences":
+        PreferenceBuffer(run_dir / "preferences", capacity=16).extend(make_pairs(0, 8))
+    elif held == "checkpoint":
+        (run_dir / "checkpoint").mkdir()
+        (run_dir / "checkpoint" / "state.pt").write_bytes(b"the run's")
+    else:
+        (run_dir / held).write_text("frames: 300\nfinal_eval_return: null\n")
+
+
+@pytest.mark.parametrize("held", ["checkpoint", "preferences", "summary.yaml"])
+def test_a_fresh_start_into_a_run_is_refused_naming_it(tmp_path, held):
+    """No ``resume=``, a ``run_dir`` that holds a run: refused before anything is written.
+    Measured before: the fresh run reopened the run's preference buffer (its labels evicted
+    by the new ones, a budget of another size refused only then) and replaced its
+    checkpoints and summary, without a word."""
+    import re
+
+    run_dir = tmp_path / "run"
+    a_run_holding(run_dir, held)
+    before = tree(run_dir)
+    match = rf"{re.escape(str(run_dir))} holds a run \({re.escape(held)}\).*resume=.*overwrite=true"
+    with pytest.raises(FileExistsError, match=match):
+        train_in_process(f"run_dir={run_dir}")
+    assert tree(run_dir) == before
+
+
+def test_skip_finished_still_skips_a_finished_run_and_refuses_an_unfinished_one(tmp_path, capsys):
+    """A sweep's ``skip_finished=true``: a finished run is skipped (as before), an
+    unfinished one is no longer started over silently. Measured before: the unfinished
+    run's directory was overwritten by a fresh run."""
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "summary.yaml").write_text("frames: 400\nfinal_eval_return: 1.5\n")
+    before = tree(run_dir)
+    train_in_process(f"run_dir={run_dir}", "skip_finished=true")
+    assert "already finished 400 frames: skipped" in capsys.readouterr().out
+    assert tree(run_dir) == before
+    (run_dir / "summary.yaml").write_text("frames: 300\nfinal_eval_return: null\n")
+    before = tree(run_dir)
+    with pytest.raises(FileExistsError, match=r"holds a run \(summary\.yaml\)"):
+        train_in_process(f"run_dir={run_dir}", "skip_finished=true")
+    assert tree(run_dir) == before
+
+
+def test_overwrite_removes_the_run_the_recipe_wrote_and_nothing_else(tmp_path, monkeypatch):
+    """``overwrite=true``: the run's files go before the new run builds anything; a file
+    of the user's in the directory stays."""
+    recipe = recipe_module("pebble_aug")
+    run_dir = tmp_path / "run"
+    a_run_holding(run_dir, "preferences")
+    for name in ("checkpoint", "stores/replay_buffer", "logs/pebble_aug/scalars"):
+        (run_dir / name).mkdir(parents=True)
+    for name in ("summary.yaml", "evaluations.csv", "config.yaml", "notes.txt"):
+        (run_dir / name).write_text("x")
+
+    class Built(Exception):
+        pass
+
+    def built(cfg):
+        raise Built(sorted(p.name for p in run_dir.iterdir()))
+
+    monkeypatch.setattr(recipe, "make_training_environment", built)
+    with pytest.raises(Built) as seen:
+        train_in_process(f"run_dir={run_dir}", "overwrite=true")
+    assert seen.value.args[0] == ["notes.txt"]
+
+
+def test_an_evaluation_is_never_appended_through_a_link(tmp_path):
+    """Measured before: ``evaluations.csv`` linked to a file outside got the rows."""
+    from torchrl_pref.data.integrity import IntegrityError
+
+    report = recipe_module("report")
+    run_dir, outside = tmp_path / "run", tmp_path / "outside"
+    run_dir.mkdir()
+    outside.mkdir()
+    (outside / "evaluations.csv").write_text("someone else's\n")
+    (run_dir / "evaluations.csv").symlink_to(outside / "evaluations.csv")
+    with pytest.raises(IntegrityError, match=r"evaluations\.csv is a symbolic link"):
+        report.record_evaluation(run_dir, 100, "periodic", {"eval/return": 1.0})
+    assert (outside / "evaluations.csv").read_text() == "someone else's\n"
+
+
+def test_a_diverged_model_rewards_no_new_step():
+    """The learned reward of the steps collected after a round: a NaN one (a diverged
+    model) is refused before it reaches the SAC buffer. Measured before: written as is."""
+    from tensordict import TensorDict
+
+    from torchrl_pref import RewardEnsemble
+
+    recipe = recipe_module("pebble_aug")
+    torch.manual_seed(0)
+    ensemble = RewardEnsemble((1, 16, 16), action_dim=1, num_members=2, encoder="drq",
+                              feature_dim=8, precision="float32")  # fmt: skip
+    data = TensorDict(
+        pixels=torch.randint(0, 255, (5, 1, 16, 16), dtype=torch.uint8),
+        action=torch.rand(5, 1),
+        batch_size=[5],
+    )
+    rewards = recipe.new_step_rewards(ensemble, data, ("pixels",), (0.5, 2.0))
+    assert rewards.shape == (5,) and torch.isfinite(rewards).all()
+    with torch.no_grad():
+        next(ensemble.parameters()).fill_(float("nan"))
+    with pytest.raises(ValueError, match=r"5 of 5 learned rewards of new steps are not finite"):
+        recipe.new_step_rewards(ensemble, data, ("pixels",), (0.5, 2.0))
+
+
+def test_hydra_s_files_go_into_the_run_not_the_working_directory(tmp_path):
+    """Measured before: every run wrote Hydra's ``outputs/<date>/<time>/`` into the cwd."""
+    cwd = tmp_path / "cwd"
+    run_dir = cwd / "run"
+    cwd.mkdir()
+    cmd = [sys.executable, str(REPO / "recipes" / "pebble_aug.py"), *TINY, f"run_dir={run_dir}"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=cwd)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert sorted(p.name for p in cwd.iterdir()) == ["run"]
+    assert (run_dir / "hydra" / ".hydra" / "config.yaml").exists()
+    assert (run_dir / "hydra" / "pebble_aug.log").exists()

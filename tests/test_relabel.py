@@ -117,3 +117,16 @@ def test_torchrl_storage_set_on_written_slots_keeps_len():
     rb.extend(TensorDict({("next", "reward"): torch.zeros(30, 1)}, [30]))
     rb.storage.set(torch.arange(30), TensorDict({("next", "reward"): torch.ones(30, 1)}, [30]))
     assert len(rb) == 30
+
+
+@pytest.mark.parametrize("normalise", [False, True])
+def test_a_diverged_model_relabels_nothing_and_says_how_many(wrapped, normalise):
+    """Measured before: a NaN weight relabelled every slot of the SAC buffer NaN (and with
+    normalise returned NaN stats for the new steps), without an error."""
+    rb, store, ensemble, _ = wrapped
+    before = rb[:]["next", "reward"].clone()
+    with torch.no_grad():
+        next(ensemble.parameters()).fill_(float("nan"))
+    with pytest.raises(ValueError, match=r"100 of 100 relabelled rewards are not finite"):
+        relabel(rb, store, ensemble, normalise=normalise)
+    assert torch.equal(rb[:]["next", "reward"], before)  # nothing written

@@ -201,3 +201,51 @@ def test_pairs_without_pixels_are_refused(tmp_path):
     with pytest.raises(KeyError, match="pixels"):
         teacher.label(TensorDict({("segments", "true_reward"): torch.zeros(1, 2, 3)}, [1]))
     teacher.close()
+
+
+def resumed_store_pairs(n=3, steps=4):
+    """Pairs as a resumed run's trajectory store gives them: its checkpoint restores the
+    entries in sorted key order, so the nested ``("next", "done")`` comes first."""
+    pairs = make_pairs(n, steps)
+    segments = pairs["segments"]
+    nested = TensorDict(
+        {("next", "done"): torch.zeros(n, 2, steps, 1, dtype=torch.bool)}, [n, 2, steps]
+    )
+    for key in ("pixels", "step_id", "true_reward"):
+        nested[key] = segments[key]
+    assert next(iter(nested.keys())) == "next"
+    return TensorDict(segments=nested, batch_size=[n])
+
+
+def test_a_round_published_by_a_resumed_run_reads_back_and_is_shown(teacher):
+    """Measured before: the round's file read back as AttributeError ('dict' object has no
+    attribute 'shape'), raised as an IntegrityError: the page answered 500 for its clips
+    and the next recover() raised."""
+    pairs = resumed_store_pairs()
+    teacher.publish(pairs)
+    with page_client(teacher.url) as client:
+        query = client.get("/api/next", params={"annotator": "ada"}).json()["query"]
+        assert client.get(query["clip"]).status_code == 200
+    from torchrl_pref.labelling.clips import QueryArchive
+
+    again = QueryArchive(teacher.archive.root).load_round(0)  # from the file, not a cache
+    assert again["segments"].batch_size == (3, 2, 4)
+    for key in pairs.keys(True, True):
+        assert torch.equal(again[key], pairs[key]), key
+    teacher.db.answer(query["id"], "ada", "right")
+    assert teacher.recover()["label"].tolist() == [1.0]
+
+
+@pytest.mark.parametrize("resumed", [False, True])
+def test_rounds_saved_in_the_older_format_still_read_back(tmp_path, resumed):
+    """Format 1 (``to_dict()``), written by earlier versions, a resumed run's included."""
+    from torchrl_pref.labelling.clips import QueryArchive
+
+    pairs = (resumed_store_pairs if resumed else make_pairs)()
+    archive = QueryArchive(tmp_path / "queries")
+    torch.save(pairs.select("segments").to_dict(), archive.root / "round_00000.pt")
+    with pytest.warns(UserWarning, match="no digest"):  # an older version's: trusted once
+        again = archive.load_round(0)
+    assert again["segments"].batch_size == (3, 2, 4)
+    for key in pairs.keys(True, True):
+        assert torch.equal(again[key], pairs[key]), key

@@ -127,3 +127,18 @@ def test_with_moviepy_wandb_gets_the_frames_through_torchrl(tmp_path, fake_wandb
     path = log_rollout_video(logger, pixels, "eval/video", 1200, tmp_path / "eval.mp4")
     assert logger.rows == [] and logger.videos == [("eval/video", (1, 6, 1, 8, 8), 1200)]
     assert path.stat().st_size > 0  # the mp4 is written either way
+
+
+def test_ffmpeg_never_writes_through_a_link_at_the_temporary_name(tmp_path):
+    """ffmpeg opens the temporary file by name: a link planted there is refused instead.
+    Measured before: the clip was encoded into the link's target, outside the directory."""
+    pytest.importorskip("imageio_ffmpeg")
+    from torchrl_pref.data.integrity import IntegrityError
+
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (tmp_path / "queries").mkdir()
+    (tmp_path / "queries" / ".clip.mp4.tmp.mp4").symlink_to(outside / "clip.mp4")
+    with pytest.raises(IntegrityError, match=r"\.clip\.mp4\.tmp\.mp4 is a symbolic link"):
+        write_mp4(np.zeros((2, 8, 8, 3), np.uint8), tmp_path / "queries" / "clip.mp4")
+    assert list(outside.iterdir()) == []

@@ -11,6 +11,8 @@ device: cpu
 run_dir: runs/${logger.exp_name}/seed${seed}
 resume: null                 # a run directory to continue from its last checkpoint
 skip_finished: false         # true: a run_dir whose summary says it finished is not redone
+overwrite: false             # true: a fresh start into a run_dir holding a run deletes that run first
+                             # (false: refused by name, its labels kept; continue it with resume=)
 threads: null                # torch threads (null: torch's default); 1 per job when jobs run in parallel
 
 checkpoint:
@@ -105,3 +107,7 @@ logger:
   project: torchrl_pref
   exp_name: pebble_aug
   query_videos: 2            # clips of each round's first queries, under run_dir/queries
+
+hydra:
+  run:
+    dir: ${run_home:${resume},${run_dir}}/hydra  # Hydra's log and composed config, inside the run (no ./outputs)

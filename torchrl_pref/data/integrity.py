@@ -7,11 +7,15 @@ read back, so a truncated or overwritten file is named instead of resumed from.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import hashlib
 import json
 import os
 import zlib
+from collections.abc import Callable
 from pathlib import Path
+from typing import IO
 
 import torch
 from tensordict import TensorDictBase
@@ -21,13 +25,22 @@ from torchrl_pref.data.formats import check_format, stamp
 
 MANIFEST = "manifest.json"
 
+_NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
+_CLOEXEC = getattr(os, "O_CLOEXEC", 0)
+
 __all__ = [
     "MANIFEST",
     "IntegrityError",
+    "exclusive_temp",
     "file_digest",
+    "open_no_link",
     "pair_checksums",
     "read_json",
+    "refuse_links_under",
     "refuse_symlinks",
+    "safe_append_text",
+    "safe_write_bytes",
+    "safe_write_text",
     "tensor_bytes",
     "verify_file",
     "verify_manifest",
@@ -148,10 +161,185 @@ def refuse_symlinks(path: str | os.PathLike, root: str | os.PathLike) -> Path:
     for part in parts:
         current = current / part
         if current.is_symlink():
+            raise IntegrityError(_link_refused(current, root))
+    return path
+
+
+def _link_refused(link: Path, root: Path) -> str:
+    try:
+        target = os.readlink(link)
+    except OSError:  # gone meanwhile
+        target = "?"
+    return (
+        f"{link} is a symbolic link (to {target}): refused, since writing or pruning "
+        f"through it would touch files outside {root}."
+    )
+
+
+def refuse_links_under(
+    path: str | os.PathLike,
+    root: str | os.PathLike,
+    allowed: Callable[[Path], bool] | None = None,
+) -> Path:
+    """``path`` if no directory between it and ``root``, nor ``path``, nor anything under it
+    is a symbolic link (``root`` itself may be one): what a writer checks before it writes
+    into a directory tree it did not just create.
+
+    Links are never followed while looking (one to a directory is named, not entered);
+    ``allowed(link)`` may accept a link another program made and replaces itself (wandb's
+    ``latest-run``).
+
+    Raises:
+        IntegrityError: naming the first link found and where it points.
+        ValueError: when ``path`` is not inside ``root``.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from pathlib import Path
+        >>> run = Path(tempfile.mkdtemp())
+        >>> (run / "preferences" / "data").mkdir(parents=True)
+        >>> refuse_links_under(run / "preferences", run) == run / "preferences"
+        True
+        >>> os.symlink(tempfile.mkdtemp(), run / "preferences" / "data" / "segments")
+        >>> refuse_links_under(run / "preferences", run)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_pref.data.errors.IntegrityError: .../data/segments is a symbolic link ...
+    """
+    path, root = refuse_symlinks(path, root), Path(root)
+    if path.is_dir():
+        for parent, dirs, files in os.walk(path):  # links to directories listed, not entered
+            for name in sorted(dirs + files):
+                child = Path(parent) / name
+                if child.is_symlink() and not (allowed is not None and allowed(child)):
+                    raise IntegrityError(_link_refused(child, root))
+    return path
+
+
+def open_no_link(path: str | os.PathLike, flags: int, mode: int = 0o666) -> int:
+    """``os.open(path, flags | O_NOFOLLOW)``: a link at ``path`` (dangling ones included,
+    which ``O_CREAT`` would otherwise create outside) is refused naming it.
+
+    Raises:
+        IntegrityError: ``path`` is a symbolic link.
+    """
+    try:
+        return os.open(path, flags | _NOFOLLOW | _CLOEXEC, mode)
+    except OSError as err:
+        if err.errno == errno.ELOOP or Path(path).is_symlink():
             raise IntegrityError(
-                f"{current} is a symbolic link (to {os.readlink(current)}): refused, since "
-                f"writing or pruning through it would touch files outside {root}."
-            )
+                f"{path} is a symbolic link (to {os.readlink(path)}): refused, a file of "
+                "its own is written here."
+            ) from err
+        raise
+
+
+def exclusive_temp(path: str | os.PathLike, mode: str = "wb", **kwargs) -> IO:
+    """``path`` opened for writing, created by this call: an existing name is never followed.
+
+    For a temporary file that is moved into place once written. A symbolic link at
+    ``path`` is refused by name; a regular file there (left by a writer killed before its
+    rename) is removed first; the file is then created with ``O_CREAT | O_EXCL``, which
+    never follows a link (one planted meanwhile fails the call). ``kwargs`` go to
+    ``os.fdopen`` (e.g. ``newline=""``).
+
+    Raises:
+        IntegrityError: naming ``path`` when it is a link, a directory, or appeared meanwhile.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from pathlib import Path
+        >>> tmp = Path(tempfile.mkdtemp()) / "meta.json.tmp"
+        >>> with exclusive_temp(tmp, "w") as f:
+        ...     _ = f.write("{}")
+        >>> os.symlink(tempfile.mkdtemp(), tmp.with_name("config.json.tmp"))
+        >>> exclusive_temp(tmp.with_name("config.json.tmp"))  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_pref.data.errors.IntegrityError: .../config.json.tmp is a symbolic link ...
+    """
+    path = Path(path)
+    if path.is_symlink():
+        raise IntegrityError(
+            f"{path} is a symbolic link (to {os.readlink(path)}): refused, a temporary file "
+            "is created here, never written through an existing name."
+        )
+    if path.is_dir():
+        raise IntegrityError(f"{path} is a directory: refused, a temporary file is created here.")
+    with contextlib.suppress(FileNotFoundError):
+        path.unlink()  # a killed writer's leftover
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW | _CLOEXEC
+    try:
+        fd = os.open(path, flags, 0o666)
+    except FileExistsError as err:
+        raise IntegrityError(
+            f"{path} appeared while it was being created (another writer, or a link planted "
+            "meanwhile): refused."
+        ) from err
+    return os.fdopen(fd, mode, **kwargs)
+
+
+def safe_write_bytes(
+    path: str | os.PathLike, data: bytes, root: str | os.PathLike, sync: bool = False
+) -> Path:
+    """Write ``data`` to ``path`` inside ``root`` atomically, through no link.
+
+    A link between ``root`` and ``path``, or at ``path``, is refused by name before
+    anything is written; the bytes go to ``<name>.tmp`` beside it (:func:`exclusive_temp`),
+    which then replaces ``path`` (a reader sees the old file or the new one). ``sync``
+    also fsyncs the file and its directory. Missing directories are created.
+
+    Raises:
+        IntegrityError: naming the link.
+        ValueError: when ``path`` is not inside ``root``.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from pathlib import Path
+        >>> run = Path(tempfile.mkdtemp())
+        >>> safe_write_text(run / "summary.yaml", "frames: 400\\n", run).read_text()
+        'frames: 400\\n'
+        >>> os.symlink(tempfile.mkdtemp() + "/elsewhere.yaml", run / "config.yaml")
+        >>> safe_write_text(run / "config.yaml", "seed: 0\\n", run)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_pref.data.errors.IntegrityError: .../config.yaml is a symbolic link ...
+    """
+    path = refuse_symlinks(path, root)
+    tmp = path.with_name(path.name + ".tmp")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with exclusive_temp(tmp) as f:
+        f.write(data)
+        f.flush()
+        if sync:
+            os.fsync(f.fileno())
+    os.replace(tmp, path)  # replaces a name, never writes through one
+    if sync:
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    return path
+
+
+def safe_write_text(
+    path: str | os.PathLike, text: str, root: str | os.PathLike, sync: bool = False
+) -> Path:
+    """:func:`safe_write_bytes` of ``text`` in UTF-8."""
+    return safe_write_bytes(path, text.encode("utf-8"), root, sync)
+
+
+def safe_append_text(path: str | os.PathLike, text: str, root: str | os.PathLike) -> Path:
+    """Append ``text`` to ``path`` inside ``root`` (created if missing), through no link.
+
+    Raises:
+        IntegrityError: naming a link between ``root`` and ``path``, or at ``path``.
+    """
+    path = refuse_symlinks(path, root)
+    fd = open_no_link(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT)
+    with os.fdopen(fd, "a", encoding="utf-8") as f:
+        f.write(text)
     return path
 
 

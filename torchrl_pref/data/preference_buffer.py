@@ -22,9 +22,13 @@ from torchrl.data import TensorStorage
 from torchrl_pref.data.formats import check_format, stamp
 from torchrl_pref.data.integrity import (
     IntegrityError,
+    exclusive_temp,
     file_digest,
+    open_no_link,
     pair_checksums,
     read_json,
+    refuse_links_under,
+    refuse_symlinks,
     verify_file,
 )
 
@@ -93,9 +97,14 @@ class PreferenceBuffer:
         spare: slots beyond ``capacity``: appends of up to ``spare`` pairs are
             atomic even when the buffer is full. Defaults to ``min(capacity,
             1024)``; read back when reopening.
+        root: the directory the buffer must stay inside (a run's): a symbolic link at
+            ``directory`` or between it and ``root`` is refused. Defaults to ``directory``,
+            which may itself be a link (a buffer on another disk); no link inside it is
+            ever followed (files planted as links are refused by name before anything is
+            written, temporary files are created exclusively).
 
     Raises:
-        IntegrityError: when a file of the buffer is not what was committed.
+        IntegrityError: when a file of the buffer is not what was committed, or is a link.
 
     Examples:
         >>> import tempfile, torch
@@ -121,8 +130,11 @@ class PreferenceBuffer:
         verify: bool = True,
         lock_timeout: float = 60.0,
         spare: int | None = None,
+        root: str | os.PathLike | None = None,
     ):
         self.directory = Path(directory)
+        self.root = self.directory if root is None else Path(root)
+        refuse_symlinks(self.directory, self.root)
         self.sync = sync
         self.lock_timeout = lock_timeout
         self._storage: TensorStorage | None = None
@@ -140,6 +152,7 @@ class PreferenceBuffer:
                 raise ValueError(f"spare must be an integer >= 1, got {spare!r}.")
             self.directory.mkdir(parents=True, exist_ok=True)
         with self._locked(exclusive=True):
+            refuse_links_under(self.directory, self.root)  # before anything is read or written
             if (self.directory / _META).exists():  # possibly created meanwhile by another writer
                 self._refresh()
                 if capacity is not None and capacity != self.capacity:
@@ -161,10 +174,10 @@ class PreferenceBuffer:
     @contextlib.contextmanager
     def _locked(self, exclusive: bool) -> Iterator[None]:
         path = self.directory / _LOCK
-        try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:  # a link (a dangling one would be created outside) is refused by name
+            fd = open_no_link(path, os.O_RDWR | os.O_CREAT, 0o644)
         except PermissionError:  # a read-only copy: readers still lock it
-            fd = os.open(path, os.O_RDONLY)
+            fd = open_no_link(path, os.O_RDONLY)
         try:
             mode = fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH
             deadline = time.monotonic() + self.lock_timeout
@@ -252,6 +265,9 @@ class PreferenceBuffer:
             )
 
     def _load_data(self) -> TensorDictBase:
+        # files another writer allocated since this one checked: none may be a link
+        refuse_links_under(self.directory / _DATA, self.root)
+        refuse_symlinks(self.directory / _CHECKSUMS, self.root)
         self._check_sizes()
         directory = self.directory / _DATA
         try:
@@ -282,7 +298,7 @@ class PreferenceBuffer:
             meta["data"], meta["files"] = self._data_id, self._files
             meta["digests"] = self._digests
         tmp = self.directory / (_META + ".tmp")
-        with open(tmp, "w") as f:
+        with exclusive_temp(tmp, "w") as f:
             json.dump(meta, f)
             f.flush()
             if self.sync:
@@ -292,14 +308,20 @@ class PreferenceBuffer:
             _fsync(self.directory)
 
     def _allocate(self, pair: TensorDictBase) -> None:
-        # Leftovers of a first append that crashed before its commit.
-        shutil.rmtree(self.directory / _DATA, ignore_errors=True)
+        # Leftovers of a first append that crashed before its commit (never through a link:
+        # rmtree would refuse it silently, and the files would then be written through it).
+        shutil.rmtree(refuse_symlinks(self.directory / _DATA, self.root), ignore_errors=True)
         template = pair[0].expand(self.num_slots).clone()
         data = template.memmap_like(prefix=self.directory / _DATA)
-        np.zeros(self.num_slots, dtype="<u4").tofile(self.directory / _CHECKSUMS)
+        self._zero_checksums()
         self._storage = TensorStorage(data, max_size=self.num_slots)
         self._data_id = uuid.uuid4().hex
         self._record_files()
+
+    def _zero_checksums(self) -> None:
+        fd = open_no_link(self.directory / _CHECKSUMS, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+        with os.fdopen(fd, "wb") as f:
+            np.zeros(self.num_slots, dtype="<u4").tofile(f)
 
     def _record_files(self) -> None:
         self._files = {
@@ -318,7 +340,7 @@ class PreferenceBuffer:
         _fsync(self.directory / _CHECKSUMS)
 
     def _write_checksums(self, slots: torch.Tensor, sums: list[int]) -> None:
-        fd = os.open(self.directory / _CHECKSUMS, os.O_WRONLY)
+        fd = open_no_link(self.directory / _CHECKSUMS, os.O_WRONLY)
         try:
             for slot, crc in zip(slots.tolist(), sums, strict=True):
                 os.pwrite(fd, int(crc).to_bytes(4, "little"), 4 * slot)
@@ -332,7 +354,7 @@ class PreferenceBuffer:
             "recording them for its current pairs.",
             stacklevel=3,
         )
-        np.zeros(self.num_slots, dtype="<u4").tofile(self.directory / _CHECKSUMS)
+        self._zero_checksums()
         slots = self._slots(torch.arange(self._end - self._start))
         self._write_checksums(slots, pair_checksums(self._storage.get(slots)))
         self._record_files()

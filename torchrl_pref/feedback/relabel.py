@@ -13,6 +13,29 @@ from torchrl_pref.modules.inference import ensemble_rewards
 from torchrl_pref.modules.reward import RewardEnsemble
 
 
+def check_finite_rewards(rewards: torch.Tensor, what: str = "rewards") -> torch.Tensor:
+    """``rewards`` if every one is finite; else a ``ValueError`` counting the others.
+
+    A diverged reward model (a NaN weight) rewards every step NaN: written into SAC's
+    buffer, it would turn every critic target and the policy NaN with no error. Call it
+    before anything is written.
+
+    Examples:
+        >>> rewards = torch.tensor([0.5, float("nan"), float("inf")])
+        >>> check_finite_rewards(rewards)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: 2 of 3 rewards are not finite (NaN or inf): the reward model diverged; ...
+    """
+    bad = int((~torch.isfinite(rewards)).sum()) if rewards.is_floating_point() else 0
+    if bad:
+        raise ValueError(
+            f"{bad} of {rewards.numel()} {what} are not finite (NaN or inf): the reward "
+            "model diverged; nothing was written."
+        )
+    return rewards
+
+
 def relabel(
     replay_buffer: ReplayBuffer,
     store: TrajectoryStore,
@@ -34,6 +57,9 @@ def relabel(
     With ``normalise`` the rewards are standardised over the buffer: a tanh-bounded
     model trained on segment sums can rank segments right with per-step differences
     of a few hundredths, which SAC's entropy bonus drowns.
+
+    Non-finite rewards (a diverged model) are refused before any is written
+    (:func:`check_finite_rewards`).
 
     With ``nonpositive`` they are shifted so that the buffer's largest is 0: every
     step costs, the best the least. Where episodes terminate at the goal
@@ -73,6 +99,7 @@ def relabel(
     rewards = ensemble_rewards(
         ensemble, store.storage, pixels_key, action_key, torch.arange(len(store)), chunk
     )
+    check_finite_rewards(rewards, "relabelled rewards")
     stats = None
     if (normalise or nonpositive) and rewards.numel():
         offset = rewards.max().item() if nonpositive else rewards.mean().item()

@@ -2,16 +2,38 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
+import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
+from torchrl_pref.data.integrity import pair_checksums
 from torchrl_pref.data.preference_buffer import PreferenceBuffer
 from torchrl_pref.data.trajectory_store import TrajectoryStore
 from torchrl_pref.feedback.queries import QuerySelector, member_preference_probs, pair_features
 from torchrl_pref.feedback.reward_trainer import RewardTrainer
 from torchrl_pref.teachers.base import Teacher
+
+_log = logging.getLogger(__name__)
+
+
+def pair_ids(pairs: TensorDictBase, segments_key: NestedKey = "segments") -> list[int]:
+    """Each pair's identity: the CRC-32 of its segments (every entry, frames included, in
+    sorted key order), equal for pairs whose segments are the same byte for byte.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> frames = torch.arange(3).view(3, 1, 1, 1).expand(3, 2, 4, 5).to(torch.uint8)
+        >>> pairs = TensorDict(segments=TensorDict(pixels=frames, batch_size=[3, 2, 4]),
+        ...                    label=torch.tensor([0.0, 1.0, 0.5]), batch_size=[3])
+        >>> ids = pair_ids(pairs)
+        >>> ids[0] == pair_ids(pairs[:1].exclude("label"))[0], len(set(ids))
+        (True, 3)
+    """
+    return pair_checksums(pairs.select(segments_key))
 
 
 @dataclass
@@ -52,6 +74,12 @@ class PreferenceRound:
     4. commits the answered pairs to the preference buffer and tells the teacher
        where they went (``teacher.committed``);
     5. trains the reward ensemble on the whole buffer (:class:`RewardTrainer`).
+
+    No pair is asked twice: candidates whose segments (:func:`pair_ids`) are those of a
+    pair in the preference buffer, of one the teacher was shown
+    (``teacher.asked_pairs()``, read at the first round) or of one this round object
+    asked are drawn again. A resumed run replays the random streams of its checkpoint,
+    so without this it would draw the pairs labelled after the checkpoint once more.
 
     Args:
         store: the trajectory store the segments are drawn from.
@@ -108,6 +136,10 @@ class PreferenceRound:
         self.features_key = features_key
         self.rounds = 0
         self._restored_end: int | None = None  # the buffer's appends when the state was saved
+        self._restored_asked: int | None = None  # the teacher's asked count then
+        self._asked: set[int] | None = None  # pair_ids never to be asked (None: not read yet)
+        #: draws of candidates, at most, to find pairs never asked (then fewer are asked)
+        self.max_draws = 10
 
     @property
     def ensemble(self):
@@ -117,14 +149,83 @@ class PreferenceRound:
         """Move the answers the teacher holds but the buffer lacks; how many moved."""
         moved = 0
         while (pairs := self.teacher.recover()) is not None:
-            self.teacher.committed(self.buffer.extend(pairs))
-            moved += pairs.batch_size[0]
+            slots = self._committed_already(pairs)
+            new = slots < 0
+            if new.any():
+                slots[new] = self.buffer.extend(pairs[new])
+            self.teacher.committed(slots)
+            self._remember(pairs)
+            moved += int(new.sum())
         return moved
 
+    def _committed_already(self, pairs: TensorDictBase) -> torch.Tensor:
+        """The append numbers of ``pairs`` the buffer's newest entries already hold, -1 for
+        the others: a run killed between a commit and the teacher's record of it left
+        them there (the next append is always after the recovery, so they are the newest).
+        """
+        n = pairs.batch_size[0]
+        slots = torch.full((n,), -1, dtype=torch.long)
+        state = self.buffer.state()
+        window = min(state["size"], n)
+        if window == 0:
+            return slots
+        newest = self.buffer[state["size"] - window :]
+        if set(newest.keys(True, True)) != set(pairs.keys(True, True)):
+            return slots  # another layout: the append refuses them with its own error
+        appended = range(state["end"] - window, state["end"])
+        held = dict(zip(pair_checksums(newest), appended, strict=True))
+        for i, crc in enumerate(pair_checksums(pairs)):
+            slots[i] = held.pop(crc, -1)
+        return slots
+
+    def _asked_ids(self) -> set[int]:
+        """The pairs never to be asked: the buffer's, the teacher's shown ones, this
+        object's (read from disk once, at the first round)."""
+        if self._asked is None:
+            asked: set[int] = set()
+            size = len(self.buffer)
+            for first in range(0, size, 256):  # bounded memory for large buffers
+                asked.update(pair_ids(self.buffer[first : first + 256]))
+            for pairs in self.teacher.asked_pairs():
+                asked.update(pair_ids(pairs))
+            self._asked = asked
+        return self._asked
+
+    def _remember(self, pairs: TensorDictBase) -> None:
+        if self._asked is not None and "segments" in pairs.keys():  # noqa: SIM118 (TensorDict)
+            self._asked.update(pair_ids(pairs))
+
+    def _fresh_pairs(self, n: int) -> TensorDictBase:
+        """``n`` pairs from the store (fewer if ``max_draws`` draws found no more), none of
+        them asked before and no two the same."""
+        asked, seen = self._asked_ids(), set()
+        parts, found = [], 0
+        for _ in range(self.max_draws):
+            drawn = self.store.sample_pairs(n - found, self.segment_length)
+            keep = []
+            for i, crc in enumerate(pair_ids(drawn)):
+                if crc not in asked and crc not in seen:
+                    seen.add(crc)
+                    keep.append(i)
+            if len(keep) == drawn.batch_size[0] and not parts:
+                return drawn  # the usual case: the draw as it came
+            parts.append(drawn[torch.tensor(keep, dtype=torch.long)])
+            found += len(keep)
+            if found == n:
+                break
+        if found < n:
+            _log.warning(
+                "%d of %d candidate pairs found after %d draws: the others had been asked",
+                found,
+                n,
+                self.max_draws,
+            )
+        return torch.cat(parts)
+
     def candidates(self, selector: QuerySelector, k: int) -> TensorDictBase:
-        """Candidate pairs ``[N]`` with what ``selector`` reads."""
+        """Candidate pairs ``[N]`` with what ``selector`` reads, none of them asked before."""
         n = selector.num_candidates(k)
-        candidates = self.store.sample_pairs(n, self.segment_length)
+        candidates = self._fresh_pairs(n)
         if selector.reads_probs:
             candidates[selector.probs_key] = member_preference_probs(self.ensemble, candidates)
         if selector.reads_features:
@@ -159,11 +260,15 @@ class PreferenceRound:
         recovered = self.recover()
         selector = self.first_selector if self.rounds == 0 else self.selector
         candidates = self.candidates(selector, num_queries)
+        if candidates.batch_size[0] == 0:  # every pair the store can give was asked
+            metrics = {f"feedback/{k}": v for k, v in self.teacher.counts.as_dict().items()}
+            return RoundResult(queries=candidates, metrics=metrics, recovered=recovered)
         chosen = selector.select(candidates, num_queries, self.labelled(selector))
         queries = candidates[chosen].exclude(selector.probs_key, selector.features_key)
         if mean_episode_return is not None:
             self.teacher.prepare(mean_episode_return, self.segment_length, episode_length)
         labels, answered = self.teacher.label(queries)
+        self._remember(queries)  # asked: answered or not, never again
         queries["label"], queries["answered"] = labels, answered
         slots = self.buffer.extend(queries[answered].exclude("answered"))
         self.teacher.committed(slots)
@@ -174,33 +279,42 @@ class PreferenceRound:
         return RoundResult(queries=queries, metrics=metrics, recovered=recovered)
 
     def catch_up(self) -> int:
-        """Count the labels committed after the state this round was restored from.
+        """Count the labels committed after the state this round was restored from, and
+        move the answers the teacher holds but the buffer lacks.
 
         A run killed between a round's commit and the next checkpoint resumes from the
         older checkpoint, while the preference buffer (committed label by label) holds
         the newer labels. They are counted as asked and labelled, and as a round, so the
         budget is what the buffer says and no query is asked twice (nor a committed label
-        evicted by a repeated round). Call once after :meth:`load_state_dict`.
+        evicted by a repeated round). A teacher with records of its own (a human
+        teacher's database: every query it published, every answer) closes the rounds
+        the killed run left open and counts from those records instead
+        (``teacher.resumed()``); the answers they hold join the buffer now (:meth:`recover`).
+        Call once after :meth:`load_state_dict`.
 
         Returns:
-            How many labels the buffer holds beyond the restored state (0 if none).
+            How many labels the buffer holds beyond the restored state, those recovered
+            now included (0 if none).
         """
         restored, self._restored_end = self._restored_end, None
-        if restored is None:
-            return 0
-        extra = self.buffer.state()["end"] - restored
-        if extra <= 0:
-            return 0
-        newest = self.buffer.entry("label")[-min(extra, len(self.buffer)) :]
-        self.teacher.counts.add(asked=extra, labelled=extra, equal=int((newest == 0.5).sum()))
-        self.rounds += 1
-        return extra
+        asked, self._restored_asked = self._restored_asked, None
+        own_counts = self.teacher.resumed()
+        extra = 0 if restored is None else max(0, self.buffer.state()["end"] - restored)
+        if extra and not own_counts:
+            newest = self.buffer.entry("label")[-min(extra, len(self.buffer)) :]
+            self.teacher.counts.add(asked=extra, labelled=extra, equal=int((newest == 0.5).sum()))
+        moved = self.recover()
+        published = asked is not None and self.teacher.counts.asked > asked
+        if extra or moved or published:
+            self.rounds += 1
+        return extra + moved
 
     def state_dict(self) -> dict:
         state = {
             "rounds": self.rounds,
             "trainer": self.trainer.state_dict(),
             "buffer_end": self.buffer.state()["end"],
+            "asked": self.teacher.counts.asked,
         }
         for name in ("first_selector", "selector"):
             generator = getattr(getattr(self, name), "generator", None)
@@ -211,6 +325,8 @@ class PreferenceRound:
     def load_state_dict(self, state: dict) -> None:
         self.rounds = state["rounds"]
         self._restored_end = state.get("buffer_end")  # absent in checkpoints before it
+        self._restored_asked = state.get("asked")
+        self._asked = None  # read again from the buffer and the teacher
         self.trainer.load_state_dict(state["trainer"])
         for name in ("first_selector", "selector"):
             if f"{name}_generator" in state:

@@ -39,8 +39,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     database = args.root / "labels.sqlite"
-    if not database.exists():
-        parser.error(f"{database} does not exist: pass the directory a HumanTeacher wrote.")
+    if LabelDB.is_new(database):  # never created here: an emptied one holds no answers
+        parser.error(
+            f"{database} does not exist or is empty: pass the directory a HumanTeacher wrote "
+            "(or restore the file)."
+        )
     db = LabelDB(database)
     if args.command == "export":
         text = db.export(args.format)

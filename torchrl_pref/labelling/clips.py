@@ -9,17 +9,74 @@ import warnings
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 
 from torchrl_pref.data.formats import check_format, stamp
 from torchrl_pref.data.integrity import (
     IntegrityError,
+    exclusive_temp,
     file_digest,
     read_json,
     refuse_symlinks,
     verify_file,
 )
 from torchrl_pref.record.video import write_query_clip
+
+#: ``round_XXXXX.pt`` as :meth:`QueryArchive.save_round` writes it since format 2: every
+#: leaf under its whole key and every (nested) tensordict's batch size, so reading it back
+#: depends on no key order (format 1 was ``TensorDict.to_dict()``, read by its first leaf).
+_ROUND_FORMAT = 2
+
+
+def _key(key) -> tuple[str, ...]:
+    return key if isinstance(key, tuple) else (key,)
+
+
+def _flat_round(pairs: TensorDictBase) -> dict:
+    """A round's pairs as plain containers of tensors, whatever their keys' order."""
+    return {
+        "round_format": _ROUND_FORMAT,
+        "batch_size": list(pairs.batch_size),
+        "nodes": [
+            [list(_key(key)), list(value.batch_size)]
+            for key, value in pairs.items(True)
+            if isinstance(value, TensorDictBase)
+        ],
+        "leaves": [[list(_key(key)), value] for key, value in pairs.items(True, True)],
+    }
+
+
+def _first_tensor(tree: dict) -> torch.Tensor | None:
+    """The first tensor of a nested dict, depth first (a format-1 round's leaves)."""
+    for value in tree.values():
+        found = value if isinstance(value, torch.Tensor) else None
+        if isinstance(value, dict):
+            found = _first_tensor(value)
+        if found is not None:
+            return found
+    return None
+
+
+def _round_from(state: dict) -> TensorDictBase:
+    """The pairs :func:`_flat_round` (format 2) or ``to_dict()`` (format 1) saved."""
+    if state.get("round_format") == _ROUND_FORMAT:
+        pairs = TensorDict({}, batch_size=state["batch_size"])
+        for key, batch_size in sorted(state["nodes"], key=lambda node: len(node[0])):
+            pairs.set(tuple(key), TensorDict({}, batch_size=batch_size))
+        for key, value in state["leaves"]:
+            pairs.set(tuple(key), value)
+        return pairs
+    if "round_format" in state:
+        raise ValueError(f"round format {state['round_format']!r} is not one this version reads")
+    # format 1: the batch sizes from the first leaf (its first entry may be a nested
+    # tensordict, e.g. ("next", "done") sorted first by a resumed run's trajectory store)
+    first = _first_tensor(state["segments"])
+    if first is None:
+        raise ValueError("the round holds no segment tensor")
+    pairs = TensorDict(state, batch_size=first.shape[:1])
+    # the segments keep their [B, 2, T] batch, as when they were saved
+    pairs["segments"] = TensorDict(state["segments"], batch_size=first.shape[:3])
+    return pairs
 
 
 class QueryArchive:
@@ -63,8 +120,8 @@ class QueryArchive:
         """Write a round's pairs (fsynced, then moved into place) before they are published."""
         path = self._round_path(round_index)
         tmp = path.with_suffix(".tmp")
-        with open(tmp, "wb") as f:
-            torch.save(pairs.cpu().to_dict(), f)
+        with exclusive_temp(tmp) as f:  # created here: never written through a planted link
+            torch.save(_flat_round(pairs.cpu()), f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -73,7 +130,8 @@ class QueryArchive:
     def _write_digest(self, path: Path) -> None:
         tmp = path.with_suffix(".json.tmp")
         digest = {**stamp("query round digest"), "size": path.stat().st_size}
-        tmp.write_text(json.dumps({**digest, "sha256": file_digest(path)}))
+        with exclusive_temp(tmp, "w") as f:
+            f.write(json.dumps({**digest, "sha256": file_digest(path)}))
         os.replace(tmp, path.with_suffix(".json"))
 
     def _verify(self, path: Path) -> None:
@@ -98,17 +156,13 @@ class QueryArchive:
         verify_file(path, digest["size"], digest["sha256"], digest_path.name)
 
     def load_round(self, round_index: int) -> TensorDictBase:
-        from tensordict import TensorDict
-
+        """A round's pairs as :meth:`save_round` wrote them (any version's format)."""
         if round_index not in self._cache:
             path = self._round_path(round_index)
             self._verify(path)
             try:  # tensors only (weights_only): a pickle in the file is refused
                 state = torch.load(path, weights_only=True)
-                first = next(iter(state["segments"].values()))
-                pairs = TensorDict(state, batch_size=first.shape[:1])
-                # the segments keep their [B, 2, T] batch, as when they were saved
-                pairs["segments"] = TensorDict(state["segments"], batch_size=first.shape[:3])
+                pairs = _round_from(state)
             except Exception as err:
                 raise IntegrityError(
                     f"{path} cannot be read as a round of queries ({type(err).__name__}: {err})."

@@ -6,6 +6,8 @@ import csv
 import hashlib
 import io
 import json
+import math
+import os
 import sqlite3
 import threading
 import time
@@ -14,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from torchrl_pref.data.formats import FORMAT_VERSIONS, check_format
-from torchrl_pref.data.integrity import IntegrityError
+from torchrl_pref.data.integrity import IntegrityError, exclusive_temp, refuse_symlinks
 
 #: The answers a labeller can give and the label each one means (P[segment 1 preferred]).
 CHOICES: dict[str, float | None] = {"left": 0.0, "right": 1.0, "equal": 0.5, "skip": None}
@@ -94,6 +96,48 @@ def check_annotator(name: object) -> str:
     return name
 
 
+#: Times accepted as ``shown_at`` (seconds since the epoch): finite, 1970 to 2286.
+MAX_TIME_S = 1e10
+
+
+def check_time(value: object, name: str = "shown_at") -> float | None:
+    """``value`` as a float if it is a time SQLite and JSON can hold; :class:`AnswerError` (400).
+
+    None (not given) passes; NaN, infinities (``1e400`` parses as one) and numbers outside
+    ``0 .. MAX_TIME_S`` (``10**20`` overflows SQLite's integers) are refused, naming ``name``.
+
+    Examples:
+        >>> check_time(1700000000.5)
+        1700000000.5
+        >>> check_time(float("nan"))  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_pref.labelling.db.AnswerError: shown_at must be a finite number ...
+    """
+    if value is None:
+        return None
+    number = isinstance(value, int | float) and not isinstance(value, bool)
+    if (
+        not number
+        or not (isinstance(value, int) or math.isfinite(value))
+        or not (0 <= value <= MAX_TIME_S)
+    ):
+        huge = isinstance(value, int) and value.bit_length() > 128  # repr: 4300 digits at most
+        shown = "an integer of over 38 digits" if huge else repr(value)[:40]
+        raise AnswerError(
+            f"{name} must be a finite number of seconds since the epoch, from 0 to "
+            f"{MAX_TIME_S:g}, got {shown[:40]}.",
+            400,
+        )
+    return float(value)
+
+
+def _finite(value):
+    """A stored value fit for strict JSON and CSV: a non-finite float (only a database written
+    before :func:`check_time` can hold one) is exported as missing."""
+    return None if isinstance(value, float) and not math.isfinite(value) else value
+
+
 def session_key(session: str | None) -> str:
     """What the database keeps of a browser session: a hash, never the cookie itself."""
     return hashlib.sha256(session.encode()).hexdigest()[:32] if session else ""
@@ -164,15 +208,17 @@ class LabelDB:
             raise IntegrityError(f"{self.path} is a symbolic link: the answers stay in the run.")
         self._conn = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
         try:
+            # read only until the format is known to be ours: a newer version's file is
+            # refused as it was found (journal_mode=WAL would rewrite its header)
+            self._conn.execute("PRAGMA busy_timeout=10000")
             (check,) = self._conn.execute("PRAGMA quick_check").fetchone()
             if check != "ok":
                 raise sqlite3.DatabaseError(check)
-            self._conn.execute("PRAGMA journal_mode=WAL")
-            self._conn.execute("PRAGMA synchronous=FULL")
-            self._conn.execute("PRAGMA busy_timeout=10000")
-            self._conn.execute("PRAGMA foreign_keys=ON")
             (version,) = self._conn.execute("PRAGMA user_version").fetchone()
             check_format(self.path, "label database", version)
+            self._conn.execute("PRAGMA journal_mode=WAL")
+            self._conn.execute("PRAGMA synchronous=FULL")
+            self._conn.execute("PRAGMA foreign_keys=ON")
             if version < FORMAT_VERSIONS["label database"]:
                 self._migrate()
             self._conn.executescript(_SCHEMA)
@@ -183,16 +229,55 @@ class LabelDB:
                 f"{self.path} is not a readable label database ({err}); it holds the answers "
                 "given so far, so it is left as it is."
             ) from err
+        except BaseException:  # a newer format's file (check_format): refused, closed
+            self._conn.close()
+            raise
+
+    @staticmethod
+    def is_new(path: str | Path) -> bool:
+        """Whether ``path`` holds no label database yet: missing, empty (0 bytes, its WAL
+        empty too) or a SQLite file without the ``queries`` table. Read only.
+
+        Examples:
+            >>> import tempfile
+            >>> path = tempfile.mkdtemp() + "/labels.sqlite"
+            >>> LabelDB.is_new(path), LabelDB.is_new(LabelDB(path).path)
+            (True, False)
+        """
+        path = Path(path)
+        if path.is_symlink():  # never opened through (SQLite would make its -wal there)
+            return False
+        if not path.is_file():
+            return not path.exists()  # a directory or a link is no new database
+        wal = path.with_name(path.name + "-wal")
+        if path.stat().st_size == 0 and not (wal.is_file() and wal.stat().st_size > 0):
+            return True
+        try:
+            conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+            try:
+                rows = conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")
+                return "queries" not in {row[0] for row in rows.fetchall()}
+            finally:
+                conn.close()
+        except sqlite3.Error:  # unreadable: opening it says why
+            return False
 
     def _migrate(self) -> None:
         """Format 0 (before sessions): add the column, recreate the (transient) leases,
         after a copy of the database as it was (``labels.sqlite.v0.bak``)."""
         tables = {row[0] for row in self._conn.execute("SELECT name FROM sqlite_master")}
         if "answers" in tables:
-            backup = sqlite3.connect(self.path.with_name(self.path.name + ".v0.bak"))
-            with backup:
-                self._conn.backup(backup)
-            backup.close()
+            # into a file created here (never through a link planted at the name), then renamed
+            bak = refuse_symlinks(self.path.with_name(self.path.name + ".v0.bak"), self.path.parent)
+            tmp = bak.with_name(bak.name + ".tmp")
+            exclusive_temp(tmp).close()  # an empty file: SQLite's empty database
+            backup = sqlite3.connect(tmp)
+            try:
+                with backup:
+                    self._conn.backup(backup)
+            finally:
+                backup.close()
+            os.replace(tmp, bak)
         if "answers" in tables:
             columns = {row[1] for row in self._conn.execute("PRAGMA table_info(answers)")}
             if "session" not in columns:
@@ -326,13 +411,15 @@ class LabelDB:
         """Commit an answer; returns its id once it is on disk.
 
         Raises:
-            AnswerError: unknown query (404), invalid choice (400), a closed or
+            AnswerError: unknown query (404), invalid choice or ``shown_at`` (400,
+                :func:`check_time`), a closed or
                 already fully answered query, or a second answer by the same
                 labeller (409).
         """
         if choice not in CHOICES:
             raise AnswerError(f"choice must be one of {sorted(CHOICES)}, got {choice!r}.", 400)
         check_annotator(annotator)
+        shown_at = check_time(shown_at, "shown_at")
         if not 0 <= query_id <= MAX_ID:
             raise AnswerError(f"unknown query {query_id}.", 404)
         now, key = time.time(), session_key(session)
@@ -497,10 +584,14 @@ class LabelDB:
     )
 
     def export(self, fmt: str = "csv") -> str:
-        """Every answer (undone ones included, marked) as CSV or JSON lines."""
-        rows = [dict(zip(self.EXPORT_FIELDS, r, strict=True)) for r in self._read(self._EXPORT)]
+        """Every answer (undone ones included, marked) as CSV or strict JSON lines (no NaN or
+        Infinity: a non-finite time an older version stored is exported as missing)."""
+        rows = [
+            {k: _finite(v) for k, v in zip(self.EXPORT_FIELDS, r, strict=True)}
+            for r in self._read(self._EXPORT)
+        ]
         if fmt == "jsonl":
-            return "".join(json.dumps(r) + "\n" for r in rows)
+            return "".join(json.dumps(r, allow_nan=False) + "\n" for r in rows)
         if fmt != "csv":
             raise ValueError(f"format must be 'csv' or 'jsonl', got {fmt!r}.")
         out = io.StringIO()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import hashlib
 import hmac
@@ -16,6 +17,7 @@ from collections.abc import Sequence
 from importlib import resources
 
 from starlette.applications import Starlette
+from starlette.concurrency import run_in_threadpool
 from starlette.middleware import Middleware
 from starlette.middleware.base import BaseHTTPMiddleware
 from starlette.requests import Request
@@ -23,7 +25,7 @@ from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Respon
 from starlette.routing import Route
 
 from torchrl_pref.labelling.clips import QueryArchive
-from torchrl_pref.labelling.db import MAX_ID, AnswerError, LabelDB, check_annotator
+from torchrl_pref.labelling.db import MAX_ID, AnswerError, LabelDB, check_annotator, check_time
 
 log = logging.getLogger(__name__)
 
@@ -217,9 +219,7 @@ def make_app(
     async def answer(request: Request) -> Response:
         data = await _json_body(request)
         query_id = _query_id(data.get("query_id"))
-        shown_at = data.get("shown_at")
-        if shown_at is not None and not isinstance(shown_at, int | float):
-            raise AnswerError("shown_at must be a number (seconds since the epoch).", 400)
+        shown_at = check_time(data.get("shown_at"), "shown_at")  # finite, in range
         choice = data.get("choice")
         if not isinstance(choice, str):
             raise AnswerError("choice must be a string.", 400)
@@ -236,7 +236,8 @@ def make_app(
         query = db.query(request.path_params["query_id"])
         if query is None:
             return _error(f"unknown query {request.path_params['query_id']}.", 404)
-        path = archive.clip(query.id, query.round, query.position)
+        # rendered on a worker thread: every other request is answered meanwhile
+        path = await run_in_threadpool(archive.clip, query.id, query.round, query.position)
         return FileResponse(path, media_type="video/mp4")
 
     async def export(request: Request) -> Response:
@@ -267,6 +268,104 @@ def make_app(
     )
 
 
+#: A request's head and body must arrive whole within this many seconds of the connection
+#: opening or of the previous answer on it (uvicorn has no such limit: a client that sends
+#: half a request held its connection, and a file descriptor, for ever).
+READ_TIMEOUT_S = 10.0
+#: An idle kept-alive connection is closed after this many seconds (uvicorn's own timer).
+KEEP_ALIVE_S = 5
+#: Connections waiting to be accepted (the listen queue), also the most accepted at once.
+BACKLOG = 128
+
+
+def default_max_connections() -> int:
+    """Connections served at once: half the file descriptors (``ulimit -n``) left after 64
+    for the run's own files and one burst of ``BACKLOG`` accepts, at most 1024; past it
+    the slowest reader is dropped (:func:`timed_protocol`)."""
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+    soft = 4096 if soft == resource.RLIM_INFINITY else soft
+    return max(8, min(1024, (soft - 64 - BACKLOG) // 2))
+
+
+def timed_protocol(read_timeout_s: float, max_connections: int) -> type:
+    """uvicorn's h11 protocol with a read deadline and a cap on connections.
+
+    * A connection that has not sent a whole request (head and body) ``read_timeout_s``
+      after it opened or after its previous answer gets ``408`` and is closed; a request
+      being answered (a clip rendering) is never cut.
+    * Past ``max_connections`` open connections, a new one closes the connection that has
+      waited longest for its request's bytes (a stalled client; never one being
+      answered), so a flood of half-sent requests can neither exhaust the file
+      descriptors nor lock a labeller out; with every connection busy answering, the new
+      one is closed.
+    """
+    import h11
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    owing = (h11.IDLE, h11.SEND_BODY)  # the client's states while it owes us bytes
+
+    class TimedH11Protocol(H11Protocol):
+        _read_timer: asyncio.TimerHandle | None = None
+        _waiting_since = 0.0
+
+        def connection_made(self, transport) -> None:
+            super().connection_made(transport)
+            self._arm()
+            if len(self.connections) > max_connections:
+                stalled = [
+                    c
+                    for c in self.connections
+                    if isinstance(c, TimedH11Protocol) and c is not self and c._stalled()
+                ]
+                if stalled:
+                    min(stalled, key=lambda c: c._waiting_since)._time_out()
+                else:
+                    self._time_out()
+
+        def connection_lost(self, exc) -> None:
+            self._disarm()
+            super().connection_lost(exc)
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            if not self.transport.is_closing():
+                self._arm()  # the next request has its own deadline
+
+        def _arm(self) -> None:
+            self._disarm()
+            self._waiting_since = time.monotonic()
+            self._read_timer = self.loop.call_later(read_timeout_s, self._deadline)
+
+        def _disarm(self) -> None:
+            if self._read_timer is not None:
+                self._read_timer.cancel()
+                self._read_timer = None
+
+        def _stalled(self) -> bool:
+            return not self.transport.is_closing() and self.conn.their_state in owing
+
+        def _deadline(self) -> None:
+            self._read_timer = None
+            if self._stalled():
+                self._time_out()
+
+        def _time_out(self) -> None:
+            self._disarm()
+            if self.transport.is_closing():
+                return
+            started = self.cycle is not None and self.cycle.response_started
+            if not started or self.cycle.response_complete:
+                self.transport.write(
+                    b"HTTP/1.1 408 Request Timeout\r\ncontent-length: 0\r\n"
+                    b"connection: close\r\n\r\n"
+                )
+            self.transport.close()
+
+    return TimedH11Protocol
+
+
 class LabelServer:
     """The labelling app served by uvicorn in a background thread.
 
@@ -280,6 +379,10 @@ class LabelServer:
             serves without a token, on localhost only.
         allowed_hosts: the ``Host`` names accepted; defaults to localhost's when
             bound to localhost, to any name (the token guards it) otherwise.
+        read_timeout_s: how long a connection may take to send a whole request
+            (:func:`timed_protocol`); idle kept-alive connections close after ``KEEP_ALIVE_S``.
+        max_connections: connections served at once (default:
+            :func:`default_max_connections`, from ``ulimit -n``).
 
     Examples:
         >>> import tempfile, urllib.request
@@ -298,7 +401,14 @@ class LabelServer:
         port: int = 8765,
         token: str | None = None,
         allowed_hosts: Sequence[str] | None = None,
+        read_timeout_s: float = READ_TIMEOUT_S,
+        max_connections: int | None = None,
     ) -> None:
+        if not (isinstance(read_timeout_s, int | float) and 0 < read_timeout_s <= 3600):
+            raise ValueError(f"read_timeout_s must be in (0, 3600] s, got {read_timeout_s!r}.")
+        max_connections = default_max_connections() if max_connections is None else max_connections
+        if not (isinstance(max_connections, int) and max_connections >= 1):
+            raise ValueError(f"max_connections must be an integer >= 1, got {max_connections!r}.")
         local = host in LOCAL_HOSTS
         if token == "" and not local:
             raise ValueError(
@@ -323,7 +433,14 @@ class LabelServer:
                 "another port (teacher.port=..., or 0 for a free one)."
             ) from err
         self.port = self._socket.getsockname()[1]
-        config = uvicorn.Config(self.app, log_level="warning", lifespan="off")
+        config = uvicorn.Config(
+            self.app,
+            log_level="warning",
+            lifespan="off",
+            http=timed_protocol(read_timeout_s, max_connections),
+            timeout_keep_alive=KEEP_ALIVE_S,
+            backlog=BACKLOG,  # accepts come in bursts of at most this many descriptors
+        )
         self._server = uvicorn.Server(config)
         self._thread: threading.Thread | None = None
 

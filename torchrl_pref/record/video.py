@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from torchrl_pref._extras import require
+from torchrl_pref.data.integrity import exclusive_temp
 
 
 def pair_frames(pixels: torch.Tensor, scale: int = 4, gap: int = 8) -> np.ndarray:
@@ -71,6 +72,8 @@ def write_mp4(frames: np.ndarray, path: str | Path, fps: int = 15) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp.mp4")
+    # created here, so ffmpeg (which opens it by name) never writes through a planted link
+    exclusive_temp(tmp).close()
     writer = imageio_ffmpeg.write_frames(
         str(tmp),
         (frames.shape[2], frames.shape[1]),

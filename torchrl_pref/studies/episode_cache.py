@@ -33,6 +33,7 @@ from torchrl_pref.data.integrity import (
     IntegrityError,
     read_json,
     refuse_symlinks,
+    safe_write_text,
     verify_manifest,
     write_manifest,
 )
@@ -118,10 +119,8 @@ class EpisodeCache:
                     f"The episode cache {self.directory} was made with another config: "
                     f"{'; '.join(diffs)}. Use another directory or delete this one."
                 )
-        else:
-            tmp = path.with_suffix(".json.tmp")
-            tmp.write_text(json.dumps(self.config, indent=1, sort_keys=True))
-            os.replace(tmp, path)
+        else:  # through no link: config.json.tmp is created exclusively
+            safe_write_text(path, json.dumps(self.config, indent=1, sort_keys=True), self.directory)
         for leftover in self.directory.glob(f"{_PARTIAL}*"):  # a crash mid-episode
             shutil.rmtree(refuse_symlinks(leftover, self.directory))
         self._names = sorted(p.name for p in self.directory.iterdir() if p.name.isdigit())
@@ -155,7 +154,7 @@ class EpisodeCache:
                 f"An episode is a TensorDict [T] with T > 0, got {episode.batch_size}."
             )
         name = f"{len(self):06d}"
-        partial = self.directory / f"{_PARTIAL}{name}"
+        partial = refuse_symlinks(self.directory / f"{_PARTIAL}{name}", self.directory)
         episode.memmap(partial)
         info = {
             "behaviour": behaviour,

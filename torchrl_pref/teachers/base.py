@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 
 import torch
@@ -80,6 +81,24 @@ class Teacher(abc.ABC):
         """Answered pairs that never reached the preference buffer (a run killed while a
         round was open, or labels given offline), with their ``label``; None if none."""
         return None
+
+    def resumed(self) -> bool:
+        """A resumed run restored the teacher (after :meth:`load_state_dict`): close what the
+        killed run left open and re-read the counts from the teacher's own records.
+
+        Returns:
+            True when ``counts`` come from such records (a human teacher's database,
+            committed answer by answer): the caller then leaves them as they are. False
+            (the default): the counts are the checkpoint's, and the caller adds the labels
+            the preference buffer holds beyond it (``PreferenceRound.catch_up``).
+        """
+        return False
+
+    def asked_pairs(self) -> Iterator[TensorDictBase]:
+        """Pairs this teacher was shown that the preference buffer may not hold (a human
+        teacher's published rounds, skipped and unanswered queries included): a round
+        never asks them again. None by default."""
+        return iter(())
 
     # Hooks a training loop calls whatever the teacher; each does nothing by default.
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -85,13 +86,18 @@ class HumanTeacher(Teacher):
             )
         self.archive = QueryArchive(refuse_symlinks(self.root / "queries", self.root))
         database = self.root / "labels.sqlite"
-        if not database.exists() and self.archive.rounds():
+        if LabelDB.is_new(database) and self.archive.rounds():  # missing, or emptied
             raise IntegrityError(
-                f"{database} is missing but {self.archive.root} holds published rounds: "
+                f"{database} is missing or empty but {self.archive.root} holds published rounds: "
                 "their answers would be asked for again. Restore the file, or start the run "
                 "in a new directory."
             )
         self.db = LabelDB(database)
+        try:
+            self._refuse_lost_rounds(self.db.next_round())
+        except IntegrityError:
+            self.db.close()
+            raise
         self.timeout_s, self.answers_per_query, self.poll_s = timeout_s, answers_per_query, poll_s
         self.segment_id_key = segment_id_key
         self.counts = FeedbackCounts()
@@ -99,6 +105,19 @@ class HumanTeacher(Teacher):
             LabelServer(self.db, self.archive, host, port, token).start() if serve else None
         )
         self._last: tuple[int, list[int]] | None = None
+
+    def _refuse_lost_rounds(self, next_round: int) -> None:
+        """A round file past the database's next round means the database lost rounds (an
+        older copy restored): publishing would overwrite frames its answers name. (The
+        next round's own file may be there: saved, then the run was killed before it was
+        published; it is written again.)"""
+        later = [r for r in self.archive.rounds() if r > next_round]
+        if later:
+            raise IntegrityError(
+                f"{self.db.path} has published {next_round} round(s) but "
+                f"{self.archive.root} holds round_{later[-1]:05d}.pt: the database is older "
+                "than its queries; restore the newer one, or start the run in a new directory."
+            )
 
     @property
     def url(self) -> str | None:
@@ -135,6 +154,7 @@ class HumanTeacher(Teacher):
             raise KeyError("pairs need ('segments', 'pixels') [B, 2, T, C, H, W] to be shown.")
         n, length = pairs.batch_size[0], segments.batch_size[-1]
         round_index = self.db.next_round()
+        self._refuse_lost_rounds(round_index)
         # the frames are on disk before any labeller can be shown the query
         self.archive.save_round(round_index, pairs.select("segments"))
         self.db.publish(round_index, self._segment_ids(pairs), length, self.answers_per_query)
@@ -198,6 +218,39 @@ class HumanTeacher(Teacher):
             self._last = (round_index, positions)
             return pairs
         return None
+
+    def recount(self) -> FeedbackCounts:
+        """The counts as the database holds them: every query published (in any run of
+        this directory) asked, every one with an answer other than a skip labelled."""
+        counts = FeedbackCounts()
+        for round_index in range(self.db.next_round()):
+            answers = self.db.round_labels(round_index)
+            labels = [sum(given) / len(given) for given in answers.values() if given]
+            counts.add(asked=len(answers), labelled=len(labels), equal=labels.count(0.5))
+        self.counts = counts
+        return counts
+
+    def load_state_dict(self, state: dict) -> None:
+        # the database, committed answer by answer, is newer than any checkpoint: what it
+        # published counts towards the budget, whatever the checkpoint's counters say
+        super().load_state_dict(state)
+        self.recount()
+
+    def resumed(self) -> bool:
+        """A resumed run: the rounds the killed one left open are closed (their wait ended
+        with it; the answers they got stay, for :meth:`recover`) and the counts re-read."""
+        for round_index in range(self.db.next_round()):
+            self.db.close_round(round_index)
+        self._last = None
+        self.recount()
+        return True
+
+    def asked_pairs(self) -> Iterator[TensorDictBase]:
+        """Every published round's pairs (the page showed them: never to be asked again)."""
+        published = self.db.next_round()
+        for round_index in self.archive.rounds():
+            if round_index < published:  # a round saved but never published is redone
+                yield self.archive.load_round(round_index)
 
     def close(self) -> None:
         if self.server is not None:
