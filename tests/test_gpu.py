@@ -23,7 +23,7 @@ from torchrl.envs.utils import check_env_specs
 
 from tests._envs import MovingSquareEnv, textured_background
 from tests._hardware import twin_in
-from tests._synthetic import labelled_square_pairs
+from tests._synthetic import collected_steps, labelled_square_pairs
 from torchrl_pref import (
     LearnedReward,
     MotionMaskAugment,
@@ -93,25 +93,6 @@ def test_an_auto_ensemble_trains_on_cuda_with_the_augmentation():
 
 
 # ------------------------------------------------------------------ relabelling
-def collected_steps(n: int, seed: int = 0) -> TensorDict:
-    """Steps as a collector gives them (random frames and actions), numbered."""
-    gen = torch.Generator().manual_seed(seed)
-    flag = torch.zeros(n, 1, dtype=torch.bool)
-    observation = torch.arange(n).float().unsqueeze(-1)
-    data = TensorDict(
-        pixels=torch.randint(0, 256, (n, 1, 16, 16), generator=gen, dtype=torch.uint8),
-        action=torch.rand(n, 1, generator=gen),
-        observation=observation,
-        is_init=flag.clone(),
-        batch_size=[n],
-    )
-    data["next"] = TensorDict(
-        observation=observation + 1, reward=torch.zeros(n, 1), done=flag, terminated=flag,
-        truncated=flag, batch_size=[n],
-    )  # fmt: skip
-    return data
-
-
 def test_relabel_under_no_grad_with_a_fresh_auto_ensemble_on_cuda():
     """The SAC buffer on the GPU, the frames in the CPU store, 150 steps into 100 slots:
     the first relabelling resolves auto inside no_grad, and writes every slot's reward

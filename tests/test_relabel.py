@@ -7,28 +7,10 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
+from tests._synthetic import collected_steps as steps
 from torchrl_pref import RewardEnsemble, TrajectoryStore, ensemble_rewards, relabel
 from torchrl_pref.data.steps import segment_steps, transitions  # the recipe's contract
 from torchrl_pref.modules.precision import RESOLVED
-
-
-def steps(n: int, start: int = 0) -> TensorDict:
-    """Collected steps as a collector gives them; the observation numbers them."""
-    gen = torch.Generator().manual_seed(start)
-    observation = torch.arange(start, start + n).float().unsqueeze(-1)
-    flag = torch.zeros(n, 1, dtype=torch.bool)
-    data = TensorDict(
-        pixels=torch.randint(0, 255, (n, 1, 16, 16), generator=gen, dtype=torch.uint8),
-        action=torch.rand(n, 1, generator=gen),
-        observation=observation,
-        is_init=flag.clone(),
-        batch_size=[n],
-    )
-    data["next"] = TensorDict(
-        observation=observation + 1, reward=torch.zeros(n, 1), done=flag, terminated=flag,
-        truncated=flag, batch_size=[n],
-    )  # fmt: skip
-    return data
 
 
 @pytest.fixture

@@ -48,6 +48,16 @@ __all__ = [
 ]
 
 
+def fsync_path(path: str | os.PathLike) -> None:
+    """Flush a file's bytes, or a directory's entries, to disk (a rename is durable once
+    its directory is flushed)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def tensor_bytes(tensor: torch.Tensor) -> memoryview:
     """The raw bytes of a tensor (any dtype, bfloat16 and bool included), without a copy
     when it is contiguous."""

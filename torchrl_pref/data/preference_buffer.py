@@ -24,6 +24,7 @@ from torchrl_pref.data.integrity import (
     IntegrityError,
     exclusive_temp,
     file_digest,
+    fsync_path,
     open_no_link,
     pair_checksums,
     read_json,
@@ -36,15 +37,6 @@ _META = "meta.json"
 _DATA = "data"
 _CHECKSUMS = "checksums"
 _LOCK = "lock"
-
-
-def _fsync(path: Path) -> None:
-    """Flush a file's or a directory's entries to disk."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _is_count(value) -> bool:
@@ -305,7 +297,7 @@ class PreferenceBuffer:
                 os.fsync(f.fileno())
         os.replace(tmp, self.directory / _META)
         if self.sync:
-            _fsync(self.directory)
+            fsync_path(self.directory)
 
     def _allocate(self, pair: TensorDictBase) -> None:
         # Leftovers of a first append that crashed before its commit (never through a link:
@@ -336,8 +328,8 @@ class PreferenceBuffer:
 
     def _sync_data(self) -> None:
         for path in (self.directory / _DATA).rglob("*.memmap"):
-            _fsync(path)
-        _fsync(self.directory / _CHECKSUMS)
+            fsync_path(path)
+        fsync_path(self.directory / _CHECKSUMS)
 
     def _write_checksums(self, slots: torch.Tensor, sums: list[int]) -> None:
         fd = open_no_link(self.directory / _CHECKSUMS, os.O_WRONLY)

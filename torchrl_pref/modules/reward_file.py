@@ -42,6 +42,7 @@ from torchrl_pref.data.formats import check_format, stamp
 from torchrl_pref.data.integrity import (
     MANIFEST,
     IntegrityError,
+    fsync_path,
     read_json,
     verify_manifest,
     write_manifest,
@@ -56,14 +57,6 @@ def previous_dir(directory: str | os.PathLike) -> Path:
     """Where a save keeps the model it replaces until the new one is in place."""
     directory = Path(directory)
     return directory.with_name(directory.name + ".old")
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _nonfinite(tensor: torch.Tensor) -> int:
@@ -178,20 +171,20 @@ def save_reward_model(
         os.chmod(tmp, 0o755)  # as mkdir would (mkdtemp's is private)
         _write_new(tmp / _WEIGHTS, lambda f: torch.save(state, f))
         _write_new(tmp / _CONFIG, lambda f: f.write(json.dumps(config, indent=1).encode()))
-        _fsync(write_manifest(tmp))
-        _fsync(tmp)
+        fsync_path(write_manifest(tmp))
+        fsync_path(tmp)
         if directory.exists():  # kept until the new model is in place
             shutil.rmtree(previous, ignore_errors=True)
             os.replace(directory, previous)
         # else: none, or a save killed between its renames left `previous`: it stays
         os.replace(tmp, directory)
-        _fsync(parent)
+        fsync_path(parent)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     with contextlib.suppress(FileNotFoundError):
         shutil.rmtree(previous)
-    _fsync(parent)
+    fsync_path(parent)
     return directory
 
 
