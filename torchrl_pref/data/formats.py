@@ -23,7 +23,7 @@ FORMAT_VERSIONS = {
     "ring index": 1,
     "manifest": 1,
     "label database": 1,  # SQLite user_version; 0: before sessions (migrated)
-    "query round digest": 1,
+    "query round digest": 2,  # 2: rounds saved key by key (any key order reads back)
     "reward model": 1,
 }
 
