@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import torch
 from tensordict import TensorDict
 
@@ -125,3 +128,15 @@ def collected_steps(n: int, start: int = 0) -> TensorDict:
         truncated=flag, batch_size=[n],
     )  # fmt: skip
     return data
+
+
+def plant_link(path: Path, how: str, outside: Path) -> None:
+    """A link at ``path``: its bytes moved outside and linked back, or a dangling one."""
+    if how == "relinked":
+        moved = outside / path.name
+        os.replace(path, moved)
+        path.symlink_to(moved, target_is_directory=moved.is_dir())
+    else:
+        if path.exists():
+            path.unlink()
+        path.symlink_to(outside / "dangling")

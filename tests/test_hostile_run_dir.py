@@ -34,7 +34,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import TensorDictReplayBuffer
 
-from tests._synthetic import extend_both, numbered_steps, sac_and_trajectory_stores
+from tests._synthetic import extend_both, numbered_steps, plant_link, sac_and_trajectory_stores
 from torchrl_pref import PreferenceBuffer, RewardEnsemble, TrajectoryStore
 from torchrl_pref.checkpoints import RunCheckpoints
 from torchrl_pref.data.integrity import IntegrityError, write_manifest
@@ -363,13 +363,16 @@ def resume_recipe(run_dir: Path) -> None:
     train_in_process(*RECIPE_RUN, f"resume={run_dir}")
 
 
-def plant_link(path: Path, how: str, outside: Path) -> None:
-    if how == "relinked":
-        moved = outside / path.name
-        shutil.move(path, moved)
-        path.symlink_to(moved, target_is_directory=moved.is_dir())
-    else:
-        path.symlink_to(outside / "dangling")
+def resume_outcome(tmp_path: Path, run: Path) -> tuple[IntegrityError | None, bool, bool]:
+    """Resume ``run``: its refusal (or None), whether nothing outside it changed and whether
+    nothing inside it changed."""
+    before, inside = digest(tmp_path, skip=run), digest(run, skip=run / "none")
+    refused = None
+    try:
+        resume_recipe(run)
+    except IntegrityError as err:
+        refused = err
+    return refused, digest(tmp_path, skip=run) == before, digest(run, skip=run / "none") == inside
 
 
 @pytest.mark.parametrize("relative", sorted(RECIPE_LINKS))
@@ -382,15 +385,10 @@ def test_a_resume_writes_through_no_link_planted_in_its_run(recipe_run, tmp_path
     outside.mkdir()
     assert (run / relative).exists() or RECIPE_LINKS[relative] == "dangling", relative
     plant_link(run / relative, RECIPE_LINKS[relative], outside)
-    before, inside = digest(tmp_path, skip=run), digest(run, skip=run / "none")
-    refused = None
-    try:
-        resume_recipe(run)
-    except IntegrityError as err:
-        refused = err
-    assert digest(tmp_path, skip=run) == before, "the resume wrote outside the run"
+    refused, outside_kept, inside_kept = resume_outcome(tmp_path, run)
+    assert outside_kept, "the resume wrote outside the run"
     assert refused is not None and str(run / relative) in str(refused), refused
-    assert digest(run, skip=run / "none") == inside, "the resume wrote before it refused"
+    assert inside_kept, "the resume wrote before it refused"
 
 
 def test_a_checkpoint_s_logger_state_cannot_send_the_logs_outside_the_run(recipe_run, tmp_path):
@@ -404,12 +402,7 @@ def test_a_checkpoint_s_logger_state_cannot_send_the_logs_outside_the_run(recipe
     state["logger"]["exp_name"] = str(outside / "logs")
     torch.save(state, run / "checkpoint" / "state.pt")
     write_manifest(run / "checkpoint")  # a checkpoint that verifies
-    before, inside = digest(tmp_path, skip=run), digest(run, skip=run / "none")
-    refused = None
-    try:
-        resume_recipe(run)
-    except IntegrityError as err:
-        refused = err
-    assert digest(tmp_path, skip=run) == before, "the resume logged outside the run"
+    refused, outside_kept, inside_kept = resume_outcome(tmp_path, run)
+    assert outside_kept, "the resume logged outside the run"
     assert refused is not None and repr(str(outside / "logs")) in str(refused), refused
-    assert digest(run, skip=run / "none") == inside
+    assert inside_kept

@@ -16,7 +16,7 @@ from tensordict import MemoryMappedTensor, TensorDict
 
 from tests import _processes as processes
 from tests import _writers as writers
-from tests._synthetic import make_pairs
+from tests._synthetic import make_pairs, plant_link
 from torchrl_pref import PreferenceBuffer
 from torchrl_pref.data.integrity import IntegrityError
 
@@ -271,18 +271,6 @@ def test_appends_wrap_and_evict_with_any_number_of_spare_slots(tmp_path, spare):
     assert json.loads((tmp_path / "meta.json").read_text())["slots"] == 4 + spare
 
 
-def plant(path: Path, how: str, outside: Path) -> None:
-    """A link at ``path``: its bytes moved outside and linked back, or a dangling one."""
-    if how == "relinked":
-        moved = outside / path.name
-        os.replace(path, moved)
-        path.symlink_to(moved, target_is_directory=moved.is_dir())
-    else:
-        if path.exists():
-            path.unlink()
-        path.symlink_to(outside / "dangling")
-
-
 def outside_files(outside: Path) -> dict[str, bytes]:
     return {str(p): p.read_bytes() for p in sorted(outside.rglob("*")) if p.is_file()}
 
@@ -307,7 +295,7 @@ def test_a_link_planted_in_a_buffer_is_refused_by_name_and_never_written_through
     prefs, outside = tmp_path / "prefs", tmp_path / "outside"
     outside.mkdir()
     PreferenceBuffer(prefs, capacity=10).extend(make_pairs(0, 3))
-    plant(prefs / name, how, outside)
+    plant_link(prefs / name, how, outside)
     before = outside_files(outside)
     with pytest.raises(IntegrityError, match=re.escape(str(prefs / name))):
         PreferenceBuffer(prefs).extend(make_pairs(3, 2))
@@ -319,7 +307,7 @@ def test_a_temporary_file_planted_while_open_is_never_written_through(tmp_path):
     outside.mkdir()
     buffer = PreferenceBuffer(tmp_path / "prefs", capacity=10)
     buffer.extend(make_pairs(0, 3))
-    plant(tmp_path / "prefs" / "meta.json.tmp", "dangling", outside)
+    plant_link(tmp_path / "prefs" / "meta.json.tmp", "dangling", outside)
     with pytest.raises(IntegrityError, match=r"meta\.json\.tmp is a symbolic link"):
         buffer.extend(make_pairs(3, 2))
     assert not (outside / "dangling").exists()
@@ -333,7 +321,7 @@ def test_a_buffer_inside_a_run_refuses_a_link_at_its_directory(tmp_path):
     run, outside = tmp_path / "run", tmp_path / "outside"
     outside.mkdir()
     PreferenceBuffer(run / "preferences", capacity=10, root=run).extend(make_pairs(0, 3))
-    plant(run / "preferences", "relinked", outside)
+    plant_link(run / "preferences", "relinked", outside)
     with pytest.raises(IntegrityError, match=re.escape(str(run / "preferences"))):
         PreferenceBuffer(run / "preferences", root=run)
     assert len(PreferenceBuffer(run / "preferences")) == 3
