@@ -128,6 +128,7 @@ class EnvConfig:
     grayscale: bool = MISSING
     frame_stack: int = rule(1, 16)
     fast_render: bool = MISSING
+    reflections: bool = MISSING
     max_steps: int | None = field(
         default=None, metadata={"rule": Rule(1, MAX_COUNT, null="the domain's limit")}
     )

@@ -81,6 +81,7 @@ def environment_kwargs(cfg: DictConfig, seed_offset: int = 0, pixels: bool = Tru
         "grayscale": cfg.env.grayscale,
         "frame_stack": cfg.env.frame_stack,
         "fast_render": cfg.env.fast_render,
+        "reflections": cfg.env.reflections,
         "device": cfg.device,  # outputs on the learner's device; rendering stays on the CPU
         "pixels": pixels,
         "episode_reward": True,

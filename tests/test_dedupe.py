@@ -49,7 +49,7 @@ def test_float_rows_compare_bits():
 
 
 def test_a_hash_collision_never_merges_different_rows(monkeypatch):
-    def every_row_collides(data):
+    def every_row_collides(data, part=0):
         return torch.zeros(data.shape[0], dtype=torch.long)
 
     monkeypatch.setattr(dedupe, "_hashes", every_row_collides)
@@ -88,3 +88,19 @@ def test_dedupe_scores_fewer_frames():
     ensemble.members[0].register_forward_hook(lambda m, args, out: seen.append(args[0].shape[0]))
     ensemble(frames_with_repeats(n=60, distinct=20))
     assert seen == [20]
+
+
+def test_a_hash_collision_never_merges_rows_that_differ_in_one_part_only(monkeypatch):
+    monkeypatch.setattr(dedupe, "_hashes", lambda data, part=0: torch.zeros(data.shape[0]).long())
+    frames = torch.zeros(4, 3, 8, 8, dtype=torch.uint8)  # 192 bytes: the 64-bit words' view
+    action = torch.tensor([[0.0], [1.0], [0.0], [1.0]])
+    first, inverse = unique_rows(frames, action)
+    # rows 1 and 3 differ from row 0 in the action: each kept apart; row 2 is row 0
+    assert inverse[2] == inverse[0] and len({inverse[0], inverse[1], inverse[3]}) == 3
+    assert_exact_grouping(torch.cat([frames.flatten(1).float(), action], 1), first, inverse)
+
+
+def test_odd_sized_rows_and_64_bit_rows_group_alike():
+    odd = torch.tensor([[1, 2, 3], [1, 2, 3], [1, 2, 4]], dtype=torch.uint8)  # padded words
+    wide = odd.repeat(1, 8)  # 24 bytes: a whole number of 64-bit words
+    assert unique_rows(odd)[1].tolist() == unique_rows(wide)[1].tolist() == [0, 0, 1]

@@ -25,6 +25,7 @@ env:
   grayscale: false
   frame_stack: 1
   fast_render: true
+  reflections: true          # false: MuJoCo's floor/table drawn without its mirrored pass (CPU presets)
   max_steps: null            # episodes truncated after this many steps (null: the domain's limit)
 
 collector:

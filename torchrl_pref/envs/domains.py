@@ -23,8 +23,10 @@ sweep-into 11 -> 55 steps/s, MountainCar at 48x48 grey 333 -> 1496 steps/s
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
+import weakref
 from typing import Literal
 
 import numpy as np
@@ -106,7 +108,63 @@ def _mountaincar(seed: int, size: int, fast_render: bool, pixels: bool = True) -
     return env
 
 
-def _quadruped_walk(seed: int, size: int, fast_render: bool, pixels: bool = True) -> EnvBase:
+def _no_reflections(scene) -> None:
+    import mujoco
+
+    scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+
+
+def _close_renderer_of(wrapper: weakref.ref) -> None:
+    if wrapper() is not None:
+        wrapper().close_renderer()
+
+
+def _dm_control_pixels(env, size: int, camera: int, reflections: bool):
+    """dm_control's pixel wrapper, drawing with one ``mujoco.Renderer`` kept for the env.
+
+    ``physics.render`` builds a new camera and scene at every call (quadruped-walk at
+    64x64: 7.2 ms a frame against 4.4 ms here, the same pixels); ``reflections=False``
+    also skips the floor's mirrored second pass (2.0 ms). The previously current EGL
+    context is restored after each frame, as for Meta-World.
+    """
+    import mujoco
+    from dm_control.suite.wrappers import pixels
+
+    class RendererPixels(pixels.Wrapper):
+        renderer = None
+
+        def _render(self) -> np.ndarray:
+            physics = self._env.physics
+            with _restore_egl_context():
+                if self.renderer is None:
+                    self.renderer = mujoco.Renderer(physics.model.ptr, height=size, width=size)
+                    if not reflections:
+                        _no_reflections(self.renderer.scene)
+                    # an env left open is closed at exit while EGL is still loaded (atexit
+                    # runs last-registered first: after this, before EGL's own teardown)
+                    atexit.register(_close_renderer_of, weakref.ref(self))
+                self.renderer.update_scene(physics.data.ptr, camera=camera)
+                return self.renderer.render()
+
+        def _add_pixel_observation(self, time_step):
+            observation = type(time_step.observation)(time_step.observation)
+            observation[self._observation_key] = self._render()
+            return time_step._replace(observation=observation)
+
+        def close_renderer(self) -> None:
+            if self.renderer is not None:
+                with _restore_egl_context():
+                    self.renderer.close()
+                self.renderer = None
+
+    return RendererPixels(
+        env, pixels_only=False, render_kwargs={"height": size, "width": size, "camera_id": camera}
+    )
+
+
+def _quadruped_walk(
+    seed: int, size: int, fast_render: bool, pixels: bool = True, reflections: bool = True
+) -> EnvBase:
     from dm_control import suite
     from torchrl.envs import DMControlWrapper
 
@@ -115,11 +173,13 @@ def _quadruped_walk(seed: int, size: int, fast_render: bool, pixels: bool = True
         _fast_render(base.physics.model)
 
     class FreeingDMControlWrapper(DMControlWrapper):
-        """Frees the physics' GL contexts on close, while EGL is still up (left to
-        ``__del__`` at exit, dm_control prints tracebacks after everything else)."""
+        """Frees the GL contexts on close, while EGL is still up (left to ``__del__``
+        at exit, dm_control prints tracebacks after everything else)."""
 
         def close(self, *, raise_if_closed: bool = True) -> None:
             super().close(raise_if_closed=raise_if_closed)
+            if hasattr(self._env, "close_renderer"):
+                self._env.close_renderer()  # made again on the next frame
             physics = getattr(self._env, "physics", None)
             # Only the GL contexts: the physics stays usable (a closed TorchRL env may be
             # stepped again) and makes new contexts on its next render.
@@ -127,14 +187,11 @@ def _quadruped_walk(seed: int, size: int, fast_render: bool, pixels: bool = True
                 if physics._contexts:
                     physics._free_rendering_contexts()
 
-    # DMControlEnv renders a fixed 240x320: the wrapper takes the render size.
-    return FreeingDMControlWrapper(
-        base,
-        from_pixels=pixels,
-        pixels_only=False,
-        render_kwargs={"height": size, "width": size},
-        camera_id=2,  # the tracking view; 0 is far away, 1 too close
-    )
+    camera = 2  # the tracking view; 0 is far away, 1 too close
+    env = _dm_control_pixels(base, size, camera, reflections) if pixels else base
+    wrapped = FreeingDMControlWrapper(env, from_pixels=False, pixels_only=False)
+    wrapped.from_pixels = pixels
+    return wrapped
 
 
 @contextlib.contextmanager
@@ -158,7 +215,9 @@ def _restore_egl_context():
                 EGL.eglMakeCurrent(display, draw, read, context)
 
 
-def _metaworld_fixes(env, size: int, camera: str = "corner", info_keys=("success",)):
+def _metaworld_fixes(
+    env, size: int, camera: str = "corner", info_keys=("success",), reflections: bool = True
+):
     """Gymnasium wrapper for what TorchRL cannot take from Meta-World as it is.
 
     * its ``info`` holds Python floats, which TorchRL's info reader cannot read;
@@ -189,6 +248,8 @@ def _metaworld_fixes(env, size: int, camera: str = "corner", info_keys=("success
             with _restore_egl_context():
                 if self.renderer is None:
                     self.renderer = mujoco.Renderer(base.model, height=size, width=size)
+                    if not reflections:
+                        _no_reflections(self.renderer.scene)
                 self.renderer.update_scene(base.data, camera=camera)
                 return self.renderer.render()
 
@@ -217,7 +278,9 @@ def _metaworld_fixes(env, size: int, camera: str = "corner", info_keys=("success
     return MetaWorldFixes(env)
 
 
-def _sweep_into(seed: int, size: int, fast_render: bool, pixels: bool = True) -> EnvBase:
+def _sweep_into(
+    seed: int, size: int, fast_render: bool, pixels: bool = True, reflections: bool = True
+) -> EnvBase:
     import gymnasium as gym
     import metaworld  # noqa: F401  (registers Meta-World/MT1)
     from torchrl.envs import GymWrapper
@@ -234,7 +297,7 @@ def _sweep_into(seed: int, size: int, fast_render: bool, pixels: bool = True) ->
     )
     if fast_render:
         _fast_render(raw.unwrapped.model)
-    wrapped = _metaworld_fixes(raw, size)
+    wrapped = _metaworld_fixes(raw, size, reflections=reflections)
     # Its declared bounds have low == high on 3 dims and are left by real states.
     wrapped.observation_space = gym.spaces.Box(
         -np.inf, np.inf, raw.observation_space.shape, np.float64
@@ -255,6 +318,7 @@ def make_env(
     grayscale: bool = False,
     frame_stack: int = 1,
     fast_render: bool = True,
+    reflections: bool = True,
     device: str | torch.device = "cpu",
     pixels: bool = True,
     episode_reward: bool = False,
@@ -272,6 +336,10 @@ def make_env(
         frame_stack: frames stacked along channels (``C = frame_stack * channels``).
         fast_render: MuJoCo shadows and anti-aliasing off (the two MuJoCo domains);
             MountainCar drawn at ``size`` by OpenCV rather than by pygame at 400x600.
+        reflections: False skips the mirrored second pass of MuJoCo's reflective
+            floor and table (quadruped-walk 4.4 -> 2.0 ms a 64x64 frame, sweep-into
+            9.6 -> 5.5 ms; pixels differ by 0.75 and 0.02 grey levels on average); no
+            effect on MountainCar.
         device: device of the output tensordicts.
         pixels: False renders nothing (``observation`` only): an evaluation env of
             a state policy, whose frames nobody reads.
@@ -301,11 +369,11 @@ def make_env(
     if domain == "mountaincar":
         base = _mountaincar(seed, size, fast_render, pixels)
     elif domain == "quadruped_walk":
-        base = _quadruped_walk(seed, size, fast_render, pixels)
+        base = _quadruped_walk(seed, size, fast_render, pixels, reflections)
         state_keys = [k for k in base.observation_spec if k != "pixels"]
         transforms.append(CatTensors(in_keys=state_keys, out_key="observation"))
     else:
-        base = _sweep_into(seed, size, fast_render, pixels)
+        base = _sweep_into(seed, size, fast_render, pixels, reflections)
     if pixels:
         transforms.append(
             PrepareFrames(size=size, grayscale=grayscale, flip=domain == "sweep_into")

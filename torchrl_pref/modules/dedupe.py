@@ -25,21 +25,33 @@ def _row_bytes(rows: torch.Tensor) -> torch.Tensor:
     return flat.view(torch.uint8) if flat.dtype != torch.uint8 else flat
 
 
-def _hashes(data: torch.Tensor) -> torch.Tensor:
-    """One int64 per row of ``data [N, bytes]``: a random linear hash of its 32-bit words.
-
-    Each word is sign-extended to 64 bits before the (wrapping) multiply-add, so a
-    difference in any byte of a word changes at least 32 bits of its product.
-    """
+def _words(data: torch.Tensor) -> torch.Tensor:
+    """``[N, bytes]`` as int64 words: a view when a row is a whole number of 8-byte
+    words (frames), else padded and widened from 32-bit words (sign-extended, so a
+    difference in any byte of a word changes at least 32 bits of its product)."""
+    if data.shape[1] % 8 == 0 and data.stride(0) % 8 == 0 and data.data_ptr() % 8 == 0:
+        return data.view(torch.int64)
     pad = (-data.shape[1]) % 4
     if pad:
         data = torch.nn.functional.pad(data, (0, pad))
-    words = data.view(torch.int32).to(torch.int64)
-    key = (words.shape[1], str(words.device))
+    return data.view(torch.int32).to(torch.int64)
+
+
+def _hashes(data: torch.Tensor, part: int = 0) -> torch.Tensor:
+    """One int64 per row of ``data [N, bytes]``: a random linear hash of its words.
+
+    Odd multipliers are invertible modulo 2**64, so changing one word always changes
+    its product; ``part`` draws another set of multipliers, so the hashes of the parts
+    of a row (frame, action) can be added without concatenating them. Rows that share
+    a hash are compared byte for byte afterwards (:func:`unique_rows`).
+    """
+    words = _words(data)
+    key = (words.shape[1], part, str(words.device))
     if key not in _COEFFICIENTS:
-        generator = torch.Generator().manual_seed(words.shape[1])  # no random stream moves
-        coefficients = torch.randint(1, 2**31, (words.shape[1],), generator=generator)
-        _COEFFICIENTS[key] = (coefficients * 2 + 1).to(words.device)  # odd 32-bit
+        # no random stream moves
+        generator = torch.Generator().manual_seed(words.shape[1] * 1009 + part)
+        coefficients = torch.randint(-(2**62), 2**62, (words.shape[1],), generator=generator)
+        _COEFFICIENTS[key] = (coefficients * 2 + 1).to(words.device)  # odd
     return (words * _COEFFICIENTS[key]).sum(-1)
 
 
@@ -65,19 +77,22 @@ def unique_rows(*tensors: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tens
         True
     """
     parts = [_row_bytes(t) for t in tensors if t is not None]
-    n = parts[0].shape[0]
-    data = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
-    hashes, inverse = torch.unique(_hashes(data), return_inverse=True)
+    n, device = parts[0].shape[0], parts[0].device
+    row_hashes = sum(_hashes(data, part) for part, data in enumerate(parts))
+    hashes, inverse = torch.unique(row_hashes, return_inverse=True)
     if hashes.numel() == n:
         return None
-    rows = torch.arange(n, device=data.device)
-    first = torch.full((hashes.numel(),), n, dtype=torch.long, device=data.device)
+    rows = torch.arange(n, device=device)
+    first = torch.full((hashes.numel(),), n, dtype=torch.long, device=device)
     first.scatter_reduce_(0, inverse, rows, reduce="amin")
     merged = (first[inverse] != rows).nonzero().squeeze(-1)
-    differs = (data[merged] != data[first[inverse[merged]]]).any(-1)
+    kept = first[inverse[merged]]
+    differs = torch.zeros(merged.numel(), dtype=torch.bool, device=device)
+    for data in parts:
+        differs |= (data[merged] != data[kept]).any(-1)
     if differs.any():  # a hash collision: those rows are scored on their own
         apart = merged[differs]
-        inverse[apart] = torch.arange(apart.numel(), device=data.device) + first.numel()
+        inverse[apart] = torch.arange(apart.numel(), device=device) + first.numel()
         first = torch.cat([first, apart])
     if first.numel() == n:
         return None
