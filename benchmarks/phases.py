@@ -55,7 +55,7 @@ PHASES: tuple[tuple[str, tuple[str, ...]], ...] = (
 )
 
 
-def phase_seconds(profile: Path, rate: float) -> dict[str, float]:
+def phase_seconds(profile: Path, rate: int) -> dict[str, float]:
     """Seconds per phase of a py-spy raw profile (``stack count`` lines)."""
     seconds: dict[str, float] = collections.Counter()
     for line in profile.read_text().splitlines():
@@ -70,7 +70,7 @@ def phase_seconds(profile: Path, rate: float) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config-name", default="quadruped_walk_cpu")
-    parser.add_argument("--rate", type=float, default=10.0)
+    parser.add_argument("--rate", type=int, default=10)
     parser.add_argument("--profile", type=Path, default=None, help="summarise this raw profile")
     parser.add_argument("--run-dir", type=Path, default=None)
     parser.add_argument("overrides", nargs="*")
@@ -81,7 +81,8 @@ def main() -> None:
         args.profile = run_dir.parent / f"{run_dir.name}.pyspy.txt"
         py_spy = shutil.which("py-spy", path=str(Path(sys.executable).parent)) or "py-spy"
         command = [
-            py_spy, "record", "--format", "raw", "--rate", str(args.rate), "--output", str(args.profile), "--",
+            py_spy, "record", "--format", "raw", "--rate", str(args.rate),
+            "--output", str(args.profile), "--",
             sys.executable, str(REPO / "recipes" / "pebble_aug.py"),
             f"--config-name={args.config_name}", f"run_dir={run_dir}", *args.overrides,
         ]  # fmt: skip

@@ -68,6 +68,7 @@ from utils import (
     make_teacher,
     make_training_environment,
     make_trajectory_store,
+    reads_frames,
     record_eval_video,
     refuse_links_in_run,
     reward_frame,
@@ -338,6 +339,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
     loss, target_updater = make_loss_module(cfg, actor, qvalue)
     optimizer = make_sac_optimizer(cfg, loss, encoder)
     rb, store = make_replay_buffer(cfg), make_trajectory_store(cfg)
+    renders = reads_frames(cfg)  # the ceiling of a state policy renders no frame
     frame = reward_frame(cfg)  # the frame r(s, a) reads; the store keeps it, slot for slot
     inputs = reward_input(cfg)  # that frame, or (reward.input=state) the state beside it
     ensemble = make_reward_model(cfg, train_env)
@@ -422,7 +424,8 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
 
         # --------------------------------------------- every phase: store the steps
         with timeit("store"):
-            store.extend(segment_steps(streams, first_step=frames - n, store_frame=frame))
+            if renders:  # the frames of queries, relabelling and a pixel policy
+                store.extend(segment_steps(streams, first_step=frames - n, store_frame=frame))
             steps = transitions(data, frame, encoder is not None, entropy_encoder)
             if not cfg.reward.learned:  # the ceiling: SAC on the true reward
                 steps["next", "reward"] = steps["true_reward"]

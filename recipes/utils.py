@@ -89,6 +89,14 @@ def environment_kwargs(cfg: DictConfig, seed_offset: int = 0, pixels: bool = Tru
     }
 
 
+def reads_frames(cfg: DictConfig) -> bool:
+    """Whether anything of the run reads a training frame: the learned reward (its
+    queries, relabelling and scores) or a pixel policy. The ceiling
+    (``reward.learned=false``) of a state policy renders none: SAC on the true reward
+    sees states only (quadruped-walk: 0.6 ms a step instead of 2.6 at 64x64)."""
+    return bool(cfg.reward.learned) or cfg.policy.obs == "pixels"
+
+
 def make_training_environment(cfg: DictConfig):
     """The env the collector steps: one, or ``collector.num_workers`` in as many processes.
 
@@ -97,9 +105,10 @@ def make_training_environment(cfg: DictConfig):
     ``collector.backend=ray`` the remote workers build theirs: this one gives the specs.
     """
     workers = cfg.collector.num_workers
+    pixels = reads_frames(cfg)
     if workers == 1 or cfg.collector.backend == "ray":  # Ray's workers build their own
-        return make_environment(cfg)
-    makers = [partial(make_environment, cfg, seed_offset=i) for i in range(workers)]
+        return make_environment(cfg, pixels=pixels)
+    makers = [partial(make_environment, cfg, seed_offset=i, pixels=pixels) for i in range(workers)]
     return ParallelEnv(workers, makers, device=cfg.device)
 
 
@@ -277,7 +286,7 @@ def make_ray_collector(
     # runs a collector's calls on a worker thread, and MuJoCo's EGL contexts only render on
     # the thread that made them.
     makers = [
-        partial(ParallelEnv, 1, partial(make_env, **environment_kwargs(cfg, i)))
+        partial(ParallelEnv, 1, partial(make_env, **environment_kwargs(cfg, i, reads_frames(cfg))))
         for i in range(workers)
     ]
     ray_cfg = OmegaConf.to_container(cfg.collector.ray, resolve=True)
@@ -334,8 +343,11 @@ def make_reward_model(cfg: DictConfig, env) -> RewardEnsemble:
     """CNN members on the frames, or (``reward.input=state``) B-Pref's MLPs on the states."""
     if cfg.reward.input == "state":
         frame_shape = tuple(env.observation_spec["observation"].shape[-1:])
-    else:
+    elif "pixels" in env.observation_spec.keys():
         frame_shape = tuple(env.observation_spec["pixels"].shape[-3:])
+    else:  # the ceiling's env renders none (reads_frames): the frames it would have drawn
+        channels = (1 if cfg.env.grayscale else 3) * cfg.env.frame_stack
+        frame_shape = (channels, cfg.env.size, cfg.env.size)
     action_dim = env.action_spec_unbatched.shape[-1] if cfg.reward.use_action else 0
     ensemble = RewardEnsemble(
         frame_shape,
