@@ -47,9 +47,10 @@ from torchrl._utils import timeit
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from report import describe_run, record_evaluation
-from schema import validate_config
+from schema import resumed_config, validate_config
 from utils import (
     episode_length,
+    load_reward,
     log_metrics,
     make_checkpoints,
     make_collector,
@@ -131,7 +132,7 @@ def heldout_scores(cfg, store, ensemble, round_index: int) -> dict[str, float]:
     try:
         pairs = store.sample_pairs(cfg.reward.heldout_pairs, cfg.pebble.segment, generator, split)
     except ValueError as err:  # no held-out episode long enough yet
-        print(f"no held-out reward scores this round: {err}")
+        log.info(f"no held-out reward scores this round: {err}")
         return {}
     scores = reward_scores(ensemble, pairs)
     return {f"reward/heldout_{k}": v for k, v in scores.items() if not math.isnan(v)}
@@ -294,10 +295,21 @@ def forget_hydra_files(cfg: DictConfig) -> None:
         shutil.rmtree(home)
 
 
+def run_config(cfg: DictConfig, overrides: list[str]) -> DictConfig:
+    """The config the run runs: a resume's own (``resumed_config``), every key checked
+    (``validate_config``), before anything is collected, labelled or written."""
+    if cfg.resume:
+        cfg = resumed_config(cfg, overrides)
+    validate_config(cfg)
+    return cfg
+
+
 @hydra.main(config_path="config", config_name="pebble_aug", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
     try:
-        validate_config(cfg)  # before anything is collected, labelled or written
+        cfg = run_config(cfg, list(HydraConfig.get().overrides.task))
     except Exception:
         forget_hydra_files(cfg)
         raise
@@ -309,7 +321,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
     """The run (its config validated); each env, the collector and the teacher go on
     ``closing`` once built."""
     if cfg.skip_finished and not cfg.resume and finished(Path(cfg.run_dir), cfg):
-        print(f"{cfg.run_dir} already finished {cfg.collector.total_frames} frames: skipped")
+        log.info(f"{cfg.run_dir} already finished {cfg.collector.total_frames} frames: skipped")
         return
     if cfg.threads:
         torch.set_num_threads(cfg.threads)  # parallel jobs must not oversubscribe the cores
@@ -342,13 +354,16 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
     renders = reads_frames(cfg)  # the ceiling of a state policy renders no frame
     frame = reward_frame(cfg)  # the frame r(s, a) reads; the store keeps it, slot for slot
     inputs = reward_input(cfg)  # that frame, or (reward.input=state) the state beside it
-    ensemble = make_reward_model(cfg, train_env)
+    loaded = load_reward(cfg) if cfg.reward.load else None  # SAC on it, no feedback
+    ensemble = loaded[0] if loaded else make_reward_model(cfg, train_env)
     trainer = make_reward_trainer(cfg, ensemble)
     buffer, teacher = make_preference_buffer(cfg), make_teacher(cfg)
     close_on_exit(closing, teacher.close)  # the human teacher's page: its server and database
     round_ = make_preference_round(cfg, store, buffer, teacher, trainer)
     entropy = StateEntropyReward(k=cfg.pebble.knn_k, standardise=cfg.pebble.entropy_standardise)
     state = RunState(next_eval=cfg.eval.interval, next_checkpoint=cfg.checkpoint.interval)
+    if loaded:
+        state.reward_stats = loaded[1]
     # everything a checkpoint holds, saved and restored as one list
     stateful = {
         "loss": loss,
@@ -371,10 +386,10 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
         if state.reward_precision is not None:  # one precision per run
             resume_precision(cfg, ensemble, state.reward_precision)
         logger = make_logger(cfg, saved.get("logger"))  # the same run, wandb's included
-        print(f"resumed {run_dir} at frame {state.frames} ({len(buffer)} labels on disk)")
+        log.info(f"resumed {run_dir} at frame {state.frames} ({len(buffer)} labels on disk)")
         kept = round_.catch_up()
         if kept:  # labels committed after the checkpoint: kept, counted, never asked again
-            print(f"{kept} labels committed after the checkpoint count towards the budget")
+            log.info(f"{kept} labels committed after the checkpoint count towards the budget")
             with num_threads(cfg.reward.threads):
                 trainer.train(buffer)
                 _, state.reward_stats = relabel_replay_buffer(cfg, rb, store, ensemble)
@@ -383,6 +398,16 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
         logger = make_logger(cfg)
     # written once the run is known to start (a refused resume leaves the old one)
     safe_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg), run_dir)
+
+    def reset_critic_once() -> None:
+        """PEBBLE: fresh critic on the first learned reward, then reset_updates steps."""
+        if not cfg.optim.critic_reset or state.critic_was_reset:
+            return
+        reset_critic(loss, make_qvalue(cfg, train_env), optimizer)
+        state.critic_was_reset = True
+        for _ in range(cfg.optim.reset_updates):
+            batch = attach_policy_frames(cfg, rb.sample(), store, frame, encoder)
+            sac_update(loss, optimizer, target_updater, batch, encoder)
 
     def checkpoint() -> None:
         state.reward_precision = ensemble.resolved_precision()
@@ -396,7 +421,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
     remaining = cfg.collector.total_frames - state.frames
     collector = ()  # no frame left to collect: the run's end (a kill came after its last batch)
     if remaining <= 0:
-        print(f"no frame left to collect: {run_dir} holds {state.frames}; finishing the run")
+        log.info(f"no frame left to collect: {run_dir} holds {state.frames}; finishing the run")
     else:
         state.final_eval = None  # a run resumed past its end evaluates its new end
         collector = make_collector(
@@ -410,7 +435,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
     teacher.set_status(f"pre-training; the first queries come at frame {pretrain_end}")
     teacher.set_budget(teacher.counts.asked, cfg.pebble.max_feedback)
     if cfg.teacher.kind == "human":
-        print(f"labelling page: {teacher.url or 'served apart (teacher.serve=false)'}")
+        log.info(f"labelling page: {teacher.url or 'served apart (teacher.serve=false)'}")
     stop = StopRequest()
     start, start_frames = time.perf_counter(), state.frames
     bar = tqdm.tqdm(total=cfg.collector.total_frames, initial=state.frames, desc="pebble_aug")
@@ -429,7 +454,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
             steps = transitions(data, frame, encoder is not None, entropy_encoder)
             if not cfg.reward.learned:  # the ceiling: SAC on the true reward
                 steps["next", "reward"] = steps["true_reward"]
-            elif round_.rounds:
+            elif round_.rounds or loaded:
                 rewards = new_step_rewards(ensemble, data, inputs, state.reward_stats)
                 steps["next", "reward"] = rewards.unsqueeze(-1).to(steps.device)
             rb.extend(steps)
@@ -445,9 +470,13 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
             state.eval_after_pretraining = evaluation["eval/return"]
             record_evaluation(run_dir, frames, "after_pretraining", evaluation)
             metrics.update({f"{k}_after_pretraining": v for k, v in evaluation.items()})
+            if loaded:  # the loaded reward is the first learned one
+                reset_critic_once()
 
         # ------------------------------------------ feedback: a round, then relabel
-        budget_left = cfg.reward.learned and teacher.counts.asked < cfg.pebble.max_feedback
+        budget_left = (
+            cfg.reward.learned and not loaded and teacher.counts.asked < cfg.pebble.max_feedback
+        )
         due = round_.rounds == 0 or frames - state.last_round >= cfg.pebble.num_interact
         if frames >= pretrain_end and budget_left and due:
             with timeit("feedback"), num_threads(cfg.reward.threads):
@@ -457,14 +486,14 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
                 recent = state.episode_returns[-10:] or [0.0]
                 result = round_(k, sum(recent) / len(recent), episode_length(cfg))
                 if result.recovered:
-                    print(
+                    log.info(
                         f"{result.recovered} answers given while the run was away joined the buffer"
                     )
                 metrics.update(result.metrics)
                 if state.reward_precision is None and ensemble.resolved_precision():
                     # the first training's measurement (or, had no label come, the net's)
                     state.reward_precision = ensemble.resolved_precision()
-                    print(
+                    log.info(
                         f"reward nets in {state.reward_precision} "
                         f"(reward.precision={cfg.reward.precision}, {cpu_kind()})"
                     )
@@ -481,13 +510,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
                 f"collecting experience; the next queries come near frame "
                 f"{frames + cfg.pebble.num_interact} of {cfg.collector.total_frames}"
             )
-            if cfg.optim.critic_reset and not state.critic_was_reset:
-                # PEBBLE: fresh critic on the first learned reward, then reset_updates steps
-                reset_critic(loss, make_qvalue(cfg, train_env), optimizer)
-                state.critic_was_reset = True
-                for _ in range(cfg.optim.reset_updates):
-                    batch = attach_policy_frames(cfg, rb.sample(), store, frame, encoder)
-                    sac_update(loss, optimizer, target_updater, batch, encoder)
+            reset_critic_once()
 
         # ------------------- SAC: on the state entropy while pre-training, then learned
         if frames >= seed_end:
@@ -514,7 +537,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
             state.next_checkpoint = frames + cfg.checkpoint.interval
             checkpoint()
         if stop.requested:
-            print(f"stopped at frame {frames}; resume with resume={run_dir}")
+            log.info(f"stopped at frame {frames}; resume with resume={run_dir}")
             break
     bar.close()
     if remaining > 0:
@@ -528,7 +551,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
             record_evaluation(run_dir, state.frames, "final", final)
             if cfg.eval.video and logger is not None:  # after the score: it changes no number
                 video = record_eval_video(cfg, policy, logger, state.frames)
-                print(f"evaluation video: {video}")
+                log.info(f"evaluation video: {video}")
             log_metrics(logger, {f"{k}_final": v for k, v in final.items()}, state.frames)
             state.final_eval = final
         final = state.final_eval
@@ -562,8 +585,8 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
     }
     # whole or absent (finished() reads it), and never through a link (summary.yaml.tmp new)
     safe_write_text(run_dir / "summary.yaml", OmegaConf.to_yaml(OmegaConf.create(summary)), run_dir)
-    print("summary:", summary)
-    print(describe_run(summary, cfg))
+    log.info("summary: %s", summary)
+    log.info("%s", describe_run(summary, cfg))
 
 
 def attach_policy_frames(cfg, batch, store, frame, encoder):

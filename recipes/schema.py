@@ -35,7 +35,8 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from torchrl_pref._extras import require
-from torchrl_pref.envs import EPISODE_LENGTHS, episode_length
+from torchrl_pref.envs import episode_length
+from torchrl_pref.envs.domains import DOMAINS, split_name
 from torchrl_pref.feedback.queries import SELECTORS
 from torchrl_pref.feedback.reward_trainer import SAMPLINGS
 from torchrl_pref.modules.precision import PRECISIONS
@@ -99,6 +100,17 @@ def _not_one(value: int) -> str | None:
     return "0 (no held-out episodes) or an integer >= 2" if value == 1 else None
 
 
+def _domain(value: str) -> str | None:
+    try:
+        split_name(value)
+    except ValueError:
+        return (
+            f"one of {', '.join(DOMAINS)}, or gym:<Gymnasium id>, dm_control:<domain>-<task> "
+            "or metaworld:<task>"
+        )
+    return None
+
+
 def _device(value: str) -> str | None:
     import torch
 
@@ -123,7 +135,8 @@ class CheckpointConfig:
 
 @dataclass
 class EnvConfig:
-    domain: str = rule(choices=tuple(EPISODE_LENGTHS))
+    # a preset, or an env by name: gym:<id>, dm_control:<domain>-<task>, metaworld:<task>
+    domain: str = rule(check=_domain)
     size: int = rule(36, 512)  # 36: the smallest frame the reward's Nature-DQN convolutions read
     grayscale: bool = MISSING
     frame_stack: int = rule(1, 16)
@@ -226,6 +239,10 @@ class RewardConfig:
     batch_pairs: int = rule(1, MAX_COUNT)
     heldout_pairs: int = rule(1, MAX_COUNT)
     heldout_every: int = rule(0, MAX_COUNT, check=_not_one)
+    load: str | None = field(
+        default=None,
+        metadata={"rule": Rule(check=_no_blank, null="learn one from preferences")},
+    )
 
 
 @dataclass
@@ -608,6 +625,17 @@ def cross_key_rules(cfg: DictConfig) -> None:
             "reward.augment=true augments frames, but reward.input=state reads state vectors: "
             "set reward.augment=false (PEBBLE from states)."
         )
+    if cfg.reward.load is not None:
+        if not cfg.reward.learned:
+            raise ValueError(
+                "reward.load names a learned reward, but reward.learned=false trains on the "
+                "true one: leave one of them out."
+            )
+        if not (Path(cfg.reward.load) / "config.json").is_file():
+            raise ValueError(
+                f"reward.load={cfg.reward.load} is not a saved reward model (a run's "
+                "reward_model/ directory, with its config.json)."
+            )
     length = episode_length(cfg.env.domain, cfg.env.max_steps)
     if cfg.pebble.segment > length:
         raise ValueError(
@@ -642,3 +670,80 @@ def cross_key_rules(cfg: DictConfig) -> None:
                 "(collector.ray.init.num_cpus, or this machine's): they would wait for ever."
             )
     _check_sizes(cfg)
+
+
+# ------------------------------------------------------------------------- resumes
+
+#: What a resume may change on the command line: how the run goes on, never what it
+#: computes. Anything else differing from the run's ``config.yaml`` is refused by name.
+RESUME_MAY_CHANGE = (
+    "collector.total_frames",  # extends a run (or finishes it where it stands)
+    "checkpoint.interval",
+    "threads",
+    "reward.threads",
+    "skip_finished",
+    "overwrite",
+    # the human teacher's page: where it is served, never what it asks
+    "teacher.host",
+    "teacher.port",
+    "teacher.token",
+    "teacher.serve",
+    "teacher.timeout_s",
+)
+
+
+def _override_key(override: str) -> str:
+    """``"+a.b=1"`` -> ``"a.b"`` (Hydra's ``+``, ``++`` and ``~`` prefixes dropped)."""
+    return override.lstrip("+~").split("=", 1)[0]
+
+
+def _plain(value):
+    return OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
+
+
+def resumed_config(cfg: DictConfig, overrides: list[str]) -> DictConfig:
+    """The config a ``resume=`` runs: the run's own ``config.yaml``, with the command
+    line's ``overrides`` that :data:`RESUME_MAY_CHANGE` allows.
+
+    A resume continues the run it names: composed defaults never replace what the run was
+    started with, and an override that would change what it computes (``seed=7``,
+    ``optim.lr=...``, ``reward.precision=...``) is refused, naming each key with the run's
+    value. A key this version added since the run was written takes its composed value.
+
+    Args:
+        cfg: the config Hydra composed, with ``resume`` set.
+        overrides: the command line's overrides (Hydra's ``overrides.task``).
+
+    Raises:
+        ValueError: naming every refused key, its value on the command line and the run's.
+    """
+    run_dir = Path(cfg.resume)
+    path = run_dir / "config.yaml"
+    if path.is_symlink() or not path.is_file():  # no run there: the recipe says so
+        return cfg
+    saved = OmegaConf.load(path)
+    refused = []
+    given = {_override_key(o) for o in overrides}
+    for key in sorted(given):
+        if key in ("resume", "run_dir") or key.startswith("hydra") or key in RESUME_MAY_CHANGE:
+            continue
+        new = _plain(OmegaConf.select(cfg, key, default=None))
+        old = _plain(OmegaConf.select(saved, key, default=None))
+        if new != old:
+            refused.append(f"{key}={new} (the run has {old})")
+    if refused:
+        raise ValueError(
+            f"resume={run_dir} continues the run as it was started; the command line "
+            f"changes {'; '.join(refused)}. Leave those out (a resume may change only "
+            f"{', '.join(RESUME_MAY_CHANGE)}), or start a new run."
+        )
+    saved.pop("resume", None)
+    try:
+        resumed = OmegaConf.merge(cfg, saved)
+    except Exception as err:  # a key this version no longer has
+        raise ValueError(f"{path} does not fit this version's config: {err}") from err
+    for key in given & set(RESUME_MAY_CHANGE):
+        OmegaConf.update(resumed, key, OmegaConf.select(cfg, key), merge=False)
+    resumed.resume = cfg.resume
+    resumed.run_dir = str(run_dir)
+    return resumed

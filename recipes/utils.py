@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import shutil
 from functools import partial
@@ -46,6 +47,8 @@ from torchrl_pref.record.video import log_rollout_video
 
 if TYPE_CHECKING:
     from torchrl.collectors.distributed import RayCollector
+
+log = logging.getLogger(__name__)
 
 
 def run_home(resume: str | None, run_dir: str | None) -> str:
@@ -339,11 +342,29 @@ def reward_input(cfg: DictConfig) -> tuple[str, ...]:
 # ---------------------------------------------------------------------- reward learning
 
 
+def load_reward(cfg: DictConfig) -> tuple[RewardEnsemble, tuple[float, float] | None]:
+    """``reward.load``'s ensemble and stats, its frames checked against this run's:
+    a key of :func:`frame_recipe` that differs is refused by name."""
+    from torchrl_pref.modules.reward_file import load_reward_model
+
+    ensemble, stats = load_reward_model(cfg.reward.load, map_location=cfg.device)
+    saved, here = ensemble.frame_recipe or {}, frame_recipe(cfg)
+    differ = [
+        f"{k}: {saved[k]} there, {here[k]} here" for k in here if k in saved and saved[k] != here[k]
+    ]
+    if differ:
+        raise ValueError(
+            f"reward.load={cfg.reward.load} was trained on other frames than this run makes "
+            f"({'; '.join(differ)}): set the env and reward keys as the run that trained it."
+        )
+    return ensemble, stats
+
+
 def make_reward_model(cfg: DictConfig, env) -> RewardEnsemble:
     """CNN members on the frames, or (``reward.input=state``) B-Pref's MLPs on the states."""
     if cfg.reward.input == "state":
         frame_shape = tuple(env.observation_spec["observation"].shape[-1:])
-    elif "pixels" in env.observation_spec.keys():
+    elif "pixels" in env.observation_spec:
         frame_shape = tuple(env.observation_spec["pixels"].shape[-3:])
     else:  # the ceiling's env renders none (reads_frames): the frames it would have drawn
         channels = (1 if cfg.env.grayscale else 3) * cfg.env.frame_stack
@@ -355,7 +376,23 @@ def make_reward_model(cfg: DictConfig, env) -> RewardEnsemble:
         num_members=cfg.reward.members,
         precision=cfg.reward.precision,
     )
+    ensemble.frame_recipe = frame_recipe(cfg)  # saved with it: LearnedReward checks it
     return ensemble.to(cfg.device)
+
+
+def frame_recipe(cfg: DictConfig) -> dict:
+    """How the frames the reward reads are made: the frame of ``r(s, a)``, the entry,
+    and the env settings that draw it."""
+    return {
+        "frame": cfg.reward.frame,
+        "input": cfg.reward.input,
+        "domain": cfg.env.domain,
+        "size": cfg.env.size,
+        "grayscale": cfg.env.grayscale,
+        "frame_stack": cfg.env.frame_stack,
+        "fast_render": cfg.env.fast_render,
+        "reflections": cfg.env.reflections,
+    }
 
 
 def make_preference_loss(cfg: DictConfig, ensemble: RewardEnsemble) -> PreferenceLoss:
@@ -587,7 +624,7 @@ def start_fresh(run_dir: Path, overwrite: bool) -> None:
             shutil.rmtree(path)
         elif path.exists():
             path.unlink()
-    print(f"overwrite=true: the run in {run_dir} ({', '.join(held)}) was removed")
+    log.info(f"overwrite=true: the run in {run_dir} ({', '.join(held)}) was removed")
 
 
 def make_checkpoints(cfg: DictConfig, run_dir: Path) -> RunCheckpoints:

@@ -25,8 +25,18 @@ from torchrl_pref.studies import EpisodeCache
 FRAME = (3, 16, 16)
 
 
-def append_pairs_forever(path: str, log: str, ready) -> None:
+def use_lock(kind: str) -> None:
+    """The preference buffer's lock in this process: ``flock`` or (as where ``fcntl``
+    does not exist) ``filelock``."""
+    from torchrl_pref.data import preference_buffer
+
+    if kind == "filelock":
+        preference_buffer.fcntl = None
+
+
+def append_pairs_forever(path: str, log: str, ready, lock: str = "flock") -> None:
     """Appends three numbered pairs at a time, logging each committed end."""
+    use_lock(lock)
     buffer = PreferenceBuffer(path, capacity=40)
     seq = len(buffer) and int(buffer[-1:]["seq"][0]) + 1
     fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
@@ -37,9 +47,10 @@ def append_pairs_forever(path: str, log: str, ready) -> None:
         os.write(fd, f"{seq}\n".encode())  # committed up to seq
 
 
-def append_hundred_pairs(path: str, first: int, go) -> None:
+def append_hundred_pairs(path: str, first: int, go, lock: str = "flock") -> None:
     """Waits for ``go``, then appends pairs ``first .. first + 99`` one at a time (both
     writers create the directory if it is not there yet)."""
+    use_lock(lock)
     go.wait()
     buffer = PreferenceBuffer(path, capacity=500, sync=True)
     for seq in range(first, first + 100):

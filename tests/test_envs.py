@@ -236,3 +236,39 @@ def test_headless_defaults_follow_the_gl_backend_a_machine_sets(monkeypatch, pre
 
     assert (os.environ["MUJOCO_GL"], os.environ["PYOPENGL_PLATFORM"]) == expected
     assert os.environ["SDL_VIDEODRIVER"] == "dummy"
+
+
+@pytest.mark.parametrize(
+    "name, state",
+    [("gym:Pendulum-v1", 3), ("dm_control:cartpole-swingup", 5), ("metaworld:reach-v3", 39)],
+)
+def test_an_env_named_by_its_family_gives_frames_and_its_state(name, state):
+    from torchrl_pref.envs import episode_length
+
+    env = make_env(name, seed=0, size=48)
+    td = env.rollout(4)
+    assert td["pixels"].shape == (4, 3, 48, 48) and td["pixels"].dtype == torch.uint8
+    assert td["observation"].shape == (4, state) and td["pixels"].float().std() > 0
+    check_env_specs(env)
+    env.close()
+    assert (
+        episode_length(name)
+        == {"gym": 200, "dm_control": 1000, "metaworld": 500}[name.split(":")[0]]
+    )
+
+
+@pytest.mark.parametrize(
+    "name, match",
+    [
+        ("pong", "gym:<Gymnasium id>"),
+        ("gym:", "expected one of"),
+        ("dm_control:cartpole", "'<domain>-<task>'"),
+        ("dm_control:cartpole-fly", "not a dm_control suite task"),
+        ("gym:NoSuchEnv-v0", "gym:NoSuchEnv-v0"),
+    ],
+)
+def test_a_bad_env_name_is_refused_naming_the_forms(name, match):
+    from torchrl_pref.envs import episode_length
+
+    with pytest.raises(ValueError, match=match):
+        episode_length(name)

@@ -239,3 +239,39 @@ def test_a_saved_reward_in_a_fresh_process_rewards_a_collector_as_relabel_does(t
     relabel(rb, store, RewardEnsemble.load(model))
     relabelled = (rb[:]["next", "reward"] - STATS[0]) / STATS[1]
     torch.testing.assert_close(batch["next", "reward"], relabelled, rtol=0, atol=1e-6)
+
+
+def test_a_saved_reward_carries_its_frame_recipe_and_refuses_another_frame(tmp_path):
+    """Measured before: ``reward_model/`` recorded no frame convention, so a reward trained
+    on the frame after the action loaded as ``before`` and scored other frames."""
+    ensemble = RewardEnsemble((1, 36, 36), action_dim=1, num_members=2)
+    ensemble.frame_recipe = {"frame": "after", "domain": "mountaincar", "size": 36}
+    loaded = LearnedReward.load(ensemble.save(tmp_path / "reward_model"))
+    assert loaded.frame == "after" and loaded.ensemble.frame_recipe["size"] == 36
+    with pytest.raises(ValueError, match="trained on the frame 'after'"):
+        LearnedReward.load(tmp_path / "reward_model", frame="before")
+    ensemble.frame_recipe = {"frame": "sideways"}
+    with pytest.raises(ValueError, match="frame_recipe's frame"):
+        ensemble.save(tmp_path / "other")
+
+
+def test_wrapping_an_env_checks_its_specs_against_the_reward():
+    """The env's frames and action are checked when the transform is appended, naming what
+    differs. Measured before: nothing was checked, and a missing frames entry was reported
+    at the first step as 'got (1,)'."""
+    wrong_size = RewardEnsemble((3, 48, 48), action_dim=2, num_members=1)
+    wrong_size.frame_recipe = {"frame": "before", "size": 48}
+    match = r"shape \(3, 36, 36\) \(the ensemble reads \(3, 48, 48\)\).*size=48"
+    with pytest.raises(ValueError, match=match):
+        _ = TransformedEnv(Square(), LearnedReward(wrong_size)).observation_spec
+    with pytest.raises(ValueError, match="reads actions of size 3"):
+        _ = TransformedEnv(Square(), LearnedReward(RewardEnsemble(FRAME, action_dim=3))).action_spec
+    renamed = TransformedEnv(Square(), RenameTransform(["pixels"], ["frames"]))
+    with pytest.raises(KeyError, match=r"reads 'pixels': the env's observations are \[.*frames"):
+        renamed.append_transform(LearnedReward(RewardEnsemble(FRAME, action_dim=2)))
+        _ = renamed.observation_spec
+    ok = TransformedEnv(Square(), LearnedReward(RewardEnsemble(FRAME, action_dim=2, num_members=1)))
+    assert ok.rollout(3)["next", "reward"].shape == (3, 1)
+    steps = TensorDict(action=torch.zeros(2, 2), batch_size=[2])
+    with pytest.raises(KeyError, match="reads 'pixels', which is not among"):
+        LearnedReward(RewardEnsemble(FRAME, action_dim=2))(steps)

@@ -103,14 +103,27 @@ def test_a_refused_append_to_a_full_buffer_evicts_nothing(tmp_path, spoil, error
     assert_intact(reopened[:])
 
 
-def test_sigkill_at_random_moments_leaves_exactly_the_committed_pairs(tmp_path):
+LOCKS = ["flock", "filelock"]  # filelock: what a machine without fcntl (Windows) locks with
+
+
+@pytest.fixture(params=LOCKS)
+def lock(request, monkeypatch):
+    """Each lock the buffer can take, in this process and in the writers it starts."""
+    if request.param == "filelock":
+        from torchrl_pref.data import preference_buffer
+
+        monkeypatch.setattr(preference_buffer, "fcntl", None)
+    return request.param
+
+
+def test_sigkill_at_random_moments_leaves_exactly_the_committed_pairs(tmp_path, lock):
     """Ten kills at random moments of a writer appending in a loop (each run resumes the last)."""
     path, log = str(tmp_path / "prefs"), tmp_path / "committed.log"
     delays = random.Random(0)
     reported = 0
     for _ in range(10):
         ready = processes.ready_event()
-        proc = processes.start(writers.append_pairs_forever, path, str(log), ready)
+        proc = processes.start(writers.append_pairs_forever, path, str(log), ready, lock)
         assert ready.wait(120)
         time.sleep(delays.uniform(0.0, 0.4))
         os.kill(proc.pid, signal.SIGKILL)
@@ -128,11 +141,13 @@ def test_sigkill_at_random_moments_leaves_exactly_the_committed_pairs(tmp_path):
     assert reported > 3
 
 
-def test_two_processes_appending_to_one_buffer_lose_and_mix_nothing(tmp_path):
+def test_two_processes_appending_to_one_buffer_lose_and_mix_nothing(tmp_path, lock):
     """Measured before the lock: 200 appends from two writers left 101 pairs, some with one
     writer's label and the other's pixels; on an empty directory one writer crashed."""
     path, go = str(tmp_path / "prefs"), processes.ready_event()
-    procs = [processes.start(writers.append_hundred_pairs, path, first, go) for first in (0, 1000)]
+    procs = [
+        processes.start(writers.append_hundred_pairs, path, first, go, lock) for first in (0, 1000)
+    ]
     go.set()  # both are waiting at the start: released together
     for proc in procs:
         proc.join(120)
@@ -152,16 +167,35 @@ def test_a_reader_sees_appends_made_through_another_handle(tmp_path):
     assert_intact(writer.sample(16))
 
 
-def test_a_second_writer_waits_for_the_lock_then_times_out_naming_it(tmp_path):
-    import fcntl
+def test_a_second_writer_waits_for_the_lock_then_times_out_naming_it(tmp_path, lock):
+    from filelock import FileLock
 
     buffer = PreferenceBuffer(tmp_path, capacity=4, lock_timeout=0.2)
-    with open(tmp_path / "lock") as held:
-        fcntl.flock(held, fcntl.LOCK_EX)  # another process in the middle of an append
-        with pytest.raises(TimeoutError, match="lock stayed locked"):
-            buffer.extend(make_pairs(0, 1))
+    # another process in the middle of an append (filelock takes flock where it exists)
+    held = FileLock(tmp_path / "lock", is_singleton=False, preserve_lock_file=True)
+    with held, pytest.raises(TimeoutError, match="lock stayed locked"):
+        buffer.extend(make_pairs(0, 1))
     buffer.extend(make_pairs(0, 1))
     assert len(buffer) == 1
+    assert (tmp_path / "lock").exists()  # the lock file stays: no writer locks a ghost
+
+
+def test_the_package_imports_where_fcntl_does_not_exist(tmp_path):
+    """As on Windows: ``import torchrl_pref`` and a buffer's round trip without fcntl."""
+    code = (
+        "import sys; sys.modules['fcntl'] = None\n"  # import fcntl raises ImportError
+        "import torch, torchrl_pref\n"
+        "from tests._synthetic import make_pairs\n"
+        f"b = torchrl_pref.PreferenceBuffer({str(tmp_path)!r}, capacity=4)\n"
+        "b.extend(make_pairs(0, 2)); assert len(b) == 2\n"
+        "from torchrl_pref.data import preference_buffer; assert preference_buffer.fcntl is None\n"
+    )
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
 
 
 def committed(tmp_path) -> PreferenceBuffer:

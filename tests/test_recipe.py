@@ -66,6 +66,8 @@ def test_recipe_runs_each_domain(tmp_path, domain):
     summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
     assert summary["frames"] == 400
     assert summary["asked"] == 16 and summary["labels"] == 16  # two rounds of 8 (oracle)
+    # the recipe logs through `logging`: its lines reach Hydra's log file too
+    assert "summary: {'frames': 400" in (tmp_path / "hydra" / "pebble_aug.log").read_text()
     assert 0 < summary["reward_train_s"] <= summary["feedback_s"] < summary["wall_s"]
     assert len(PreferenceBuffer(run_dir / "preferences")) == 16  # labels persisted
     for name in (
@@ -1122,7 +1124,7 @@ def train_in_process(*overrides: str) -> None:
     recipe = recipe_module("pebble_aug")
     with initialize_config_dir(str(REPO / "recipes" / "config"), version_base="1.3"):
         cfg = compose(config_name="pebble_aug", overrides=[*TINY, *overrides])
-    recipe_module("schema").validate_config(cfg)
+    cfg = recipe.run_config(cfg, [*TINY, *overrides])
     with ExitStack() as closing:
         recipe.train(cfg, closing)
 
@@ -1258,3 +1260,74 @@ def test_hydra_s_files_go_into_the_run_not_the_working_directory(tmp_path):
     assert sorted(p.name for p in cwd.iterdir()) == ["run"]
     assert (run_dir / "hydra" / ".hydra" / "config.yaml").exists()
     assert (run_dir / "hydra" / "pebble_aug.log").exists()
+
+
+def test_a_resume_runs_its_saved_config_and_refuses_a_changed_one(tmp_path):
+    """``resume=`` continues the run as it was started. Measured before: resuming with
+    ``seed=7`` and another ``optim.lr`` changed both silently and overwrote config.yaml,
+    and a resume without the run's overrides ran the composed defaults."""
+    run_dir = run_recipe(tmp_path, "collector.total_frames=200", "checkpoint.interval=100")
+    saved = (run_dir / "config.yaml").read_bytes()
+    recipe = [sys.executable, str(REPO / "recipes" / "pebble_aug.py")]
+    changed = [*TINY, f"resume={run_dir}", "seed=7", "optim.lr=0.001", "threads=1"]
+    done = subprocess.run(
+        [*recipe, *changed, f"hydra.run.dir={tmp_path / 'h1'}"],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path,
+    )  # fmt: skip
+    assert done.returncode != 0
+    assert "seed=7 (the run has 0)" in done.stderr and "optim.lr=0.001" in done.stderr
+    assert "threads" not in done.stderr.split("changes")[1].split(". Leave")[0]  # allowed
+    assert (run_dir / "config.yaml").read_bytes() == saved
+    # nothing but the run and a longer budget: the run's own config goes on
+    done = subprocess.run(
+        [*recipe, f"resume={run_dir}", "collector.total_frames=300",
+         f"hydra.run.dir={tmp_path / 'h2'}"],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    config = yaml.safe_load((run_dir / "config.yaml").read_text())
+    assert config["collector"]["total_frames"] == 300
+    assert config["pebble"]["segment"] == 10 and config["reward"]["epochs"] == 1  # TINY's
+    assert yaml.safe_load((run_dir / "summary.yaml").read_text())["frames"] == 300
+
+
+def test_a_new_policy_trains_on_a_saved_reward_and_its_frames_are_checked(tmp_path):
+    """``reward.load=PATH``: SAC on a run's saved reward, no feedback; a run whose frames
+    differ from those the reward was trained on is refused, naming the key."""
+    run_dir = run_recipe(tmp_path)
+    model = run_dir / "reward_model"
+    assert json.loads((model / "config.json").read_text())["frame_recipe"]["size"] == 84
+    recipe = [sys.executable, str(REPO / "recipes" / "pebble_aug.py"), *TINY]
+    reuse = tmp_path / "reuse"
+    done = subprocess.run(
+        [*recipe, f"reward.load={model}", f"run_dir={reuse}", f"hydra.run.dir={tmp_path / 'h1'}"],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = yaml.safe_load((reuse / "summary.yaml").read_text())
+    assert summary["frames"] == 400 and summary["asked"] == 0 and summary["labels"] == 0
+    assert not (reuse / "reward_model").exists()  # nothing was trained: nothing to save
+    other = subprocess.run(
+        [*recipe, f"reward.load={model}", "env.size=48", f"run_dir={tmp_path / 'other'}",
+         f"hydra.run.dir={tmp_path / 'h2'}"],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path,
+    )  # fmt: skip
+    assert other.returncode != 0 and "size: 84 there, 48 here" in other.stderr
+
+
+#: One env of each family by name, none of the three presets.
+NAMED_ENVS = ["gym:Pendulum-v1", "dm_control:cartpole-swingup", "metaworld:reach-v3"]
+
+
+@pytest.mark.parametrize("domain", NAMED_ENVS)
+def test_recipe_runs_an_env_named_by_its_family(tmp_path, domain):
+    """``env.domain`` takes any Gymnasium id, dm_control domain-task or Meta-World task:
+    PEBBLE with the augmentation on its rendered frames, two rounds of labels."""
+    run_dir = run_recipe(tmp_path, f"env.domain={domain}", "env.size=48")
+    summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
+    assert summary["frames"] == 400 and summary["labels"] == 16
+    saved = json.loads((run_dir / "reward_model" / "config.json").read_text())
+    assert saved["frame_recipe"]["domain"] == domain and saved["kwargs"]["frame_shape"][1:] == [
+        48,
+        48,
+    ]

@@ -122,3 +122,14 @@ def test_the_precision_check_fails_where_auto_picked_the_slower(
     out = capsys.readouterr().out
     assert f"auto (chose {auto})" in out and f"auto chose {auto}" in out
     assert ("FAIL: auto's pick" in out) == bool(code)
+
+
+def test_random_policy_returns(tmp_path):
+    out = tmp_path / "random.csv"
+    cmd = [sys.executable, str(REPO / "scripts" / "random_policy_returns.py"), "mountaincar"]
+    cmd += ["--episodes", "2", "--csv", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "mountaincar: random policy, 2 episodes, IQM" in done.stdout
+    rows = out.read_text().splitlines()
+    assert rows[0] == "domain,episode,return" and len(rows) == 3

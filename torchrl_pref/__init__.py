@@ -6,8 +6,8 @@ uvicorn) and is imported when first used; the environment factories
 (``torchrl_pref.envs``) need the ``envs`` extra. The tooling of the package's own
 studies is apart, in ``torchrl_pref.studies``.
 
-POSIX only (Linux, macOS): the preference buffer serialises its writers with
-``fcntl.flock``.
+The preference buffer serialises its writers with ``fcntl.flock`` (Linux, macOS) or,
+where there is no ``fcntl`` (Windows), with ``filelock``'s lock.
 """
 
 from importlib import metadata as _metadata

@@ -95,6 +95,7 @@ reward:
   batch_pairs: 128
   heldout_pairs: 256         # pairs scored against the true reward after each round...
   heldout_every: 5           # ...drawn from every 5th episode, never a query (0: any episode)
+  load: null                 # a run's reward_model/: SAC on that reward, no feedback (its frames checked)
 
 
 eval:

@@ -1,7 +1,7 @@
 # quadruped-walk at CPU scale: 100k frames of PEBBLE (+ augmentation) within 30 minutes on
 # 2 cores (docs/recipe.md, "The paper's domains on 2 cores"). What differs from B-Pref's
 # GPU settings (quadruped_walk.yaml), each for the time it costs here:
-#   0.5 SAC updates per frame (one update of a 2x256 MLP SAC at batch 256: ~12 ms);
+#   0.5 SAC updates per frame at batch 128 (a 2x256 SAC update: ~10 ms; at batch 256 12-18 ms);
 #   4 rounds of 25 labels (100 in all), reward training capped at 10 epochs;
 #   64x64 frames drawn without MuJoCo's floor reflection (2.0 ms a frame, not 4.4).
 # python recipes/pebble_aug.py --config-name quadruped_walk_cpu
@@ -19,7 +19,7 @@ collector:
   init_random_frames: 1000
 replay_buffer:
   size: 100000
-  batch_size: 256
+  batch_size: 128
 policy:
   hidden: [256, 256]
   activation: relu

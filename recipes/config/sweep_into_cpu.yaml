@@ -1,7 +1,7 @@
 # Meta-World sweep-into at CPU scale: 100k frames of PEBBLE (+ augmentation) within 30
 # minutes on 2 cores (docs/recipe.md, "The paper's domains on 2 cores"). What differs from
 # B-Pref's settings (sweep_into.yaml), each for the time it costs here:
-#   0.25 SAC updates per frame (a sweep-into env step with its 64x64 frame: ~8.5 ms);
+#   0.25 SAC updates per frame at batch 128 (a sweep-into step with its 64x64 frame: ~12 ms);
 #   4 rounds of 25 labels (100 in all, every 10k frames), reward training capped at 10 epochs;
 #   2x256 SAC nets (B-Pref: 3x256), 64x64 frames drawn without MuJoCo's table reflection.
 # python recipes/pebble_aug.py --config-name sweep_into_cpu
@@ -19,7 +19,7 @@ collector:
   init_random_frames: 1000
 replay_buffer:
   size: 100000
-  batch_size: 256
+  batch_size: 128
 policy:
   hidden: [256, 256]
   activation: relu

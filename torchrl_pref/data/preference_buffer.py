@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import math
 import os
@@ -18,6 +17,11 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorStorage
+
+try:
+    import fcntl
+except ImportError:  # Windows: filelock's lock (PreferenceBuffer._locked)
+    fcntl = None
 
 from torchrl_pref.data.formats import check_format, stamp
 from torchrl_pref.data.integrity import (
@@ -165,11 +169,19 @@ class PreferenceBuffer:
 
     @contextlib.contextmanager
     def _locked(self, exclusive: bool) -> Iterator[None]:
+        """Writers one at a time, readers beside each other: ``fcntl.flock`` on the
+        ``lock`` file (released when the process dies, however it dies), or where
+        there is no ``fcntl`` (Windows) filelock's lock on it, taken by readers too."""
         path = self.directory / _LOCK
         try:  # a link (a dangling one would be created outside) is refused by name
             fd = open_no_link(path, os.O_RDWR | os.O_CREAT, 0o644)
         except PermissionError:  # a read-only copy: readers still lock it
             fd = open_no_link(path, os.O_RDONLY)
+        if fcntl is None:
+            os.close(fd)
+            with self._portable_lock(path):
+                yield
+            return
         try:
             mode = fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH
             deadline = time.monotonic() + self.lock_timeout
@@ -186,6 +198,30 @@ class PreferenceBuffer:
             yield
         finally:
             os.close(fd)  # releases the lock
+
+    @contextlib.contextmanager
+    def _portable_lock(self, path: Path) -> Iterator[None]:
+        from filelock import FileLock, Timeout
+
+        # a lock the OS releases when its holder dies (no soft fallback), on a file that
+        # stays (deleting it would let a waiting writer lock a file the next one no
+        # longer sees)
+        lock = FileLock(
+            path, timeout=self.lock_timeout, fallback_to_soft=False, preserve_lock_file=True
+        )
+        try:
+            lock.acquire(poll_interval=0.01)
+        except Timeout:
+            raise TimeoutError(
+                f"{path} stayed locked by another writer for {self.lock_timeout} s."
+            ) from None
+        except PermissionError:  # a read-only copy: nobody can write it, readers need no lock
+            yield
+            return
+        try:
+            yield
+        finally:
+            lock.release()
 
     @contextlib.contextmanager
     def _current(self, exclusive: bool = False) -> Iterator[None]:

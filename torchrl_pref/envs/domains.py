@@ -57,7 +57,60 @@ EPISODE_LENGTHS = {"mountaincar": 999, "quadruped_walk": 1000, "sweep_into": 500
 TERMINATES_AT_GOAL = ("mountaincar",)
 
 
-def episode_length(domain: Domain, max_steps: int | None = None) -> int:
+#: Prefixes of an env named by its family (``make_env("gym:Pendulum-v1")``).
+FAMILIES = ("gym", "dm_control", "metaworld")
+
+
+def split_name(name: str) -> tuple[str, str]:
+    """``"gym:Pendulum-v1"`` -> ``("gym", "Pendulum-v1")``; a preset -> ``("preset", name)``.
+
+    Examples:
+        >>> split_name("dm_control:cartpole-swingup"), split_name("sweep_into")
+        (('dm_control', 'cartpole-swingup'), ('preset', 'sweep_into'))
+    """
+    if name in DOMAINS:
+        return "preset", name
+    family, _, rest = name.partition(":")
+    if family not in FAMILIES or not rest:
+        raise ValueError(
+            f"Unknown domain {name!r}; expected one of {DOMAINS}, or an env by name: "
+            "'gym:<Gymnasium id>', 'dm_control:<domain>-<task>' or 'metaworld:<task>' "
+            "(e.g. 'gym:Pendulum-v1', 'dm_control:cartpole-swingup', 'metaworld:reach-v3')."
+        )
+    if family == "dm_control" and "-" not in rest:
+        raise ValueError(f"{name!r}: a dm_control env is named '<domain>-<task>'.")
+    return family, rest
+
+
+def _named_episode_length(family: str, name: str) -> int:
+    """The time limit of an env named by its family, read without stepping it."""
+    if family == "gym":
+        require("envs", "gymnasium")
+        import gymnasium as gym
+
+        try:
+            steps = gym.spec(name).max_episode_steps
+        except gym.error.Error as err:
+            raise ValueError(f"gym:{name}: {err}") from err
+        if steps is None:
+            raise ValueError(f"gym:{name} has no time limit: set env.max_steps.")
+        return int(steps)
+    if family == "metaworld":
+        return 500  # every Meta-World v3 task's max_path_length
+    require("envs", "dm_control")
+    from dm_control import suite
+
+    domain, task = name.split("-", 1)
+    if (domain, task) not in suite.ALL_TASKS:
+        raise ValueError(f"dm_control:{name} is not a dm_control suite task.")
+    env = suite.load(domain, task)
+    try:
+        return int(env._step_limit)
+    finally:
+        env.close()
+
+
+def episode_length(domain: Domain | str, max_steps: int | None = None) -> int:
     """Steps of a full episode of ``domain``: its time limit, or ``max_steps`` if sooner
     (``make_env(max_steps=)``).
 
@@ -67,7 +120,8 @@ def episode_length(domain: Domain, max_steps: int | None = None) -> int:
         >>> episode_length("sweep_into", max_steps=2000)
         500
     """
-    limit = EPISODE_LENGTHS[domain]
+    family, name = split_name(domain)
+    limit = EPISODE_LENGTHS[name] if family == "preset" else _named_episode_length(family, name)
     return limit if max_steps is None else min(limit, max_steps)
 
 
@@ -279,7 +333,12 @@ def _metaworld_fixes(
 
 
 def _sweep_into(
-    seed: int, size: int, fast_render: bool, pixels: bool = True, reflections: bool = True
+    seed: int,
+    size: int,
+    fast_render: bool,
+    pixels: bool = True,
+    reflections: bool = True,
+    task: str = "sweep-into-v3",
 ) -> EnvBase:
     import gymnasium as gym
     import metaworld  # noqa: F401  (registers Meta-World/MT1)
@@ -288,7 +347,7 @@ def _sweep_into(
 
     raw = gym.make(
         "Meta-World/MT1",
-        env_name="sweep-into-v3",
+        env_name=task,
         seed=seed,
         render_mode="rgb_array",
         camera_name="corner",
@@ -311,8 +370,38 @@ def _sweep_into(
     return env
 
 
+def _named_gym(name: str, seed: int, pixels: bool) -> EnvBase:
+    from torchrl.envs import GymEnv
+
+    env = GymEnv(name, from_pixels=pixels, pixels_only=False)
+    env.set_seed(seed)
+    return env
+
+
+def _named_dm_control(
+    name: str, seed: int, size: int, fast_render: bool, pixels: bool, reflections: bool
+) -> EnvBase:
+    from dm_control import suite
+    from torchrl.envs import DMControlWrapper
+
+    domain, task = name.split("-", 1)
+    base = suite.load(domain, task, task_kwargs={"random": seed})
+    if fast_render:
+        _fast_render(base.physics.model)
+    env = _dm_control_pixels(base, size, 0, reflections) if pixels else base
+    wrapped = DMControlWrapper(env, from_pixels=False, pixels_only=False)
+    wrapped.from_pixels = pixels
+    return wrapped
+
+
+def _named_metaworld(
+    name: str, seed: int, size: int, fast_render: bool, pixels: bool, reflections: bool
+) -> EnvBase:
+    return _sweep_into(seed, size, fast_render, pixels, reflections, task=name)
+
+
 def make_env(
-    domain: Domain = "mountaincar",
+    domain: Domain | str = "mountaincar",
     seed: int = 0,
     size: int = 84,
     grayscale: bool = False,
@@ -324,12 +413,16 @@ def make_env(
     episode_reward: bool = False,
     max_steps: int | None = None,
 ) -> TransformedEnv:
-    """One of the paper's domains on pixels, with the state, as a TorchRL env.
+    """One of the paper's domains, or any env by name, on pixels with the state, as a
+    TorchRL env.
 
     Args:
         domain: ``"mountaincar"`` (gymnasium MountainCarContinuous-v0, pygame renders
             400x600), ``"quadruped_walk"`` (dm_control, camera 2) or
-            ``"sweep_into"`` (Meta-World sweep-into-v3, corner camera).
+            ``"sweep_into"`` (Meta-World sweep-into-v3, corner camera); or an env by
+            name: ``"gym:<id>"`` (a Gymnasium id with a Box observation; its
+            ``render()`` frames), ``"dm_control:<domain>-<task>"`` (camera 0, the state
+            entries concatenated) or ``"metaworld:<task>"`` (an MT1 task, corner camera).
         seed: seeds torch, numpy and the env.
         size: frame height and width.
         grayscale: one channel instead of RGB.
@@ -354,12 +447,15 @@ def make_env(
         >>> td["pixels"].shape, td["pixels"].dtype, td["observation"].shape
         (torch.Size([3, 84, 84]), torch.uint8, torch.Size([2]))
     """
+    family, name = split_name(domain)  # an unknown name is refused here, naming the forms
+    presets = {
+        "mountaincar": "gymnasium",
+        "quadruped_walk": "dm_control",
+        "sweep_into": "metaworld",
+    }
     require(
-        "envs",
-        {"mountaincar": "gymnasium", "quadruped_walk": "dm_control"}.get(domain, "metaworld"),
+        "envs", presets[name] if family == "preset" else {"gym": "gymnasium"}.get(family, family)
     )
-    if domain not in DOMAINS:
-        raise ValueError(f"Unknown domain {domain!r}; expected one of {DOMAINS}.")
     if frame_stack < 1:
         raise ValueError(f"frame_stack must be >= 1, got {frame_stack}.")
     if max_steps is not None and (isinstance(max_steps, bool) or max_steps < 1):
@@ -370,14 +466,20 @@ def make_env(
         base = _mountaincar(seed, size, fast_render, pixels)
     elif domain == "quadruped_walk":
         base = _quadruped_walk(seed, size, fast_render, pixels, reflections)
+    elif domain == "sweep_into":
+        base = _sweep_into(seed, size, fast_render, pixels, reflections)
+    elif family == "gym":
+        base = _named_gym(name, seed, pixels)
+    elif family == "dm_control":
+        base = _named_dm_control(name, seed, size, fast_render, pixels, reflections)
+    else:
+        base = _named_metaworld(name, seed, size, fast_render, pixels, reflections)
+    if domain == "quadruped_walk" or family == "dm_control":  # named entries: one state vector
         state_keys = [k for k in base.observation_spec if k != "pixels"]
         transforms.append(CatTensors(in_keys=state_keys, out_key="observation"))
-    else:
-        base = _sweep_into(seed, size, fast_render, pixels, reflections)
     if pixels:
-        transforms.append(
-            PrepareFrames(size=size, grayscale=grayscale, flip=domain == "sweep_into")
-        )
+        metaworld = domain == "sweep_into" or family == "metaworld"
+        transforms.append(PrepareFrames(size=size, grayscale=grayscale, flip=metaworld))
     elif frame_stack > 1:
         raise ValueError("frame_stack stacks frames: it needs pixels=True.")
     transforms += [

@@ -245,6 +245,10 @@ class RewardEnsemble(nn.Module):
         self.dedupe = dedupe
         # device -> the precision "auto" resolved there, kept for the ensemble's life
         self._resolved: dict[str, str] = {}
+        #: how the frames it reads were made (``frame``: "before"/"after", the env's
+        #: domain, size, channels, stack, renderer): set by whoever trains it, saved and
+        #: loaded with it, checked by ``LearnedReward`` (None: not recorded)
+        self.frame_recipe: dict | None = None
         if self._reads_states:  # MLP members, nothing to lay out
             self.members = nn.ModuleList(
                 StateRewardNet(self.frame_shape[0], action_dim, hidden_dim)
@@ -278,8 +282,8 @@ class RewardEnsemble(nn.Module):
         return dict(self._config)
 
     def save(self, directory, stats: tuple[float, float] | None = None):
-        """Write the ensemble into ``directory`` (its arguments, weights and ``stats``, the
-        ``(offset, scale)`` its rewards were normalised with): see
+        """Write the ensemble into ``directory`` (its arguments, weights, ``frame_recipe``
+        and ``stats``, the ``(offset, scale)`` its rewards were normalised with): see
         :mod:`torchrl_pref.modules.reward_file`.
 
         Examples:

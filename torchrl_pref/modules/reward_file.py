@@ -3,7 +3,8 @@ normalisation a run applied, loadable in a fresh process without unpickling anyt
 
 A reward model directory holds ``config.json`` (``format_version``, the versions of
 torchrl_pref, torch and torchrl that wrote it, the constructor's arguments, the
-``(offset, scale)`` of the run's rewards and the precision ``"auto"`` resolved to),
+``(offset, scale)`` of the run's rewards, the precision ``"auto"`` resolved to and the
+``frame_recipe``: how the frames it was trained on were made),
 ``weights.pt`` (the state dict, read with ``torch.load(weights_only=True)``) and
 ``manifest.json`` (each file's size and SHA-256, checked before anything is read).
 
@@ -105,6 +106,22 @@ def check_stats(stats, where: str, error: type[Exception] = IntegrityError):
     return offset, scale
 
 
+def check_frame_recipe(recipe, where: str, error: type[Exception] = IntegrityError):
+    """``None`` or a mapping of names to JSON scalars, with ``frame`` "before"/"after"."""
+    if recipe is None:
+        return None
+    scalars = (str, int, float, bool, type(None))
+    if not isinstance(recipe, Mapping) or not all(
+        isinstance(k, str) and isinstance(v, scalars) for k, v in recipe.items()
+    ):
+        raise error(f"{where}: frame_recipe must map names to JSON scalars, got {recipe!r}.")
+    if recipe.get("frame", "before") not in ("before", "after"):
+        raise error(
+            f"{where}: frame_recipe's frame must be 'before' or 'after', got {recipe['frame']!r}."
+        )
+    return dict(recipe)
+
+
 def _constructed(cls, kwargs: dict) -> dict:
     """The state dict ``cls(**kwargs)`` starts with (the caller's RNG left as it was)."""
     with torch.random.fork_rng(devices=[]):
@@ -144,6 +161,7 @@ def save_reward_model(
         # what "auto" chose where it was trained: a fresh process runs the same precision
         "resolved_precision": ensemble.resolved_precision(),
         "stats": None if stats is None else list(stats),
+        "frame_recipe": check_frame_recipe(ensemble.frame_recipe, where, ValueError),
     }
     previous = previous_dir(directory)
     for path in (directory, previous):
@@ -263,6 +281,9 @@ def load_reward_model(
         ) from err
     if map_location is not None:
         ensemble.to(map_location)
+    ensemble.frame_recipe = check_frame_recipe(
+        config.get("frame_recipe"), str(directory / "config.json")
+    )
     saved = config.get("resolved_precision")
     if precision is None and saved is not None and ensemble.precision == "auto":
         if saved not in RESOLVED:

@@ -26,6 +26,12 @@ class LearnedReward(Transform):
     env wrapped with it rewards steps exactly as the run's SAC buffer was relabelled.
     ``frame="before"`` reads the frame the action was taken on (PEBBLE's
     ``r(s_t, a_t)``, the recipe's ``reward.frame=before``); ``"after"`` the next one.
+    By default, the frame the ensemble was trained on (its ``frame_recipe``, which a saved
+    model carries); another one is refused.
+
+    Wrapped around an env, it checks the env's specs against the ensemble: the frames
+    entry (present, ``uint8`` of the ensemble's ``frame_shape``) and the action's size,
+    naming what differs; the frame recipe's size and channels are those of that shape.
     The env's own reward is replaced (keep it under another name with TorchRL's
     ``RenameTransform`` placed before this one if needed).
 
@@ -38,7 +44,8 @@ class LearnedReward(Transform):
         pixels_key: the frames entry (``uint8`` ``[C, H, W]``, as the ensemble was trained on;
             default: the ensemble's ``input_key``, ``observation`` for a state ensemble).
         action_key: the action entry (read when the ensemble reads actions).
-        frame: ``"before"`` or ``"after"``.
+        frame: ``"before"`` or ``"after"`` (None: the ensemble's ``frame_recipe``, else
+            ``"before"``).
         reward_key: where the reward goes, under ``"next"``.
 
     Examples:
@@ -60,11 +67,19 @@ class LearnedReward(Transform):
         stats: tuple[float, float] | None = None,
         pixels_key: NestedKey | None = None,
         action_key: NestedKey = "action",
-        frame: Frame = "before",
+        frame: Frame | None = None,
         reward_key: NestedKey = "reward",
     ) -> None:
+        trained = (ensemble.frame_recipe or {}).get("frame")
+        if frame is None:
+            frame = trained or "before"
         if frame not in ("before", "after"):
             raise ValueError(f"frame must be 'before' or 'after', got {frame!r}.")
+        if trained is not None and frame != trained:
+            raise ValueError(
+                f"frame={frame!r}: this reward was trained on the frame {trained!r} the "
+                f"action (its frame_recipe); it would score other frames than it learned."
+            )
         if stats is not None:
             offset, scale = (float(v) for v in stats)
             if not (torch.isfinite(torch.tensor([offset, scale])).all() and scale > 0):
@@ -94,6 +109,14 @@ class LearnedReward(Transform):
         return cls(ensemble, stats=stats, **kwargs)
 
     def _rewards(self, frames: TensorDictBase, actions: TensorDictBase) -> torch.Tensor:
+        for key, where in ((self.pixels_key, frames), (self.action_key, actions)):
+            if key == self.action_key and not self.ensemble.action_dim:
+                continue
+            if key not in where.keys(True, True):
+                raise KeyError(
+                    f"LearnedReward reads {key!r}, which is not among the entries "
+                    f"{sorted(map(str, where.keys(True, True)))}."
+                )
         steps = TensorDict({"inputs": frames.get(self.pixels_key)}, batch_size=frames.batch_size)
         if self.ensemble.action_dim:
             steps["action"] = actions.get(self.action_key)
@@ -113,6 +136,51 @@ class LearnedReward(Transform):
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         return next_tensordict  # the reward is written in _step, where the action is known
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        """Checks the env gives the frames the ensemble reads (what :meth:`_step` reads)."""
+        spec = observation_spec.get(self.pixels_key, None)
+        if spec is None:
+            raise KeyError(
+                f"LearnedReward reads {self.pixels_key!r}: the env's observations are "
+                f"{sorted(map(str, observation_spec.keys(True, True)))}."
+            )
+        want = self.ensemble.frame_shape
+        shape = tuple(spec.shape[len(spec.shape) - len(want) :])
+        problems = []
+        if shape != want:
+            problems.append(f"shape {tuple(spec.shape)} (the ensemble reads {want})")
+        if len(want) == 3 and spec.dtype != torch.uint8:
+            problems.append(f"dtype {spec.dtype} (the ensemble reads uint8 frames)")
+        if problems:
+            raise ValueError(
+                f"the env's {self.pixels_key!r} has {' and '.join(problems)}{self._recipe_hint()}."
+            )
+        return observation_spec
+
+    def transform_action_spec(self, action_spec):
+        """Checks the env's action has the size the ensemble reads."""
+        if not self.ensemble.action_dim:
+            return action_spec
+        spec = (
+            action_spec.get(self.action_key, None)
+            if isinstance(action_spec, Composite)
+            else action_spec
+        )
+        if spec is None or spec.shape[-1:] != (self.ensemble.action_dim,):
+            got = "none" if spec is None else f"shape {tuple(spec.shape)}"
+            raise ValueError(
+                f"the env's {self.action_key!r} has {got}; this reward reads actions of "
+                f"size {self.ensemble.action_dim}{self._recipe_hint()}."
+            )
+        return action_spec
+
+    def _recipe_hint(self) -> str:
+        recipe = self.ensemble.frame_recipe
+        if not recipe:
+            return ""
+        made = ", ".join(f"{k}={v}" for k, v in recipe.items() if k != "frame")
+        return f"; it was trained on frames made with {made}"
 
     def transform_reward_spec(self, reward_spec: Composite) -> Composite:
         reward_spec = reward_spec.clone()
