@@ -2,7 +2,8 @@
 # minutes on 2 cores (docs/recipe.md, "The paper's domains on 2 cores"). What differs from
 # B-Pref's settings (sweep_into.yaml), each for the time it costs here:
 #   0.25 SAC updates per frame at batch 128 (a sweep-into step with its 64x64 frame: ~12 ms);
-#   4 rounds of 25 labels (100 in all, every 10k frames), reward training capped at 10 epochs;
+#   4 rounds of 10 labels (40 in all, every 10k frames), reward training capped at 10 epochs
+#   (its env steps alone, 64x64 frame included, take ~12 ms: 20 of the 30 minutes);
 #   2x256 SAC nets (B-Pref: 3x256), 64x64 frames drawn without MuJoCo's table reflection.
 # python recipes/pebble_aug.py --config-name sweep_into_cpu
 defaults:
@@ -29,8 +30,8 @@ optim:
 pebble:
   unsupervised_frames: 9000
   num_interact: 10000
-  max_feedback: 100
-  feedback_per_round: 25
+  max_feedback: 40
+  feedback_per_round: 10
   segment: 50
 reward:
   epochs: 10

@@ -201,14 +201,17 @@ class PreferenceBuffer:
 
     @contextlib.contextmanager
     def _portable_lock(self, path: Path) -> Iterator[None]:
-        from filelock import FileLock, Timeout
+        from filelock import FileLock, SoftFileLock, Timeout
 
-        # a lock the OS releases when its holder dies (no soft fallback), on a file that
-        # stays (deleting it would let a waiting writer lock a file the next one no
-        # longer sees)
-        lock = FileLock(
-            path, timeout=self.lock_timeout, fallback_to_soft=False, preserve_lock_file=True
-        )
+        if FileLock is SoftFileLock:  # neither fcntl nor msvcrt: a marker file, not an OS lock
+            lock = SoftFileLock(path.with_name(path.name + ".soft"), timeout=self.lock_timeout)
+        else:
+            # an OS lock, released when its holder dies (no soft fallback), on a file that
+            # stays (deleting it would let a waiting writer lock a file the next one no
+            # longer sees)
+            lock = FileLock(
+                path, timeout=self.lock_timeout, fallback_to_soft=False, preserve_lock_file=True
+            )
         try:
             lock.acquire(poll_interval=0.01)
         except Timeout:
