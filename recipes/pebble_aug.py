@@ -32,10 +32,9 @@ from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-# Headless rendering, chosen before MuJoCo or pygame is imported; never wait on wandb's network.
+# Headless rendering, chosen before MuJoCo or pygame is imported (wandb's mode: make_logger).
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-os.environ.setdefault("WANDB_MODE", "offline" if not os.environ.get("WANDB_API_KEY") else "online")
 
 import hydra
 import torch
@@ -86,7 +85,7 @@ from torchrl_pref.feedback import reset_critic
 from torchrl_pref.feedback.relabel import check_finite_rewards
 from torchrl_pref.modules.precision import cpu_kind, native_bf16, num_threads
 from torchrl_pref.record import evaluate_policy
-from torchrl_pref.record.video import write_query_clip
+from torchrl_pref.record.video import log_video_file, write_query_clip
 from torchrl_pref.transforms.state_entropy import StateEntropyReward
 
 log = logging.getLogger(__name__)
@@ -156,10 +155,11 @@ def new_step_rewards(ensemble, data, inputs, stats) -> torch.Tensor:
     return check_finite_rewards(rewards, "learned rewards of new steps")
 
 
-def save_query_clips(cfg, queries, round_index: int, logger) -> list[Path]:
+def save_query_clips(cfg, queries, round_index: int, logger, frames: int) -> list[Path]:
     """The round's first ``logger.query_videos`` queries as side-by-side mp4 clips.
 
-    Written under ``run_dir/queries``; a wandb logger also gets them as videos.
+    Written under ``run_dir/queries``; a wandb logger also gets them as videos, at the
+    round's frame.
     """
     paths = []
     for i in range(min(cfg.logger.query_videos, queries.shape[0])):
@@ -169,12 +169,9 @@ def save_query_clips(cfg, queries, round_index: int, logger) -> list[Path]:
         run_dir = Path(cfg.run_dir)
         path = refuse_symlinks(run_dir / "queries" / name, run_dir)  # never through a link
         paths.append(write_query_clip(pixels, path))
-    if paths and cfg.logger.backend == "wandb":
-        import wandb
-
-        logger.experiment.log(
-            {f"queries/pair{i}": wandb.Video(str(p), format="mp4") for i, p in enumerate(paths)}
-        )
+    if cfg.logger.backend == "wandb":
+        for i, path in enumerate(paths):
+            log_video_file(logger, f"queries/pair{i}", path, frames)
     return paths
 
 
@@ -498,7 +495,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
                         f"(reward.precision={cfg.reward.precision}, {cpu_kind()})"
                     )
                 state.reward_train_s += result.metrics.get("time/reward_train", 0.0)
-                save_query_clips(cfg, result.queries, round_.rounds - 1, logger)
+                save_query_clips(cfg, result.queries, round_.rounds - 1, logger, frames)
                 if len(buffer):
                     state.reward_heldout = heldout_scores(cfg, store, ensemble, round_.rounds)
                     metrics.update(state.reward_heldout)

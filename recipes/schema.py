@@ -259,6 +259,17 @@ class LoggerConfig:
     project: str = _text(check=_no_blank)
     exp_name: str = _text(check=_path_part)  # a directory of the logs (and of run_dir's default)
     query_videos: int = rule(0, 1000)
+    # wandb's grouping of a sweep's runs (each null: the default the recipe names)
+    group: str | None = field(
+        default=None, metadata={"rule": Rule(check=_no_blank, null="<exp_name>-<arm_name>")}
+    )
+    job_type: str | None = field(
+        default=None, metadata={"rule": Rule(check=_no_blank, null="the teacher's kind")}
+    )
+    name: str | None = field(
+        default=None,
+        metadata={"rule": Rule(check=_no_blank, null="<exp_name>-<arm_name>-seed<seed>")},
+    )
 
 
 @dataclass

@@ -488,11 +488,17 @@ def make_logger(cfg: DictConfig, state_dict: dict | None = None):
     kwargs = {}
     if backend == "wandb":
         require("recipes", "wandb")
-        online = bool(os.environ.get("WANDB_API_KEY")) and os.environ.get("WANDB_MODE") != "offline"
+        name = f"{cfg.logger.exp_name}-{cfg.arm_name}"
         kwargs["wandb_kwargs"] = {
-            "offline": not online,
+            "offline": not wandb_online(),
             "project": cfg.logger.project,
-            "config": OmegaConf.to_container(cfg, resolve=True),
+            # the config's own keys (torchrl's package list would replace `env`): the
+            # packages go under `runtime`
+            "config": {**OmegaConf.to_container(cfg, resolve=True), "runtime": runtime()},
+            "log_env_packages": False,
+            "name": cfg.logger.name or f"{name}-seed{cfg.seed}",
+            "group": cfg.logger.group or name,
+            "job_type": cfg.logger.job_type or cfg.teacher.kind,
         }
     exp_name = cfg.logger.exp_name
     if state_dict is not None:  # the run directory may have moved since: log inside it
@@ -523,6 +529,39 @@ def make_logger(cfg: DictConfig, state_dict: dict | None = None):
     if backend == "csv":  # get_logger's mp4 needs torchcodec; run_dir/videos has the mp4s
         logger.experiment.video_format = "pt"
     return logger
+
+
+def wandb_online() -> bool:
+    """Online as wandb decides it: ``WANDB_MODE`` when set, else whether a key exists
+    (``WANDB_API_KEY``, or ``wandb login``'s entry in ``~/.netrc``); offline without one,
+    so a run never waits on wandb's network for a login that cannot come."""
+    import netrc
+    from urllib.parse import urlparse
+
+    mode = os.environ.get("WANDB_MODE")
+    if mode:
+        return mode in ("online", "run")
+    if os.environ.get("WANDB_API_KEY"):
+        return True
+    host = urlparse(os.environ.get("WANDB_BASE_URL", "https://api.wandb.ai")).hostname
+    try:
+        return netrc.netrc().authenticators(host) is not None
+    except (OSError, netrc.NetrcParseError):
+        return False
+
+
+def runtime() -> dict[str, str]:
+    """What ran the run: Python, the platform and the versions of the stack."""
+    import platform
+    from importlib import metadata
+
+    versions = {}
+    for package in ("torchrl-pref", "torch", "torchrl", "tensordict", "numpy", "wandb"):
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            continue
+    return {"python": platform.python_version(), "platform": platform.platform(), **versions}
 
 
 def log_metrics(logger, metrics: dict[str, float], step: int) -> None:

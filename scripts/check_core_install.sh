@@ -13,11 +13,14 @@ trap 'rm -rf "$work"' EXIT
 rm -rf build torchrl_pref.egg-info
 # what the package index shows and accepts: the long description renders, the metadata holds
 .venv/bin/twine check --strict "$work"/dist/* "$work"/dist_no_isolation/*
-# the sdist holds the package and what builds it, not tests that cannot run without the repo
-if tar tzf "$work"/dist/*.tar.gz | grep -E "/(tests|recipes)/|/conftest.py$"; then
-  echo "the sdist ships tests or recipes it cannot run" >&2
+# the sdist holds the package, the recipes and what builds them, not tests that cannot run
+# without the repository
+if tar tzf "$work"/dist/*.tar.gz | grep -E "/tests/|/conftest.py$"; then
+  echo "the sdist ships tests it cannot run" >&2
   exit 1
 fi
+tar tzf "$work"/dist/*.tar.gz | grep -q "/recipes/config/pebble_aug.yaml$" \
+  || { echo "the sdist lacks the recipes' configs" >&2; exit 1; }
 "$PYTHON" -m venv "$work/venv"
 "$work/venv/bin/python" -m pip install --quiet --upgrade pip
 "$work/venv/bin/python" -m pip install --quiet "$TORCH_SPEC"
@@ -48,6 +51,11 @@ import re, sys, zipfile
 names = zipfile.ZipFile(sys.argv[1]).namelist()
 assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names), "LICENSE not in the wheel"
 assert "torchrl_pref/py.typed" in names, "py.typed not in the wheel"
+for recipe in ("torchrl_pref_recipes/pebble_aug.py", "torchrl_pref_recipes/config/pebble_aug.yaml",
+               "torchrl_pref_recipes/config/teacher/simulated.yaml"):
+    assert recipe in names, f"{recipe} not in the wheel"
+points = next(n for n in names if n.endswith("entry_points.txt"))
+assert "torchrl-pref-pebble = torchrl_pref_recipes.pebble_aug:main" in zipfile.ZipFile(sys.argv[1]).read(points).decode()
 init = zipfile.ZipFile(sys.argv[1]).read("torchrl_pref/__init__.py").decode()
 assert not re.search(r"__version__\s*=\s*['\"]", init), "a second version string in __init__"
 print("wheel: LICENSE, py.typed, one version source")

@@ -6,7 +6,8 @@ import ast
 from graphlib import CycleError, TopologicalSorter
 from pathlib import Path
 
-PACKAGE = Path(__file__).resolve().parents[1] / "torchrl_pref"
+REPO = Path(__file__).resolve().parents[1]
+PACKAGE = REPO / "torchrl_pref"
 
 
 def imports_of(path: Path) -> set[str]:
@@ -58,3 +59,19 @@ def test_the_face_exports_no_study_tooling():
     loaded = {n.module for n in tree.body if isinstance(n, ast.ImportFrom) and n.module}
     assert not any(m.startswith("torchrl_pref.studies") for m in loaded), loaded
     assert "EpisodeCache" not in torchrl_pref.__all__
+
+
+def test_the_wheel_lists_every_subpackage_and_the_recipes():
+    """pyproject.toml names the packages (recipes/ goes in as ``torchrl_pref_recipes``):
+    a new subpackage missing from the list would be missing from the wheel."""
+    import tomllib
+
+    config = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    tree = {
+        ".".join(p.parent.relative_to(REPO).parts)
+        for p in (REPO / "torchrl_pref").rglob("__init__.py")
+    }
+    assert set(config["packages"]) == tree | {"torchrl_pref_recipes"}
+    assert config["package-dir"] == {"torchrl_pref_recipes": "recipes"}
+    scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts["torchrl-pref-pebble"] == "torchrl_pref_recipes.pebble_aug:main"

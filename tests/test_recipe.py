@@ -582,6 +582,21 @@ def test_checkpoint_and_resume_continue_counters_and_the_wandb_run(tmp_path, mon
     config.update({u.key: u.value_json for u in run.config.update})
     assert json.loads(config["pebble"])["max_feedback"] == 32
     assert json.loads(config["collector"])["total_frames"] in (400, 600)
+    # the env's config stays the recipe's (torchrl's package list went to `env` before)
+    assert json.loads(config["env"])["domain"] == "mountaincar"
+    assert "torch" in json.loads(config["runtime"])
+    # a sweep's runs: grouped by experiment and arm, named by seed, typed by teacher
+    assert (run.run_group, run.job_type) == ("pebble_aug-custom", "simulated")
+    assert run.display_name == "pebble_aug-custom-seed0"
+    # media at the frame of their round (before: wandb's row count, 6, 32, 56, 80)
+    clip_steps = [
+        int(float(items["queries/step"]))
+        for r in records
+        if r.WhichOneof("record_type") == "history"
+        for items in [{i.key or "/".join(i.nested_key): i.value_json for i in r.history.item}]
+        if "queries/pair0/path" in items
+    ]
+    assert clip_steps == [200, 300, 400, 500], clip_steps
     asked = history(records, "feedback/asked")
     assert [step for step, _ in asked][-1] == 500  # the fourth round, after the resume
     assert history(records, "eval/return_final")
@@ -1331,3 +1346,23 @@ def test_recipe_runs_an_env_named_by_its_family(tmp_path, domain):
         48,
         48,
     ]
+
+
+def test_wandb_goes_online_as_wandb_decides(tmp_path, monkeypatch):
+    """``WANDB_MODE`` when set; else a key, from the environment or ``wandb login``'s
+    ~/.netrc. Measured before: a user logged in with ``wandb login`` got offline runs."""
+    utils = recipe_module("utils")
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    monkeypatch.delenv("NETRC", raising=False)
+    assert not utils.wandb_online()  # no key anywhere: offline, never waiting on a login
+    netrc = tmp_path / ".netrc"
+    netrc.write_text("machine api.wandb.ai\n  login user\n  password " + "k" * 40 + "\n")
+    netrc.chmod(0o600)
+    assert utils.wandb_online()  # `wandb login` wrote the key
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    assert not utils.wandb_online()
+    monkeypatch.setenv("WANDB_MODE", "online")
+    netrc.unlink()
+    assert utils.wandb_online()

@@ -109,6 +109,9 @@ logger:
   project: torchrl_pref
   exp_name: pebble_aug
   query_videos: 2            # clips of each round's first queries, under run_dir/queries
+  group: null                # wandb: the sweep's group (null: <exp_name>-<arm_name>)
+  job_type: null             # wandb: null is the teacher's kind (simulated | human)
+  name: null                 # wandb: the run's name (null: <exp_name>-<arm_name>-seed<seed>)
 
 hydra:
   run:

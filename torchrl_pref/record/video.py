@@ -131,15 +131,22 @@ def log_rollout_video(
         from torchrl.record.loggers import wandb as torchrl_wandb
 
         if not getattr(torchrl_wandb, "_has_moviepy", False):
-            import wandb
-
-            # With moviepy, torchrl's log_video files the video under its group's step
-            # ("eval/step" beside "eval/video", as every scalar): the same here, or the
-            # video lands at wandb's row count instead of `step`.
-            prefix, sep, _ = tag.rpartition("/")
-            step_key = f"{prefix}{sep}step"
-            logger.experiment.define_metric(tag, step_metric=step_key)
-            logger.experiment.log({tag: wandb.Video(str(path), format="mp4"), step_key: step})
-            return path
+            return log_video_file(logger, tag, path, step)
     logger.log_video(tag, pixels.unsqueeze(0), step=step)
     return path
+
+
+def log_video_file(logger, tag: str, path: str | Path, step: int) -> Path:
+    """An mp4 already written, to a TorchRL ``WandbLogger`` at ``step`` (frames).
+
+    Filed under its group's step (``queries/step`` beside ``queries/pair0``, as torchrl
+    files every scalar and, with moviepy, ``log_video``'s videos): logged plainly, it
+    would land at wandb's row count instead.
+    """
+    import wandb
+
+    prefix, sep, _ = tag.rpartition("/")
+    step_key = f"{prefix}{sep}step"
+    logger.experiment.define_metric(tag, step_metric=step_key)
+    logger.experiment.log({tag: wandb.Video(str(path), format="mp4"), step_key: step})
+    return Path(path)
