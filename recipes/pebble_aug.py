@@ -301,7 +301,12 @@ def run_config(cfg: DictConfig, overrides: list[str]) -> DictConfig:
     return cfg
 
 
-@hydra.main(config_path="config", config_name="pebble_aug", version_base="1.3")
+# an absolute path: run as a script or imported (the torchrl-pref-pebble command), the same configs
+@hydra.main(
+    config_path=str(Path(__file__).resolve().parent / "config"),
+    config_name="pebble_aug",
+    version_base="1.3",
+)
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 

@@ -136,7 +136,7 @@ class CheckpointConfig:
 @dataclass
 class EnvConfig:
     # a preset, or an env by name: gym:<id>, dm_control:<domain>-<task>, metaworld:<task>
-    domain: str = rule(check=_domain)
+    domain: str = _text(1, 256, check=_domain)
     size: int = rule(36, 512)  # 36: the smallest frame the reward's Nature-DQN convolutions read
     grayscale: bool = MISSING
     frame_stack: int = rule(1, 16)
@@ -239,10 +239,7 @@ class RewardConfig:
     batch_pairs: int = rule(1, MAX_COUNT)
     heldout_pairs: int = rule(1, MAX_COUNT)
     heldout_every: int = rule(0, MAX_COUNT, check=_not_one)
-    load: str | None = field(
-        default=None,
-        metadata={"rule": Rule(check=_no_blank, null="learn one from preferences")},
-    )
+    load: str | None = _text(1, 4096, null="learn one from preferences", check=_no_blank)
 
 
 @dataclass
@@ -260,16 +257,9 @@ class LoggerConfig:
     exp_name: str = _text(check=_path_part)  # a directory of the logs (and of run_dir's default)
     query_videos: int = rule(0, 1000)
     # wandb's grouping of a sweep's runs (each null: the default the recipe names)
-    group: str | None = field(
-        default=None, metadata={"rule": Rule(check=_no_blank, null="<exp_name>-<arm_name>")}
-    )
-    job_type: str | None = field(
-        default=None, metadata={"rule": Rule(check=_no_blank, null="the teacher's kind")}
-    )
-    name: str | None = field(
-        default=None,
-        metadata={"rule": Rule(check=_no_blank, null="<exp_name>-<arm_name>-seed<seed>")},
-    )
+    group: str | None = _text(1, 128, null="<exp_name>-<arm_name>", check=_no_blank)
+    job_type: str | None = _text(1, 64, null="the teacher's kind", check=_no_blank)
+    name: str | None = _text(1, 128, null="<exp_name>-<arm_name>-seed<seed>", check=_no_blank)
 
 
 @dataclass

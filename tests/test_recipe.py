@@ -1366,3 +1366,17 @@ def test_wandb_goes_online_as_wandb_decides(tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "online")
     netrc.unlink()
     assert utils.wandb_online()
+
+
+def test_the_recipe_runs_as_the_installed_command(tmp_path):
+    """``torchrl-pref-pebble`` (the package's console script: recipes/ installed as
+    ``torchrl_pref_recipes``) composes the same configs from any directory."""
+    command = Path(sys.executable).parent / "torchrl-pref-pebble"
+    done = subprocess.run(
+        [str(command), "--config-name", "sweep_into_cpu", "--cfg", "job"],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    job = yaml.safe_load(done.stdout)
+    assert job["env"]["domain"] == "sweep_into" and job["logger"]["exp_name"] == "sweep_into_cpu"
+    assert not (tmp_path / "outputs").exists()
