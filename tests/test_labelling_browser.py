@@ -71,7 +71,7 @@ def test_a_person_labels_the_recipe_s_queries_in_chromium(tmp_path):
     browser = None
     try:
         line = wait_for(lambda: recipe.stdout.readline(), what="the recipe's first line")
-        while not line.startswith("labelling page:"):
+        while "labelling page:" not in line:  # a log line: after its time and level
             line = recipe.stdout.readline()
             assert line, "the recipe ended without printing the labelling page's URL"
         url = line.split()[-1]
