@@ -216,13 +216,20 @@ def _dm_control_pixels(env, size: int, camera: int, reflections: bool):
     )
 
 
-def _quadruped_walk(
-    seed: int, size: int, fast_render: bool, pixels: bool = True, reflections: bool = True
+def _dm_control(
+    domain: str,
+    task: str,
+    camera: int,
+    seed: int,
+    size: int,
+    fast_render: bool,
+    pixels: bool = True,
+    reflections: bool = True,
 ) -> EnvBase:
     from dm_control import suite
     from torchrl.envs import DMControlWrapper
 
-    base = suite.load("quadruped", "walk", task_kwargs={"random": seed})
+    base = suite.load(domain, task, task_kwargs={"random": seed})
     if fast_render:
         _fast_render(base.physics.model)
 
@@ -241,11 +248,17 @@ def _quadruped_walk(
                 if physics._contexts:
                     physics._free_rendering_contexts()
 
-    camera = 2  # the tracking view; 0 is far away, 1 too close
     env = _dm_control_pixels(base, size, camera, reflections) if pixels else base
     wrapped = FreeingDMControlWrapper(env, from_pixels=False, pixels_only=False)
     wrapped.from_pixels = pixels
     return wrapped
+
+
+def _quadruped_walk(
+    seed: int, size: int, fast_render: bool, pixels: bool = True, reflections: bool = True
+) -> EnvBase:
+    # camera 2: the tracking view; 0 is far away, 1 too close
+    return _dm_control("quadruped", "walk", 2, seed, size, fast_render, pixels, reflections)
 
 
 @contextlib.contextmanager
@@ -381,17 +394,8 @@ def _named_gym(name: str, seed: int, pixels: bool) -> EnvBase:
 def _named_dm_control(
     name: str, seed: int, size: int, fast_render: bool, pixels: bool, reflections: bool
 ) -> EnvBase:
-    from dm_control import suite
-    from torchrl.envs import DMControlWrapper
-
     domain, task = name.split("-", 1)
-    base = suite.load(domain, task, task_kwargs={"random": seed})
-    if fast_render:
-        _fast_render(base.physics.model)
-    env = _dm_control_pixels(base, size, 0, reflections) if pixels else base
-    wrapped = DMControlWrapper(env, from_pixels=False, pixels_only=False)
-    wrapped.from_pixels = pixels
-    return wrapped
+    return _dm_control(domain, task, 0, seed, size, fast_render, pixels, reflections)
 
 
 def _named_metaworld(
