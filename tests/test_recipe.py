@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
 import os
 import re
@@ -1184,7 +1185,7 @@ def test_a_fresh_start_into_a_run_is_refused_naming_it(tmp_path, held):
     assert tree(run_dir) == before
 
 
-def test_skip_finished_still_skips_a_finished_run_and_refuses_an_unfinished_one(tmp_path, capsys):
+def test_skip_finished_still_skips_a_finished_run_and_refuses_an_unfinished_one(tmp_path, caplog):
     """A sweep's ``skip_finished=true``: a finished run is skipped (as before), an
     unfinished one is no longer started over silently. Measured before: the unfinished
     run's directory was overwritten by a fresh run."""
@@ -1192,8 +1193,9 @@ def test_skip_finished_still_skips_a_finished_run_and_refuses_an_unfinished_one(
     run_dir.mkdir()
     (run_dir / "summary.yaml").write_text("frames: 400\nfinal_eval_return: 1.5\n")
     before = tree(run_dir)
-    train_in_process(f"run_dir={run_dir}", "skip_finished=true")
-    assert "already finished 400 frames: skipped" in capsys.readouterr().out
+    with caplog.at_level(logging.INFO):
+        train_in_process(f"run_dir={run_dir}", "skip_finished=true")
+    assert "already finished 400 frames: skipped" in caplog.text
     assert tree(run_dir) == before
     (run_dir / "summary.yaml").write_text("frames: 300\nfinal_eval_return: null\n")
     before = tree(run_dir)
