@@ -51,6 +51,7 @@ from utils import (
     episode_length,
     load_reward,
     log_metrics,
+    logger_state,
     make_checkpoints,
     make_collector,
     make_entropy_encoder,
@@ -415,7 +416,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
         state.reward_precision = ensemble.resolved_precision()
         saved = {name: item.state_dict() for name, item in stateful.items()}
         if logger is not None:
-            saved["logger"] = logger.state_dict()
+            saved["logger"] = logger_state(logger)
         checkpoints.save({**saved, "rng": rng_state()}, rb, store)
 
     seed_end = cfg.collector.init_random_frames

@@ -528,7 +528,38 @@ def make_logger(cfg: DictConfig, state_dict: dict | None = None):
     )
     if backend == "csv":  # get_logger's mp4 needs torchcodec; run_dir/videos has the mp4s
         logger.experiment.video_format = "pt"
+    if backend == "wandb" and state_dict is not None:
+        continue_wandb_run(logger, state_dict)
     return logger
+
+
+def logger_state(logger) -> dict:
+    """What a checkpoint keeps of the logger: TorchRL's state, and for wandb the run's
+    history step (``_step``), which a resumed offline run continues from, and how often
+    the run was resumed (logged as ``resumes`` where each resume starts)."""
+    state = logger.state_dict()
+    if type(logger).__name__ == "WandbLogger":
+        state["wandb_step"] = logger.experiment.step
+        state["wandb_resumes"] = getattr(logger, "wandb_resumes", 0)
+    return state
+
+
+def continue_wandb_run(logger, state_dict: dict) -> None:
+    """A resumed wandb run's records continue the saved run's: its history from the saved
+    ``_step`` (a resumed offline run's own would start at 0 again, and ``wandb sync`` then
+    drops or overwrites the first run's rows), its ``define_metric`` records written again
+    (TorchRL's logger restores them as already defined, so the resumed files held none,
+    and wandb's charts lost their frame axes). ``wandb sync`` uploads the run's offline
+    directories in order of start time into the one run of their id.
+    """
+    # TorchRL re-issues a define_metric for each metric not in these sets when next logged
+    logger._defined_step_metrics.clear()
+    logger._defined_metrics.clear()
+    step = state_dict.get("wandb_step")
+    if step:
+        resumes = state_dict.get("wandb_resumes", 0) + 1
+        logger.experiment.log({"resumes": resumes}, step=step)
+        logger.wandb_resumes = resumes
 
 
 def wandb_online() -> bool:

@@ -514,12 +514,13 @@ def test_reward_frame_before_is_the_frame_the_action_was_taken_on():
     env.close()  # a bad reward.frame is refused by validate_config (its one check)
 
 
-def wandb_records(run_dir: Path) -> dict[str, list]:
-    """The records of each offline wandb run under ``run_dir/logs``, read from wandb's own
-    files (its LevelDB-style log of ``wandb_internal_pb2.Record``s), keyed by run id."""
+def wandb_files(run_dir: Path) -> list[tuple[str, list]]:
+    """``(run id, records)`` of each offline wandb directory under ``run_dir/logs``, in
+    order of start, read from wandb's own files (its LevelDB-style log of
+    ``wandb_internal_pb2.Record``s)."""
     from wandb.proto import wandb_internal_pb2
 
-    runs: dict[str, list] = {}
+    files = []
     for path in sorted((run_dir / "logs" / "wandb").glob("offline-run-*/run-*.wandb")):
         data, pos, chunks, pending = path.read_bytes(), 7, [], b""  # 7: ":W&B", magic, version
         while pos + 7 <= len(data):
@@ -534,9 +535,21 @@ def wandb_records(run_dir: Path) -> dict[str, list]:
                 pending += chunk
             if kind in (1, 4):
                 chunks.append(wandb_internal_pb2.Record.FromString(pending))
-        run_id = path.stem.removeprefix("run-")
-        runs.setdefault(run_id, []).extend(chunks)
+        files.append((path.stem.removeprefix("run-"), chunks))
+    return files
+
+
+def wandb_records(run_dir: Path) -> dict[str, list]:
+    """The records of each offline wandb run under ``run_dir/logs``, keyed by run id."""
+    runs: dict[str, list] = {}
+    for run_id, records in wandb_files(run_dir):
+        runs.setdefault(run_id, []).extend(records)
     return runs
+
+
+def records_of(records: list, kind: str) -> list:
+    """The records of one kind (``"history"``, ``"metric"``, ...)."""
+    return [getattr(r, kind) for r in records if r.WhichOneof("record_type") == kind]
 
 
 def history(records: list, name: str) -> list[tuple[int, float]]:
@@ -575,6 +588,20 @@ def test_checkpoint_and_resume_continue_counters_and_the_wandb_run(tmp_path, mon
     assert len(PreferenceBuffer(run_dir / "preferences")) == 32
     runs = wandb_records(run_dir)
     assert list(runs) == [first_id], "the resume started another wandb run"
+    # offline, the resume writes a second directory of the same run; its history goes on
+    # from the first's _step and it defines its metrics' frame axes again (measured before:
+    # _step from 0 and no define_metric record, so wandb sync overwrote the first rows)
+    (_, before), (_, after) = wandb_files(run_dir)
+    steps_before = [h.step.num for h in records_of(before, "history")]
+    steps_after = [h.step.num for h in records_of(after, "history")]
+    assert steps_before == sorted(steps_before) and steps_after == sorted(steps_after)
+    assert steps_after[0] == max(steps_before) + 1, (steps_before[-3:], steps_after[:3])
+    first_row = {i.key or "/".join(i.nested_key): i.value_json
+                 for i in records_of(after, "history")[0].item}  # fmt: skip
+    assert first_row.get("resumes") == "1", first_row
+    defined = {m.name or m.glob_name: m.step_metric for m in records_of(after, "metric")}
+    assert defined.get("train/true_return") == "train/step", defined
+    assert defined.get("eval/return_final") == "eval/step", defined
     records = runs[first_id]
     (run,) = [r.run for r in records if r.WhichOneof("record_type") == "run"][:1]
     assert run.project == "pbrl_test" and run.run_id == first_id
