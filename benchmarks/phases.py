@@ -2,7 +2,8 @@
 
 Run by hand, alone on the machine::
 
-    python benchmarks/phases.py --config-name quadruped_walk_cpu -- collector.total_frames=20000
+    python benchmarks/phases.py --frames 20000     # each CPU preset in turn, 20k frames
+    python benchmarks/phases.py --config-name quadruped_walk_cpu -- eval.video=false
     python benchmarks/phases.py --profile run.txt   # only summarise a py-spy raw file
 
 The recipe runs as a user runs it (``recipes/pebble_aug.py`` and the overrides after
@@ -67,43 +68,68 @@ def phase_seconds(profile: Path, rate: int) -> dict[str, float]:
     return dict(seconds)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config-name", default="quadruped_walk_cpu")
-    parser.add_argument("--rate", type=int, default=10)
-    parser.add_argument("--profile", type=Path, default=None, help="summarise this raw profile")
-    parser.add_argument("--run-dir", type=Path, default=None)
-    parser.add_argument("overrides", nargs="*")
-    args = parser.parse_args()
-    summary = None
-    if args.profile is None:
-        run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="phases_")) / "run"
-        args.profile = run_dir.parent / f"{run_dir.name}.pyspy.txt"
-        py_spy = shutil.which("py-spy", path=str(Path(sys.executable).parent)) or "py-spy"
-        command = [
-            py_spy, "record", "--format", "raw", "--rate", str(args.rate),
-            "--output", str(args.profile), "--",
-            sys.executable, str(REPO / "recipes" / "pebble_aug.py"),
-            f"--config-name={args.config_name}", f"run_dir={run_dir}", *args.overrides,
-        ]  # fmt: skip
-        subprocess.run(command, check=True)
-        summary = run_dir / "summary.yaml"
-    seconds = phase_seconds(args.profile, args.rate)
+def profile_run(config_name: str, rate: int, run_dir: Path, overrides: list[str]) -> Path:
+    """Runs the recipe under py-spy; returns the raw profile's path."""
+    profile = run_dir.parent / f"{run_dir.name}.pyspy.txt"
+    py_spy = shutil.which("py-spy", path=str(Path(sys.executable).parent)) or "py-spy"
+    command = [
+        py_spy, "record", "--format", "raw", "--rate", str(rate), "--output", str(profile),
+        "--", sys.executable, str(REPO / "recipes" / "pebble_aug.py"),
+        f"--config-name={config_name}", f"run_dir={run_dir}", *overrides,
+    ]  # fmt: skip
+    subprocess.run(command, check=True)
+    return profile
+
+
+def print_table(profile: Path, rate: int, summary: Path | None) -> None:
+    """Seconds, share and frames/s per phase (the run's frames over the phase's seconds:
+    the rate the run would have if this phase were all it did)."""
+    seconds = phase_seconds(profile, rate)
     total = sum(seconds.values())
     from torchrl_pref.modules.precision import cpu_kind, native_bf16
 
-    print(f"{cpu_kind()}, native bf16 {native_bf16('cpu')}; profile {args.profile}")
+    print(f"{cpu_kind()}, native bf16 {native_bf16('cpu')}; profile {profile}")
+    frames = None
     if summary is not None and summary.exists():
         from omegaconf import OmegaConf
 
         s = OmegaConf.load(summary)
-        rate = s.frames / s.wall_s
-        print(f"{s.frames} frames in {s.wall_s} s by the run's clock: {rate:.1f} frames/s")
-    print(f"{'phase':<30} {'seconds':>8} {'share':>6}")
+        frames = s.frames
+        rate_run = s.frames / s.wall_s
+        print(f"{s.frames} frames in {s.wall_s} s by the run's clock: {rate_run:.1f} frames/s")
+    print(f"{'phase':<30} {'seconds':>8} {'share':>6} {'frames/s':>9}")
     for name, _ in PHASES:
         if name in seconds:
-            print(f"{name:<30} {seconds[name]:8.1f} {seconds[name] / total:6.1%}")
+            alone = f"{frames / seconds[name]:9.0f}" if frames else f"{'':>9}"
+            print(f"{name:<30} {seconds[name]:8.1f} {seconds[name] / total:6.1%} {alone}")
     print(f"{'sampled in all':<30} {total:8.1f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--config-name", nargs="+", default=["quadruped_walk_cpu", "sweep_into_cpu"],
+        help="the presets, each run in turn",
+    )  # fmt: skip
+    parser.add_argument("--frames", type=int, default=None, help="collector.total_frames")
+    parser.add_argument("--rate", type=int, default=10)
+    parser.add_argument("--profile", type=Path, default=None, help="summarise this raw profile")
+    parser.add_argument("--run-dir", type=Path, default=None, help="one preset's run directory")
+    parser.add_argument("overrides", nargs="*")
+    args = parser.parse_args()
+    if args.profile is not None:
+        print_table(args.profile, args.rate, None)
+        return
+    if args.run_dir is not None and len(args.config_name) > 1:
+        parser.error("--run-dir names one run: give one --config-name with it")
+    overrides = list(args.overrides)
+    if args.frames is not None:
+        overrides.append(f"collector.total_frames={args.frames}")
+    for config_name in args.config_name:
+        run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="phases_")) / "run"
+        print(f"== {config_name}", flush=True)
+        profile = profile_run(config_name, args.rate, run_dir, overrides)
+        print_table(profile, args.rate, run_dir / "summary.yaml")
 
 
 if __name__ == "__main__":

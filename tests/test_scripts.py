@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -133,3 +134,30 @@ def test_random_policy_returns(tmp_path):
     assert "mountaincar: random policy, 2 episodes, IQM" in done.stdout
     rows = out.read_text().splitlines()
     assert rows[0] == "domain,episode,return" and len(rows) == 3
+
+
+def test_the_phase_table_puts_each_sample_in_its_first_phase(monkeypatch, tmp_path, capsys):
+    """py-spy's raw lines (``stack count``) summed per phase, most specific marker first:
+    the augmentation called inside reward training counts as augmentation."""
+    phases = load_benchmark(monkeypatch, "phases")
+    profile = tmp_path / "run.pyspy.txt"
+    profile.write_text(
+        "main;RewardTrainer.train (t.py:1);MotionMaskAugment.forward (m.py:2) 30\n"
+        "main;RewardTrainer.train (t.py:1) 50\n"
+        "main;sac_update (pebble_aug.py:9) 100\n"
+        "main;something else (x.py:1) 20\n"
+    )
+    seconds = phases.phase_seconds(profile, rate=10)
+    assert seconds == {
+        "augmentation": 3.0,
+        "reward training": 5.0,
+        "SAC update": 10.0,
+        "start-up and the rest": 2.0,
+    }
+    summary = tmp_path / "summary.yaml"
+    summary.write_text("frames: 1000\nwall_s: 20.0\n")
+    phases.print_table(profile, 10, summary)
+    out = capsys.readouterr().out
+    assert "1000 frames in 20.0 s by the run's clock: 50.0 frames/s" in out
+    assert re.search(r"SAC update +10\.0 +50\.0% +100\b", out), out  # 1000 frames / 10 s
+    assert "cpu_capability" in out and "native bf16" in out
