@@ -28,11 +28,11 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_pref import ensemble_rewards
 from torchrl_pref.data.steps import segment_steps, transitions
+from torchrl_pref.objectives.sac import sac_update
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "recipes"))
 
-from pebble_aug import sac_update  # noqa: E402
 from utils import (  # noqa: E402
     make_collector,
     make_environment,

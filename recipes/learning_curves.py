@@ -6,6 +6,8 @@ through the joblib launcher; a finished run is skipped)::
     python recipes/pebble_aug.py --config-name demo_study -m arm=aug_moving,pebble seed=0,1,2
     python recipes/learning_curves.py runs/demo_study     # collect the runs into docs/data, plot
     python recipes/learning_curves.py                     # plot again from docs/data's CSVs
+    python recipes/learning_curves.py runs/ceiling --floor docs/data/random_policy_returns.csv \
+        quadruped_walk                                    # beside the random policy
 
 Every run directory ``<runs>/<arm>_<teacher>/seed<S>`` holds the recipe's
 ``summary.yaml`` and ``evaluations.csv``. Seeds >= ``--max-seed`` (default 100: the tuning
@@ -23,8 +25,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import yaml
-from report import ARM_NAMES, read_csv, read_evaluations, write_csv
+from report import ARM_NAMES, SUMMARY, read_csv, read_evaluations, read_summary, write_csv
 
 from torchrl_pref.studies.aggregate import iqm_interval, probability_of_improvement
 
@@ -53,13 +54,13 @@ _RUN_DIR = re.compile(r"(?P<arm>[a-z0-9]+(?:_[a-z0-9]+)*?)_(?P<teacher>[a-z]+)$"
 def read_runs(root: Path, max_seed: int = 100) -> list[dict]:
     """One dict per finished run under ``root`` (a ``summary.yaml`` with a final eval)."""
     runs = []
-    for summary_path in sorted(root.glob("*/seed*/summary.yaml")):
+    for summary_path in sorted(root.glob(f"*/seed*/{SUMMARY}")):
         run_dir = summary_path.parent
         seed = int(run_dir.name.removeprefix("seed"))
         match = _RUN_DIR.match(run_dir.parent.name)
         if seed >= max_seed or match is None:
             continue
-        summary = yaml.safe_load(summary_path.read_text())
+        summary = read_summary(run_dir)
         if summary.get("final_eval_return") is None:
             continue  # stopped before its final evaluation
         arm, teacher = match["arm"], match["teacher"]
@@ -123,6 +124,35 @@ def read_collected(data: Path, prefix: str) -> list[dict]:
     return runs
 
 
+def floor_runs(path: Path, domain: str, episodes: int = 10) -> list[dict]:
+    """The uniform random policy as runs of an arm ``random``: its episodes on ``domain``
+    (``scripts/random_policy_returns.py``'s CSV) in consecutive groups of ``episodes``,
+    each group's mean return a run's final eval. A run's final eval is the mean of its
+    final episodes, so the floor and the runs are compared on one scale (the IQM of single
+    episodes is not: a bimodal domain's random episodes give a far lower one).
+    """
+    rows = read_csv(path, text_columns=("domain",))
+    returns = [float(r["return"]) for r in rows if r["domain"] == domain]
+    if len(returns) < episodes:
+        found = sorted({r["domain"] for r in rows})
+        raise ValueError(
+            f"{path} has {len(returns)} episodes of domain {domain!r} (domains: {found}); "
+            f"--floor-episodes={episodes} needs at least that many."
+        )
+    return [
+        {
+            **dict.fromkeys(RUN_COLUMNS),
+            "arm": "random",
+            "teacher": "none",
+            "seed": group,
+            "final_eval_return": float(np.mean(returns[group * episodes : (group + 1) * episodes])),
+            "cpu": "",
+            "evaluations": {},
+        }
+        for group in range(len(returns) // episodes)
+    ]
+
+
 def group_name(run: dict) -> str:
     return run["arm"] if run["teacher"] == "none" else f"{run['arm']}/{run['teacher']}"
 
@@ -171,7 +201,9 @@ def aggregate_rows(groups: dict[str, list[dict]], reps: int) -> list[dict]:
                 "after_pretraining_mean": float(
                     np.mean([a for a in after if a is not None] or [np.nan])
                 ),
-                "median_wall_s": float(np.median([r["wall_s"] for r in runs])),
+                "median_wall_s": float(
+                    np.median([r["wall_s"] for r in runs if r["wall_s"] is not None] or [np.nan])
+                ),
             }
         )
     return rows
@@ -186,7 +218,11 @@ def plot_curves(curves: list[dict], groups: dict[str, list[dict]], path: Path) -
     fig, ax = plt.subplots(figsize=(8, 5))
     for i, name in enumerate(groups):
         line = [r for r in curves if r["group"] == name]
-        if not line:
+        if not line:  # the random floor: no periodic evals, its final IQM as a band
+            finals = [r["final_eval_return"] for r in groups[name]]
+            iqm, low, high = iqm_interval(np.array(finals), 2000)
+            ax.axhline(iqm, color=f"C{i}", ls="--", label=f"{name} (n={len(finals)})")
+            ax.axhspan(low, high, color=f"C{i}", alpha=0.15)
             continue
         x = np.array([r["frames"] for r in line])
         color = f"C{i}"
@@ -236,7 +272,8 @@ def plot_profiles(groups: dict[str, list[dict]], path: Path, reps: int) -> None:
         n: np.array([r["final_eval_return"] for r in runs]).reshape(-1, 1)
         for n, runs in groups.items()
     }
-    taus = np.linspace(-100, 100, 81)
+    finals = np.concatenate([v.ravel() for v in scores.values()])
+    taus = np.linspace(min(finals.min(), -100.0), max(finals.max(), 100.0), 81)
     np.random.seed(0)  # noqa: NPY002
     profiles, intervals = rly.create_performance_profile(scores, taus, reps=reps)
     fig, ax = plt.subplots(figsize=(8, 5))
@@ -291,13 +328,14 @@ def markdown_tables(runs: list[dict], aggregates: list[dict]) -> str:
         )
         success = [r["final_eval_success"] for r in runs if group_name(r) == row["group"]]
         success = [v for v in success if v not in (None, "")]
+        wall = None if np.isnan(row["median_wall_s"]) else row["median_wall_s"]
         lines.append(
             f"| {ARM_NAMES.get(run['arm'], run['arm'])} | {run['teacher']} | {row['runs']} | "
             f"{row['final_iqm']:.1f} [{row['final_low']:.1f}, {row['final_high']:.1f}] | "
             f"{row['final_mean']:.1f} | {row['runs_at_80_or_more']} of {row['runs']} | "
             f"{_cell(np.mean(success) if success else None, '{:.0%}')} | "
             f"{_cell(row['after_pretraining_mean'], '{:.1f}')} | {improvement} | "
-            f"{row['median_wall_s']:.0f} s |"
+            f"{_cell(wall, '{:.0f} s')} |"
         )
     lines += [
         "",
@@ -311,7 +349,7 @@ def markdown_tables(runs: list[dict], aggregates: list[dict]) -> str:
             f"{run['final_eval_return']:.1f} | {_cell(run['final_eval_success'], '{:.0%}')} | "
             f"{_cell(run['eval_return_after_pretraining'], '{:.1f}')} | "
             f"{_cell(run['heldout_accuracy'])} | {_cell(run['heldout_flag_accuracy'])} | "
-            f"{ties(run)} | {run['wall_s']:.0f} s | {run['cpu']} {_capability(run)}|"
+            f"{ties(run)} | {_cell(run['wall_s'], '{:.0f} s')} | {run['cpu']} {_capability(run)}|"
         )
     return "\n".join(lines) + "\n"
 
@@ -343,6 +381,14 @@ def main(argv: list[str] | None = None) -> int:
         metavar=("X", "Y"),
         help="P(X > Y) of the final returns (repeatable; default: the COMPARISONS)",
     )
+    parser.add_argument(
+        "--floor",
+        nargs=2,
+        metavar=("CSV", "DOMAIN"),
+        help="the random policy's episodes on DOMAIN (scripts/random_policy_returns.py's CSV) "
+        "as an arm 'random', every arm compared with it",
+    )
+    parser.add_argument("--floor-episodes", type=int, default=10, help="episodes per floor run")
     args = parser.parse_args(argv)
     if args.runs is not None:
         runs = read_runs(args.runs, args.max_seed)
@@ -359,6 +405,11 @@ def main(argv: list[str] | None = None) -> int:
             f"no {args.prefix}_runs.csv under {args.data}: collect a sweep first", file=sys.stderr
         )
         return 1
+    comparisons = list(args.compare or COMPARISONS)
+    if args.floor:  # not written to the runs' CSV: its source is the floor's own
+        floor = floor_runs(Path(args.floor[0]), args.floor[1], args.floor_episodes)
+        comparisons += [(name, "random") for name in sorted({group_name(r) for r in runs})]
+        runs = runs + floor
     groups: dict[str, list[dict]] = {}
     for run in sorted(runs, key=lambda r: (group_name(r), r["seed"])):
         groups.setdefault(group_name(run), []).append(run)
@@ -366,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     curves = curve_rows(groups, args.reps)
     write_csv(args.data / f"{args.prefix}_curves.csv", curves)
     aggregates = aggregate_rows(groups, args.reps)
-    for x, y in args.compare or COMPARISONS:
+    for x, y in comparisons:
         if x not in groups or y not in groups:
             continue
         p, low, high = probability_of_improvement(

@@ -40,12 +40,12 @@ import hydra
 import torch
 import tqdm
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDict
+from tensordict import TensorDictBase
 from torchrl._utils import timeit
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from report import describe_run, record_evaluation
+from report import describe_run, read_summary, record_evaluation, write_summary
 from schema import resumed_config, validate_config
 from utils import (
     episode_length,
@@ -77,14 +77,20 @@ from utils import (
     start_fresh,
 )
 
-from torchrl_pref import ensemble_rewards, random_shift, relabel, reward_scores
+from torchrl_pref import ensemble_rewards, relabel, reward_scores
 from torchrl_pref.checkpoints import rng_state, set_rng_state
 from torchrl_pref.data.integrity import refuse_symlinks, safe_write_text
-from torchrl_pref.data.steps import segment_steps, streams_and_steps, transitions
+from torchrl_pref.data.steps import (
+    attach_policy_frames,
+    segment_steps,
+    streams_and_steps,
+    transitions,
+)
 from torchrl_pref.envs import TERMINATES_AT_GOAL, seed_everything
 from torchrl_pref.feedback import reset_critic
 from torchrl_pref.feedback.relabel import check_finite_rewards
 from torchrl_pref.modules.precision import cpu_kind, native_bf16, num_threads
+from torchrl_pref.objectives.sac import sac_update
 from torchrl_pref.record import evaluate_policy
 from torchrl_pref.record.video import log_video_file, write_query_clip
 from torchrl_pref.transforms.state_entropy import StateEntropyReward
@@ -176,46 +182,13 @@ def save_query_clips(cfg, queries, round_index: int, logger, frames: int) -> lis
     return paths
 
 
-def pixel_sac_losses(loss, encoder, batch) -> tuple[torch.Tensor, ...]:
-    """SAC's losses for a pixel policy, with the encoder outside ``SACLoss`` (DrQ-v2 style).
-
-    Both frames are randomly shifted; the critic's loss trains the encoder, the actor
-    reads detached features, and the target reads the encoder's features without
-    gradient.
-    """
-    net = encoder.module
-    batch["embedding"] = net(random_shift(batch["pixels"]))
-    with torch.no_grad():
-        batch["next", "embedding"] = net(random_shift(batch["next", "pixels"]))
-    loss_qvalue, _ = loss.qvalue_v2_loss(batch)
-    detached = TensorDict(embedding=batch["embedding"].detach(), batch_size=batch.batch_size)
-    loss_actor, metadata = loss.actor_loss(detached)
-    loss_alpha = loss.alpha_loss(metadata["log_prob"]).mean()
-    return loss_actor, loss_qvalue, loss_alpha
-
-
-def sac_update(loss, optimizer, target_updater, batch, encoder=None) -> dict:
-    if encoder is None:
-        out = loss(batch)
-        losses = out["loss_actor"], out["loss_qvalue"], out["loss_alpha"]
-    else:
-        losses = pixel_sac_losses(loss, encoder, batch)
-    optimizer.zero_grad()
-    sum(losses).backward()
-    optimizer.step()
-    target_updater.step()
-    return {"train/loss_qvalue": losses[1].item(), "train/alpha": loss.log_alpha.exp().item()}
-
-
 def finished(run_dir: Path, cfg: DictConfig) -> bool:
     """Whether ``run_dir`` holds a finished run of ``cfg``'s length (its summary says so)."""
-    path = run_dir / "summary.yaml"
-    if not path.exists():
-        return False
-    summary = OmegaConf.load(path)
+    summary = read_summary(run_dir)
     return (
-        summary.get("final_eval_return") is not None
-        and summary.frames >= cfg.collector.total_frames
+        summary is not None
+        and summary.get("final_eval_return") is not None
+        and summary["frames"] >= cfg.collector.total_frames
     )
 
 
@@ -402,6 +375,11 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
     # written once the run is known to start (a refused resume leaves the old one)
     safe_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg), run_dir)
 
+    def sac_batch() -> TensorDictBase:
+        """A SAC sample; a pixel policy's gets its frame from the trajectory store."""
+        batch = rb.sample()
+        return batch if encoder is None else attach_policy_frames(batch, store, frame, cfg.device)
+
     def reset_critic_once() -> None:
         """PEBBLE: fresh critic on the first learned reward, then reset_updates steps."""
         if not cfg.optim.critic_reset or state.critic_was_reset:
@@ -409,8 +387,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
         reset_critic(loss, make_qvalue(cfg, train_env), optimizer)
         state.critic_was_reset = True
         for _ in range(cfg.optim.reset_updates):
-            batch = attach_policy_frames(cfg, rb.sample(), store, frame, encoder)
-            sac_update(loss, optimizer, target_updater, batch, encoder)
+            sac_update(loss, optimizer, target_updater, sac_batch(), encoder)
 
     def checkpoint() -> None:
         state.reward_precision = ensemble.resolved_precision()
@@ -519,7 +496,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
         if frames >= seed_end:
             with timeit("sac"):
                 for _ in range(max(1, int(n * cfg.optim.utd_ratio))):
-                    batch = attach_policy_frames(cfg, rb.sample(), store, frame, encoder)
+                    batch = sac_batch()
                     if frames < pretrain_end:
                         reference = rb.storage.get(slice(None)).get(entropy_key)
                         intrinsic = entropy(batch[entropy_key], reference).unsqueeze(-1)
@@ -586,18 +563,9 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
         "reward_precision": ensemble.resolved_precision() or "unused",
         "run_dir": str(run_dir.resolve()),
     }
-    # whole or absent (finished() reads it), and never through a link (summary.yaml.tmp new)
-    safe_write_text(run_dir / "summary.yaml", OmegaConf.to_yaml(OmegaConf.create(summary)), run_dir)
+    write_summary(run_dir, summary)
     log.info("summary: %s", summary)
     log.info("%s", describe_run(summary, cfg))
-
-
-def attach_policy_frames(cfg, batch, store, frame, encoder):
-    """A pixel policy's batch gets the frame the SAC buffer left in the trajectory store."""
-    if encoder is not None:
-        index = batch["index"].cpu()
-        batch[frame] = store.storage.get(index)["pixels"].to(cfg.device)
-    return batch
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """The one reader and writer of every results file of the recipes, and how they name arms.
 
-Run directories get ``evaluations.csv`` (:func:`record_evaluation`) and ``summary.yaml``;
+Run directories get ``evaluations.csv`` (:func:`record_evaluation`) and ``summary.yaml``
+(:func:`write_summary`, read back by :func:`read_summary` only);
 the studies write CSV tables (:func:`write_csv`, atomically) that the docs and the
 learning-curve and reward-recovery reports read back (:func:`read_csv`, numbers parsed).
 """
@@ -13,7 +14,10 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_pref.data.integrity import safe_append_text
+from torchrl_pref.data.integrity import safe_append_text, safe_write_text
+
+#: A run's summary, written once at its end (a finished run is one with its final eval).
+SUMMARY = "summary.yaml"
 
 #: How tables and messages name each arm of the demo study.
 ARM_NAMES = {
@@ -62,6 +66,21 @@ def record_evaluation(run_dir: Path, frames: int, kind: str, evaluation: dict) -
     success = evaluation.get("eval/success", "")
     row = f"{frames},{kind},{evaluation['eval/return']},{success}\n"
     safe_append_text(path, header + row, run_dir)  # a link there is refused, never followed
+
+
+def write_summary(run_dir: Path, summary: dict) -> Path:
+    """``run_dir/summary.yaml``: whole or absent (:func:`read_summary` never sees half a
+    file), and never written through a link."""
+    text = OmegaConf.to_yaml(OmegaConf.create(summary))
+    return safe_write_text(Path(run_dir) / SUMMARY, text, run_dir)
+
+
+def read_summary(run_dir: Path) -> dict | None:
+    """The run's ``summary.yaml`` as :func:`write_summary` wrote it; ``None`` without one."""
+    path = Path(run_dir) / SUMMARY
+    if not path.exists():
+        return None
+    return OmegaConf.to_container(OmegaConf.load(path))
 
 
 def read_evaluations(run_dir: Path) -> dict[str, list[tuple[int, float]]]:

@@ -141,3 +141,49 @@ def test_runs_whose_summary_lacks_the_ties_read_them_from_the_logs(tmp_path, cur
     (scalars / "equal.csv").write_text("6000,40.0\n8000,93.0\n")
     assert curves_module.last_logged(tmp_path, "feedback/equal") == 93.0
     assert curves_module.last_logged(tmp_path, "feedback/asked") is None
+
+
+def write_floor(path, episodes: dict[str, list[float]]) -> None:
+    rows = [
+        {"domain": domain, "episode": i, "return": value}
+        for domain, returns in episodes.items()
+        for i, value in enumerate(returns)
+    ]
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, ["domain", "episode", "return"])
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+#: A bimodal random policy: most episodes near 0, a few at 500 (quadruped-walk's upright starts).
+FLOOR = [0.0] * 8 + [500.0] * 2 + [10.0] * 10 + [0.0] * 9 + [200.0] + [7.0] * 4
+
+
+def test_the_random_floor_is_an_arm_of_ten_episode_means_compared_with_every_arm(
+    sweep, curves_module, tmp_path
+):
+    """The floor's runs are means of 10 episodes, as a run's final eval is: 100, 10 and 20
+    here (the 4 episodes left over make no run), whose IQM is far above the single
+    episodes' (0: a comparison with that one would flatter any arm)."""
+    floor = tmp_path / "random.csv"
+    write_floor(floor, {"quadruped_walk": FLOOR, "sweep_into": [1000.0] * 10})
+    data, img = sweep / "data", sweep / "img"
+    args = [str(sweep), "--data", str(data), "--img", str(img), "--reps", "500"]
+    assert curves_module.main([*args, "--floor", str(floor), "quadruped_walk"]) == 0
+    with open(data / "demo_aggregates.csv") as f:
+        aggregates = {r["group"]: r for r in csv.DictReader(f)}
+    random = aggregates["random"]
+    assert random["runs"] == "3" and float(random["final_mean"]) == pytest.approx(130 / 3)
+    assert float(random["final_iqm"]) == pytest.approx(stats.trim_mean([100, 10, 20], 0.25))
+    assert stats.trim_mean(FLOOR, 0.25) < float(random["final_iqm"])
+    p, _ = aggregates["aug_moving/goal"]["p_improvement_over_random"].split(" ", 1)
+    wins = np.mean([[float(x > y) for y in (100, 10, 20)] for x in AUG])
+    assert float(p) == pytest.approx(wins, abs=1e-3)
+    assert aggregates["pebble/goal"]["p_improvement_over_random"]  # every arm, not one
+    tables = (data / "demo_tables.md").read_text()
+    assert "| random | none | 3 | " in tables
+    with open(data / "demo_runs.csv") as f:  # the runs' CSV keeps only the runs
+        assert not [r for r in csv.DictReader(f) if r["arm"] == "random"]
+    assert (img / "demo_curves.png").stat().st_size and (img / "demo_profile.png").stat().st_size
+    with pytest.raises(ValueError, match=r"0 episodes of domain 'mountaincar'.*sweep_into"):
+        curves_module.main([*args, "--floor", str(floor), "mountaincar"])

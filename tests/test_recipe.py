@@ -961,7 +961,9 @@ def pixel_cfg():
 def test_pixel_policy_trains_its_encoder_through_the_critic_only():
     import torch
 
-    utils, recipe = recipe_module("utils"), recipe_module("pebble_aug")
+    from torchrl_pref.objectives.sac import pixel_sac_losses
+
+    utils = recipe_module("utils")
     cfg = pixel_cfg()
     env = utils.make_environment(cfg)
     policy, actor, qvalue, encoder = utils.make_sac_agent(cfg, env)
@@ -971,7 +973,7 @@ def test_pixel_policy_trains_its_encoder_through_the_critic_only():
     batch = data.select("pixels", "action", ("next", "pixels"), ("next", "done"))
     batch["next", "terminated"] = data["next", "terminated"]
     batch["next", "reward"] = torch.randn(20, 1)
-    loss_actor, loss_qvalue, loss_alpha = recipe.pixel_sac_losses(loss, encoder, batch.clone())
+    loss_actor, loss_qvalue, loss_alpha = pixel_sac_losses(loss, encoder, batch.clone())
     params = list(encoder.parameters())
     actor_grads = torch.autograd.grad(loss_actor, params, allow_unused=True)
     assert all(g is None for g in actor_grads)  # DrQ: the actor reads detached features

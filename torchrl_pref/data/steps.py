@@ -97,6 +97,36 @@ def segment_steps(
     return out
 
 
+def attach_policy_frames(
+    batch: TensorDictBase,
+    store,
+    frame: tuple[str, ...] | str = "pixels",
+    device: torch.device | str | None = None,
+) -> TensorDictBase:
+    """A pixel policy's SAC sample with the frame the buffer left in the trajectory store.
+
+    :func:`transitions` keeps only the transition's other frame in the buffer; slot ``i``
+    of the buffer (``batch["index"]``) is slot ``i`` of ``store``, which holds the one the
+    reward model reads. It goes into ``batch`` under ``frame`` (``"pixels"``, or
+    ``("next", "pixels")`` where the reward reads the frame after the action).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_pref import TrajectoryStore
+        >>> store = TrajectoryStore(capacity=8)
+        >>> frames = torch.arange(4, dtype=torch.uint8).view(4, 1, 1, 1).expand(4, 1, 2, 2)
+        >>> store.extend(TensorDict(pixels=frames, batch_size=[4]))
+        >>> batch = TensorDict({"index": torch.tensor([3, 1])}, batch_size=[2])
+        >>> attach_policy_frames(batch, store)["pixels"][:, 0, 0, 0].tolist()
+        [3, 1]
+    """
+    index = batch["index"].cpu()
+    pixels = store.storage.get(index)["pixels"]
+    batch[frame] = pixels.to(batch.device if device is None else device)
+    return batch
+
+
 def reached_goal(data: TensorDictBase) -> torch.Tensor:
     """Per step: the task was achieved (Meta-World's ``success``; else termination, which
     in MountainCar means the flag). All False for tasks without a goal (quadruped-walk)."""
