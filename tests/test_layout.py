@@ -52,6 +52,22 @@ def test_the_folders_import_each_other_without_a_cycle():
     )
 
 
+def test_no_module_imports_one_that_imports_it_back():
+    """Module by module, not only folder by folder (``modules/reward.py`` and
+    ``modules/reward_file.py`` imported each other, the second lazily, inside functions).
+    The packages' ``__init__`` faces are left out: they import what they export."""
+    modules = {
+        ".".join(p.relative_to(REPO).with_suffix("").parts): p
+        for p in PACKAGE.rglob("*.py")
+        if p.name != "__init__.py"
+    }
+    graph = {name: imports_of(path) & modules.keys() for name, path in modules.items()}
+    try:
+        list(TopologicalSorter(graph).static_order())
+    except CycleError as err:
+        raise AssertionError(f"modules import in a cycle: {err.args[1]}") from err
+
+
 def test_the_face_exports_no_study_tooling():
     import torchrl_pref
 

@@ -21,6 +21,11 @@ from torchrl_pref.modules.precision import (
     measure_precisions,
     resolve_precision,
 )
+from torchrl_pref.modules.reward_file import (
+    load_reward_model,
+    register_model_class,
+    save_reward_model,
+)
 
 Encoder = Literal["nature", "drq"]
 ENCODERS = ("nature", "drq")
@@ -168,6 +173,7 @@ class StateRewardNet(nn.Module):
         return self.net(x).squeeze(-1)
 
 
+@register_model_class
 class RewardEnsemble(nn.Module):
     """An ensemble of pixel reward networks: ``[*B, C, H, W]`` (+ action) -> ``[*B, E]``.
 
@@ -295,8 +301,6 @@ class RewardEnsemble(nn.Module):
             >>> torch.equal(loaded(frames), ensemble(frames))
             True
         """
-        from torchrl_pref.modules.reward_file import save_reward_model
-
         return save_reward_model(self, directory, stats)
 
     @classmethod
@@ -304,8 +308,6 @@ class RewardEnsemble(nn.Module):
         """The ensemble :meth:`save` wrote (weights only, no pickle; a mismatched or
         newer file is refused naming what differs), in the precision it was trained in
         unless ``precision`` says otherwise."""
-        from torchrl_pref.modules.reward_file import load_reward_model
-
         return load_reward_model(directory, map_location, precision)[0]
 
     def _device_name(self, device: str | torch.device | None) -> str:

@@ -51,6 +51,20 @@ from torchrl_pref.data.integrity import (
 from torchrl_pref.modules.precision import RESOLVED, native_bf16
 
 _FORMAT = "torchrl_pref.reward_model"
+
+#: The classes a saved model may name (``config.json``'s ``class``), by name: each
+#: registers itself where it is defined (:func:`register_model_class`), so this module
+#: imports none of them.
+MODEL_CLASSES: dict[str, type] = {}
+
+
+def register_model_class(cls: type) -> type:
+    """Lets :func:`load_reward_model` construct ``cls`` from a saved ``config.json``
+    (a class decorator; ``cls(**kwargs)`` must rebuild the saved model)."""
+    MODEL_CLASSES[cls.__name__] = cls
+    return cls
+
+
 _WEIGHTS, _CONFIG = "weights.pt", "config.json"
 
 
@@ -223,8 +237,6 @@ def load_reward_model(
             newer format, holds a non-finite weight or stats, or weights that do not fit
             the saved constructor arguments (naming the file and what differs).
     """
-    from torchrl_pref.modules.reward import RewardEnsemble
-
     directory = Path(directory)
     previous = previous_dir(directory)
     gone = not directory.exists() and not directory.is_symlink()
@@ -247,8 +259,12 @@ def load_reward_model(
         config.get("format_version"),
         config.get("versions"),
     )
-    if config.get("class") != RewardEnsemble.__name__:
-        raise IntegrityError(f"{directory}: unknown reward model class {config.get('class')!r}.")
+    model_class = MODEL_CLASSES.get(config.get("class"))
+    if model_class is None:
+        raise IntegrityError(
+            f"{directory}: unknown reward model class {config.get('class')!r} "
+            f"(known: {sorted(MODEL_CLASSES)})."
+        )
     if not isinstance(config.get("kwargs"), dict):
         raise IntegrityError(
             f"{directory / 'config.json'} has no constructor arguments ('kwargs' is "
@@ -259,7 +275,7 @@ def load_reward_model(
     if precision is not None:
         kwargs["precision"] = precision
     try:
-        ensemble = RewardEnsemble(**kwargs)
+        ensemble = model_class(**kwargs)
     except (TypeError, ValueError) as err:
         raise IntegrityError(
             f"{directory / 'config.json'}: bad constructor arguments ({err})."
