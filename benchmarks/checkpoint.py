@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import csv
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -39,8 +38,6 @@ from torchrl.data import LazyTensorStorage
 
 from torchrl_pref import RingCheckpointer
 from torchrl_pref.data.integrity import write_manifest
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 from torchrl_pref.modules.precision import cpu_model
 
 FRAME = (3, 84, 84)

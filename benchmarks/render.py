@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import csv
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -22,8 +21,6 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 import numpy as np
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
 from torchrl_pref.envs import make_env
 from torchrl_pref.envs.mountaincar_render import draw_mountaincar

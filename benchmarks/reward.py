@@ -29,17 +29,13 @@ import argparse
 import copy
 import sys
 import time
-from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 from torch.func import functional_call, stack_module_state
 
 from torchrl_pref import MotionMaskAugment, PreferenceLoss, RewardEnsemble
-from torchrl_pref.modules.precision import cpu_capability, native_bf16
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-from torchrl_pref.modules.precision import cpu_model
+from torchrl_pref.modules.precision import cpu_capability, cpu_model, native_bf16
 
 
 def timed(fn, repeats: int) -> float:

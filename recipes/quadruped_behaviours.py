@@ -12,14 +12,11 @@ A finished search (``done.json`` in ``out_dir``) is not redone.
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import hydra
 import torch
 from omegaconf import DictConfig
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from torchrl_pref.modules.precision import cpu_model
 from torchrl_pref.studies.random_search import augmented_random_search
