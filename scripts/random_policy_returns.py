@@ -1,7 +1,8 @@
 """The return of the uniform random policy on a domain: the floor a learning curve must rise from.
 
-Run: ``python scripts/random_policy_returns.py quadruped_walk sweep_into --episodes 10
---csv docs/data/random_policy_returns.csv``. Each episode ``i`` runs on ``make_env(domain,
+Run: ``python scripts/random_policy_returns.py quadruped_walk sweep_into --episodes 50
+--csv docs/data/random_policy_returns.csv``; ``recipes/learning_curves.py --floor`` reads
+the CSV as runs of 10-episode means (a run's final eval is the mean of 10 episodes). Each episode ``i`` runs on ``make_env(domain,
 seed=1000 + i, pixels=False)`` (the recipe's evaluation seeds) with actions drawn
 uniformly from the action spec; the rliable IQM of the episodes' returns with its 95%
 stratified-bootstrap interval is printed beside the CPU kind.
@@ -35,7 +36,7 @@ def random_returns(domain: str, episodes: int) -> list[float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("domains", nargs="+")
-    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--csv", type=Path, default=None)
     args = parser.parse_args()
     rows = []
