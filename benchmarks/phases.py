@@ -4,7 +4,7 @@ Run by hand, alone on the machine::
 
     python benchmarks/phases.py --frames 20000     # each CPU preset in turn, 20k frames
     python benchmarks/phases.py --config-name quadruped_walk_cpu -- eval.video=false
-    python benchmarks/phases.py --profile run.txt   # only summarise a py-spy raw file
+    python benchmarks/phases.py --profile run.txt --summary run/summary.yaml --csv t.csv
 
 The recipe runs as a user runs it (``recipes/pebble_aug.py`` and the overrides after
 ``--``), sampled by ``py-spy record --format raw`` (``--rate`` samples/s of the main
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import csv
 import shutil
 import subprocess
 import sys
@@ -81,11 +82,23 @@ def profile_run(config_name: str, rate: int, run_dir: Path, overrides: list[str]
     return profile
 
 
-def print_table(profile: Path, rate: int, summary: Path | None) -> None:
+def print_table(
+    profile: Path, rate: int, summary: Path | None, csv_path: Path | None = None
+) -> None:
     """Seconds, share and frames/s per phase (the run's frames over the phase's seconds:
-    the rate the run would have if this phase were all it did)."""
+    the rate the run would have if this phase were all it did); also as CSV rows
+    (``phase,seconds,share``) into ``csv_path``."""
     seconds = phase_seconds(profile, rate)
     total = sum(seconds.values())
+    if csv_path is not None:
+        with open(csv_path, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["phase", "seconds", "share"])
+            for name, _ in PHASES:
+                if name in seconds:
+                    writer.writerow(
+                        [name, round(seconds[name], 1), round(seconds[name] / total, 4)]
+                    )
     from torchrl_pref.modules.precision import cpu_kind, native_bf16
 
     print(f"{cpu_kind()}, native bf16 {native_bf16('cpu')}; profile {profile}")
@@ -114,14 +127,16 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=None, help="collector.total_frames")
     parser.add_argument("--rate", type=int, default=10)
     parser.add_argument("--profile", type=Path, default=None, help="summarise this raw profile")
+    parser.add_argument("--summary", type=Path, default=None, help="its run's summary.yaml")
     parser.add_argument("--run-dir", type=Path, default=None, help="one preset's run directory")
+    parser.add_argument("--csv", type=Path, default=None, help="the table as CSV (one run)")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
     if args.profile is not None:
-        print_table(args.profile, args.rate, None)
+        print_table(args.profile, args.rate, args.summary, args.csv)
         return
-    if args.run_dir is not None and len(args.config_name) > 1:
-        parser.error("--run-dir names one run: give one --config-name with it")
+    if (args.run_dir or args.csv) and len(args.config_name) > 1:
+        parser.error("--run-dir and --csv name one run: give one --config-name with them")
     overrides = list(args.overrides)
     if args.frames is not None:
         overrides.append(f"collector.total_frames={args.frames}")
@@ -129,7 +144,7 @@ def main() -> None:
         run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="phases_")) / "run"
         print(f"== {config_name}", flush=True)
         profile = profile_run(config_name, args.rate, run_dir, overrides)
-        print_table(profile, args.rate, run_dir / "summary.yaml")
+        print_table(profile, args.rate, run_dir / "summary.yaml", args.csv)
 
 
 if __name__ == "__main__":

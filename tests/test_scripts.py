@@ -156,8 +156,10 @@ def test_the_phase_table_puts_each_sample_in_its_first_phase(monkeypatch, tmp_pa
     }
     summary = tmp_path / "summary.yaml"
     summary.write_text("frames: 1000\nwall_s: 20.0\n")
-    phases.print_table(profile, 10, summary)
+    phases.print_table(profile, 10, summary, tmp_path / "phases.csv")
     out = capsys.readouterr().out
+    rows = (tmp_path / "phases.csv").read_text().splitlines()
+    assert rows[0] == "phase,seconds,share" and "SAC update,10.0,0.5" in rows
     assert "1000 frames in 20.0 s by the run's clock: 50.0 frames/s" in out
     assert re.search(r"SAC update +10\.0 +50\.0% +100\b", out), out  # 1000 frames / 10 s
     assert "cpu_capability" in out and "native bf16" in out
