@@ -2,8 +2,9 @@
 
 Run: ``python scripts/random_policy_returns.py quadruped_walk sweep_into --episodes 50
 --csv docs/data/random_policy_returns.csv``; ``recipes/learning_curves.py --floor`` reads
-the CSV as runs of 10-episode means (a run's final eval is the mean of 10 episodes). Each episode ``i`` runs on ``make_env(domain,
-seed=1000 + i, pixels=False)`` (the recipe's evaluation seeds) with actions drawn
+the CSV as runs of 10-episode means (a run's final eval is the mean of 10 episodes).
+Each episode ``i`` runs on ``make_env(domain, seed=1000 + i, pixels=False)`` (the
+recipe's evaluation seeds) with actions drawn
 uniformly from the action spec; the rliable IQM of the episodes' returns with its 95%
 stratified-bootstrap interval is printed beside the CPU kind.
 """

@@ -16,11 +16,11 @@ Examples:
     >>> from torchrl.objectives import SACLoss, SoftUpdate
     >>> spec = Bounded(-1.0, 1.0, shape=(1,))
     >>> actor = ProbabilisticActor(
-    ...     TensorDictModule(nn.Sequential(MLP(out_features=2, num_cells=[8]),
+    ...     TensorDictModule(nn.Sequential(MLP(in_features=3, out_features=2, num_cells=[8]),
     ...                                    NormalParamExtractor()),
     ...                      in_keys=["observation"], out_keys=["loc", "scale"]),
     ...     in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal)
-    >>> qvalue = ValueOperator(MLP(out_features=1, num_cells=[8]),
+    >>> qvalue = ValueOperator(MLP(in_features=4, out_features=1, num_cells=[8]),
     ...                        in_keys=["observation", "action"])
     >>> loss = SACLoss(actor, qvalue, action_spec=spec)
     >>> batch = TensorDict({
@@ -29,8 +29,6 @@ Examples:
     ...     ("next", "done"): torch.zeros(4, 1, dtype=torch.bool),
     ...     ("next", "terminated"): torch.zeros(4, 1, dtype=torch.bool),
     ... }, batch_size=[4])
-    >>> loss(batch.clone())  # the lazy layers take their shapes before the optimiser
-    TensorDict(...)
     >>> optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
     >>> metrics = sac_update(loss, optimizer, SoftUpdate(loss, tau=0.005), batch)
     >>> sorted(metrics)
