@@ -15,11 +15,14 @@ rm -rf build torchrl_pref.egg-info
 .venv/bin/twine check --strict "$work"/dist/* "$work"/dist_no_isolation/*
 # the sdist holds the package, the recipes and what builds them, not tests that cannot run
 # without the repository
-if tar tzf "$work"/dist/*.tar.gz | grep -E "/tests/|/conftest.py$"; then
+# (the listing is read whole first: `grep -q` on tar's pipe ends tar with SIGPIPE, which
+# pipefail reports as a failure)
+listing="$(tar tzf "$work"/dist/*.tar.gz)"
+if grep -E "/tests/|/conftest.py$" <<<"$listing"; then
   echo "the sdist ships tests it cannot run" >&2
   exit 1
 fi
-tar tzf "$work"/dist/*.tar.gz | grep -q "/recipes/config/pebble_aug.yaml$" \
+grep -q "/recipes/config/pebble_aug.yaml$" <<<"$listing" \
   || { echo "the sdist lacks the recipes' configs" >&2; exit 1; }
 "$PYTHON" -m venv "$work/venv"
 "$work/venv/bin/python" -m pip install --quiet --upgrade pip
