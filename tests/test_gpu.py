@@ -32,10 +32,10 @@ from torchrl_pref import (
     RewardTrainer,
     TrajectoryStore,
     ensemble_rewards,
-    member_preference_probs,
     relabel,
 )
 from torchrl_pref.data.steps import segment_steps, transitions
+from torchrl_pref.feedback import member_preference_probs
 from torchrl_pref.transforms.perturbations import ColourJitter, GaussianBlur, RandomOverlay
 
 pytestmark = [

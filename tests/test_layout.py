@@ -91,3 +91,37 @@ def test_the_wheel_lists_every_subpackage_and_the_recipes():
     assert config["package-dir"] == {"torchrl_pref_recipes": "recipes"}
     scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
     assert scripts["torchrl-pref-pebble"] == "torchrl_pref_recipes.pebble_aug:main"
+
+
+def test_the_face_follows_pebble_s_phases_and_moved_names_still_import():
+    """The seed phase, the unsupervised reward, the critic reset and the SAC step are on
+    the face; the selectors' internals left it for ``torchrl_pref.feedback`` and study
+    tooling for ``torchrl_pref.studies``, each still importable from the face with a
+    DeprecationWarning naming its home."""
+    import warnings
+
+    import pytest
+
+    import torchrl_pref
+    from torchrl_pref import feedback, studies
+
+    for name in (
+        "SeedStepsThenPolicy",
+        "HeldRandomPolicy",
+        "StateEntropyReward",
+        "reset_critic",
+        "sac_update",
+    ):
+        assert name in torchrl_pref.__all__ and getattr(torchrl_pref, name)
+    for name, home in (
+        ("member_preference_probs", feedback),
+        ("pair_features", feedback),
+        ("EpisodeCache", studies),
+    ):
+        assert name not in torchrl_pref.__all__
+        with pytest.warns(DeprecationWarning, match=f"moved to {home.__name__}.{name}"):
+            assert getattr(torchrl_pref, name) is getattr(home, name)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+            torchrl_pref.nothing  # noqa: B018

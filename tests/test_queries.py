@@ -15,9 +15,8 @@ from torchrl_pref import (
     RewardEnsemble,
     UniformSelector,
     make_selector,
-    member_preference_probs,
-    pair_features,
 )
+from torchrl_pref.feedback import member_preference_probs, pair_features
 from torchrl_pref.feedback.queries import SELECTORS, k_center_greedy
 
 

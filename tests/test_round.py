@@ -18,8 +18,8 @@ from torchrl_pref import (
     SimulatedTeacher,
     TrajectoryStore,
     UniformSelector,
-    pair_features,
 )
+from torchrl_pref.feedback import pair_features
 
 
 def filled_store(steps: int = 600, episode: int = 100) -> TrajectoryStore:

@@ -25,29 +25,48 @@ from torchrl_pref.feedback import (
     RoundResult,
     UniformSelector,
     make_selector,
-    member_preference_probs,
-    pair_features,
     pair_scores,
     relabel,
+    reset_critic,
     reward_scores,
     step_scores,
 )
 from torchrl_pref.modules import (
+    HeldRandomPolicy,
     PixelEncoder,
     PixelRewardNet,
     RewardEnsemble,
     RewardModel,
+    SeedStepsThenPolicy,
     ensemble_rewards,
     random_shift,
 )
-from torchrl_pref.objectives import PreferenceLoss
+from torchrl_pref.objectives import PreferenceLoss, sac_update
 from torchrl_pref.teachers import FeedbackCounts, SimulatedTeacher, Teacher
-from torchrl_pref.transforms import LearnedReward, MotionMaskAugment
+from torchrl_pref.transforms import LearnedReward, MotionMaskAugment, StateEntropyReward
 
 #: The installed distribution's version: pyproject.toml is its one source.
 __version__ = _metadata.version("torchrl-pref")
 
-__all__ = [
+# The face, in PEBBLE's order: what a run builds, phase by phase. Internals (the
+# selectors' features, the scoring helpers' parts) stay in their subpackages.
+__all__ = [  # noqa: RUF022 (grouped by phase, sorted within a group)
+    # seed steps: random actions, then the policy
+    "HeldRandomPolicy",
+    "SeedStepsThenPolicy",
+    # unsupervised pre-training: the kNN state-entropy reward
+    "StateEntropyReward",
+    # the reward model on pixels, its augmentation and its loss
+    "LearnedReward",
+    "MotionMaskAugment",
+    "PixelEncoder",
+    "PixelRewardNet",
+    "PreferenceLoss",
+    "RewardEnsemble",
+    "RewardModel",
+    "ensemble_rewards",
+    "random_shift",
+    # feedback rounds: queries, the teacher's labels, reward training, relabelling
     "DisagreementSelector",
     "EntropySelector",
     "FeedbackCounts",
@@ -55,34 +74,35 @@ __all__ = [
     "KCenterDisagreementSelector",
     "KCenterEntropySelector",
     "KCenterSelector",
-    "LearnedReward",
-    "MotionMaskAugment",
-    "PixelEncoder",
-    "PixelRewardNet",
-    "PreferenceBuffer",
-    "PreferenceLoss",
     "PreferenceRound",
     "QuerySelector",
-    "RewardEnsemble",
-    "RewardModel",
     "RewardTrainer",
-    "RingCheckpointer",
     "RoundResult",
     "SimulatedTeacher",
     "Teacher",
-    "TrajectoryStore",
     "UniformSelector",
-    "__version__",
-    "ensemble_rewards",
     "make_selector",
-    "member_preference_probs",
-    "pair_features",
     "pair_scores",
-    "random_shift",
     "relabel",
     "reward_scores",
     "step_scores",
+    # SAC on the learned reward: the critic reset after the first round, the update
+    "reset_critic",
+    "sac_update",
+    # what a run keeps
+    "PreferenceBuffer",
+    "RingCheckpointer",
+    "TrajectoryStore",
+    "__version__",
 ]
+
+#: Names the face exported before 0.2.0 that live in a subpackage now: still importable
+#: from here, with a DeprecationWarning naming their home.
+_MOVED = {
+    "EpisodeCache": "torchrl_pref.studies",
+    "member_preference_probs": "torchrl_pref.feedback",
+    "pair_features": "torchrl_pref.feedback",
+}
 
 
 def __getattr__(name: str):
@@ -90,15 +110,13 @@ def __getattr__(name: str):
         from torchrl_pref.teachers import HumanTeacher
 
         return HumanTeacher
-    if name == "EpisodeCache":  # study tooling, exported here before 0.2.0
+    if name in _MOVED:
+        import importlib
         import warnings
 
-        from torchrl_pref.studies import EpisodeCache
-
+        home = _MOVED[name]
         warnings.warn(
-            "torchrl_pref.EpisodeCache moved to torchrl_pref.studies.EpisodeCache.",
-            DeprecationWarning,
-            stacklevel=2,
+            f"torchrl_pref.{name} moved to {home}.{name}.", DeprecationWarning, stacklevel=2
         )
-        return EpisodeCache
+        return getattr(importlib.import_module(home), name)
     raise AttributeError(f"module 'torchrl_pref' has no attribute {name!r}")

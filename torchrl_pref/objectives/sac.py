@@ -5,34 +5,6 @@ encoder outside the loss (DrQ-v2's arrangement): both frames randomly shifted, t
 critic's loss training the encoder, the actor reading detached features and the target
 the encoder's features without gradient. ``benchmarks/loop.py`` and ``benchmarks/sac.py``
 time this same step.
-
-Examples:
-    >>> import torch
-    >>> from tensordict import TensorDict
-    >>> from tensordict.nn import NormalParamExtractor, TensorDictModule
-    >>> from torch import nn
-    >>> from torchrl.data import Bounded
-    >>> from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
-    >>> from torchrl.objectives import SACLoss, SoftUpdate
-    >>> spec = Bounded(-1.0, 1.0, shape=(1,))
-    >>> actor = ProbabilisticActor(
-    ...     TensorDictModule(nn.Sequential(MLP(in_features=3, out_features=2, num_cells=[8]),
-    ...                                    NormalParamExtractor()),
-    ...                      in_keys=["observation"], out_keys=["loc", "scale"]),
-    ...     in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal)
-    >>> qvalue = ValueOperator(MLP(in_features=4, out_features=1, num_cells=[8]),
-    ...                        in_keys=["observation", "action"])
-    >>> loss = SACLoss(actor, qvalue, action_spec=spec)
-    >>> batch = TensorDict({
-    ...     "observation": torch.randn(4, 3), "action": torch.rand(4, 1) * 2 - 1,
-    ...     ("next", "observation"): torch.randn(4, 3), ("next", "reward"): torch.ones(4, 1),
-    ...     ("next", "done"): torch.zeros(4, 1, dtype=torch.bool),
-    ...     ("next", "terminated"): torch.zeros(4, 1, dtype=torch.bool),
-    ... }, batch_size=[4])
-    >>> optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
-    >>> metrics = sac_update(loss, optimizer, SoftUpdate(loss, tau=0.005), batch)
-    >>> sorted(metrics)
-    ['train/alpha', 'train/loss_qvalue']
 """
 
 from __future__ import annotations
@@ -92,6 +64,34 @@ def sac_update(
 
     Returns:
         ``train/loss_qvalue`` and ``train/alpha`` (the temperature after the step's loss).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import NormalParamExtractor, TensorDictModule
+        >>> from torch import nn
+        >>> from torchrl.data import Bounded
+        >>> from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+        >>> from torchrl.objectives import SACLoss, SoftUpdate
+        >>> spec = Bounded(-1.0, 1.0, shape=(1,))
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(nn.Sequential(MLP(in_features=3, out_features=2, num_cells=[8]),
+        ...                                    NormalParamExtractor()),
+        ...                      in_keys=["observation"], out_keys=["loc", "scale"]),
+        ...     in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal)
+        >>> qvalue = ValueOperator(MLP(in_features=4, out_features=1, num_cells=[8]),
+        ...                        in_keys=["observation", "action"])
+        >>> loss = SACLoss(actor, qvalue, action_spec=spec)
+        >>> batch = TensorDict({
+        ...     "observation": torch.randn(4, 3), "action": torch.rand(4, 1) * 2 - 1,
+        ...     ("next", "observation"): torch.randn(4, 3), ("next", "reward"): torch.ones(4, 1),
+        ...     ("next", "done"): torch.zeros(4, 1, dtype=torch.bool),
+        ...     ("next", "terminated"): torch.zeros(4, 1, dtype=torch.bool),
+        ... }, batch_size=[4])
+        >>> optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
+        >>> metrics = sac_update(loss, optimizer, SoftUpdate(loss, tau=0.005), batch)
+        >>> sorted(metrics)
+        ['train/alpha', 'train/loss_qvalue']
     """
     if encoder is None:
         out = loss(batch)
