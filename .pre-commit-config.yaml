@@ -1,0 +1,13 @@
+# `pip install pre-commit && pre-commit install`: before each commit, the lint `make lint`
+# runs (ruff's checks and its format check, pyproject.toml's rules) and the YAML parses.
+repos:
+  - repo: https://github.com/astral-sh/ruff-pre-commit
+    rev: v0.17.8  # the ruff of the dev extra here
+    hooks:
+      - id: ruff-check
+      - id: ruff-format
+        args: [--check]
+  - repo: https://github.com/pre-commit/pre-commit-hooks
+    rev: v5.0.0
+    hooks:
+      - id: check-yaml
