@@ -317,24 +317,27 @@ def markdown_tables(runs: list[dict], aggregates: list[dict]) -> str:
         by_group.setdefault(group_name(run), run)
     lines = [
         "| arm | teacher | runs | final eval IQM [95% CI] | mean | >= 80 | flag reached "
-        "(mean) | eval after pre-training (mean) | P(> PEBBLE, same teacher) [95% CI] "
+        "(mean) | eval after pre-training (mean) | P(> the arm named) [95% CI] "
         "| median wall |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in aggregates:
         run = by_group[row["group"]]
-        improvement = next(
-            (v for k, v in row.items() if k.startswith("p_improvement_over_") and v), ""
+        improvement = "; ".join(
+            f"{v} over {k.removeprefix('p_improvement_over_')}"
+            for k, v in row.items()
+            if k.startswith("p_improvement_over_") and v
         )
         success = [r["final_eval_success"] for r in runs if group_name(r) == row["group"]]
         success = [v for v in success if v not in (None, "")]
         wall = None if np.isnan(row["median_wall_s"]) else row["median_wall_s"]
+        after = None if np.isnan(row["after_pretraining_mean"]) else row["after_pretraining_mean"]
         lines.append(
             f"| {ARM_NAMES.get(run['arm'], run['arm'])} | {run['teacher']} | {row['runs']} | "
             f"{row['final_iqm']:.1f} [{row['final_low']:.1f}, {row['final_high']:.1f}] | "
             f"{row['final_mean']:.1f} | {row['runs_at_80_or_more']} of {row['runs']} | "
             f"{_cell(np.mean(success) if success else None, '{:.0%}')} | "
-            f"{_cell(row['after_pretraining_mean'], '{:.1f}')} | {improvement} | "
+            f"{_cell(after, '{:.1f}')} | {improvement} | "
             f"{_cell(wall, '{:.0f} s')} |"
         )
     lines += [

@@ -122,7 +122,7 @@ def test_the_results_tables_are_written_from_the_same_runs(sweep, curves_module)
     assert cells[1:3] == ["goal", "6"]
     assert cells[3] == f"{stats.trim_mean(AUG, 0.25):.1f}" + cells[3][cells[3].index(" ") :]
     assert cells[5] == "5 of 6" and cells[6] == "83%"  # 5 of 6 runs had success 1.0
-    assert cells[8].startswith("0.") and cells[8].endswith("]")  # P(> PEBBLE) and its interval
+    assert cells[8].startswith("0.") and cells[8].endswith("] over pebble_goal")  # P(> PEBBLE)
     per_run = [line for line in tables if line.count("|") == 12 and "Test CPU" in line]
     assert len(per_run) == len(AUG) + len(PEBBLE) + 1
     assert "| 153 of 200 |" in next(line for line in per_run if "| goal | 3 |" in line)
@@ -181,7 +181,8 @@ def test_the_random_floor_is_an_arm_of_ten_episode_means_compared_with_every_arm
     assert float(p) == pytest.approx(wins, abs=1e-3)
     assert aggregates["pebble/goal"]["p_improvement_over_random"]  # every arm, not one
     tables = (data / "demo_tables.md").read_text()
-    assert "| random | none | 3 | " in tables
+    assert "| random | none | 3 | " in tables and "nan" not in tables
+    assert " over random" in tables
     with open(data / "demo_runs.csv") as f:  # the runs' CSV keeps only the runs
         assert not [r for r in csv.DictReader(f) if r["arm"] == "random"]
     assert (img / "demo_curves.png").stat().st_size and (img / "demo_profile.png").stat().st_size
