@@ -12,7 +12,10 @@ A finished search (``done.json`` in ``out_dir``) is not redone.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import hydra
 import torch

@@ -16,8 +16,11 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import cv2
 import numpy as np

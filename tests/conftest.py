@@ -5,14 +5,15 @@ from __future__ import annotations
 import functools
 import os
 
+# Headless rendering for pygame (MountainCar) and MuJoCo (dm_control, Meta-World);
+# set before any of them is imported.
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("WANDB_MODE", "offline")
 
-# Headless rendering for pygame (MountainCar) and MuJoCo (dm_control, Meta-World), set in
-# one place, before any of them is imported: torchrl_pref.envs, on import.
 import pytest
 from torchrl.envs import ParallelEnv
-
-import torchrl_pref.envs  # noqa: F401
 
 
 @pytest.fixture
