@@ -209,7 +209,9 @@ def aggregate_rows(groups: dict[str, list[dict]], reps: int) -> list[dict]:
     return rows
 
 
-def plot_curves(curves: list[dict], groups: dict[str, list[dict]], path: Path) -> None:
+def plot_curves(
+    curves: list[dict], groups: dict[str, list[dict]], aggregates: list[dict], path: Path
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -219,10 +221,9 @@ def plot_curves(curves: list[dict], groups: dict[str, list[dict]], path: Path) -
     for i, name in enumerate(groups):
         line = [r for r in curves if r["group"] == name]
         if not line:  # the random floor: no periodic evals, its final IQM as a band
-            finals = [r["final_eval_return"] for r in groups[name]]
-            iqm, low, high = iqm_interval(np.array(finals), 2000)
-            ax.axhline(iqm, color=f"C{i}", ls="--", label=f"{name} (n={len(finals)})")
-            ax.axhspan(low, high, color=f"C{i}", alpha=0.15)
+            row = next(r for r in aggregates if r["group"] == name)
+            ax.axhline(row["final_iqm"], color=f"C{i}", ls="--", label=f"{name} (n={row['runs']})")
+            ax.axhspan(row["final_low"], row["final_high"], color=f"C{i}", alpha=0.15)
             continue
         x = np.array([r["frames"] for r in line])
         color = f"C{i}"
@@ -438,7 +439,7 @@ def main(argv: list[str] | None = None) -> int:
     columns = list(dict.fromkeys(k for row in aggregates for k in row))
     write_csv(args.data / f"{args.prefix}_aggregates.csv", aggregates, columns)
     (args.data / f"{args.prefix}_tables.md").write_text(markdown_tables(runs, aggregates))
-    plot_curves(curves, groups, args.img / f"{args.prefix}_curves.png")
+    plot_curves(curves, groups, aggregates, args.img / f"{args.prefix}_curves.png")
     plot_profiles(groups, args.img / f"{args.prefix}_profile.png", min(args.reps, 2000))
     for row in aggregates:
         print(

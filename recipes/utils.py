@@ -21,6 +21,7 @@ from torchrl.envs import ExplorationType, ParallelEnv
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate, group_optimizers
 from torchrl.record.loggers import get_logger
+from torchrl.record.loggers.wandb import WandbLogger
 
 from torchrl_pref import (
     MotionMaskAugment,
@@ -538,7 +539,7 @@ def logger_state(logger) -> dict:
     history step (``_step``), which a resumed offline run continues from, and how often
     the run was resumed (logged as ``resumes`` where each resume starts)."""
     state = logger.state_dict()
-    if type(logger).__name__ == "WandbLogger":
+    if isinstance(logger, WandbLogger):
         state["wandb_step"] = logger.experiment.step
         state["wandb_resumes"] = getattr(logger, "wandb_resumes", 0)
     return state
