@@ -25,7 +25,15 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from report import ARM_NAMES, SUMMARY, read_csv, read_evaluations, read_summary, write_csv
+from report import (
+    ARM_NAMES,
+    NO_TEACHER_ARMS,
+    SUMMARY,
+    read_csv,
+    read_evaluations,
+    read_summary,
+    write_csv,
+)
 
 from torchrl_pref.studies.aggregate import iqm_interval, probability_of_improvement
 
@@ -67,7 +75,7 @@ def read_runs(root: Path, max_seed: int = 100) -> list[dict]:
         runs.append(
             {
                 "arm": arm,
-                "teacher": "none" if arm == "sac_true" else teacher,
+                "teacher": "none" if arm in NO_TEACHER_ARMS else teacher,
                 "seed": seed,
                 "final_eval_return": summary["final_eval_return"],
                 "final_eval_success": summary.get("final_eval_success"),
@@ -297,6 +305,9 @@ COMPARISONS = (
     ("aug_moving/goal", "pebble/goal"),
     ("aug_static/goal", "pebble/goal"),
     ("aug_moving/oracle", "pebble/oracle"),
+    ("aug_moving/goal", "aug_moving_all_ties/goal"),
+    ("aug_moving/goal", "constant_cost"),
+    ("pebble/goal", "constant_cost"),
 )
 
 

@@ -432,8 +432,11 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
             if renders:  # the frames of queries, relabelling and a pixel policy
                 store.extend(segment_steps(streams, first_step=frames - n, store_frame=frame))
             steps = transitions(data, frame, encoder is not None, entropy_encoder)
-            if not cfg.reward.learned:  # the ceiling: SAC on the true reward
-                steps["next", "reward"] = steps["true_reward"]
+            if not cfg.reward.learned:  # the ceiling, or a constant reward's control
+                reward = steps["true_reward"]
+                if cfg.reward.constant is not None:
+                    reward = torch.full_like(reward, cfg.reward.constant)
+                steps["next", "reward"] = reward
             elif round_.rounds or loaded:
                 rewards = new_step_rewards(ensemble, data, inputs, state.reward_stats)
                 steps["next", "reward"] = rewards.unsqueeze(-1).to(steps.device)

@@ -25,7 +25,12 @@ ARM_NAMES = {
     "aug_static": "PEBBLE + augmentation (static)",
     "pebble": "PEBBLE",
     "sac_true": "SAC, true reward (ceiling)",
+    "aug_moving_all_ties": "PEBBLE + augmentation, every label a tie",
+    "constant_cost": "SAC, -1 a step (no reward model)",
 }
+
+#: Arms that ask no labels: their runs are grouped without a teacher.
+NO_TEACHER_ARMS = frozenset({"sac_true", "constant_cost"})
 
 
 def parse_cell(text: str, key: str = "", text_columns: tuple[str, ...] = ()):
@@ -104,11 +109,12 @@ def describe_run(summary: dict, cfg: DictConfig) -> str:
         success = summary.get("final_eval_success")
         reached = "" if success is None else f", reaching the goal in {success:.0%} of them"
         teacher = cfg.teacher.get("preset", cfg.teacher.kind)
-        reward = (
-            f"the reward learned from {summary['labels']} labels (teacher '{teacher}')"
-            if cfg.reward.learned
-            else "the true reward"
-        )
+        if cfg.reward.learned:
+            reward = f"the reward learned from {summary['labels']} labels (teacher '{teacher}')"
+        elif cfg.reward.get("constant") is not None:
+            reward = f"a constant reward of {cfg.reward.constant} a step (no reward model)"
+        else:
+            reward = "the true reward"
         lines.append(
             f"The final policy, trained on {reward}, scored {final:.1f} on average over "
             f"{cfg.eval.final_episodes} evaluation episodes{reached}."
@@ -145,7 +151,7 @@ def documented_results(cfg: DictConfig, path: Path = DEMO_AGGREGATES) -> list[st
     rows = {row["group"]: row for row in read_csv(path)}
     parts = []
     for arm, name in ARM_NAMES.items():
-        row = rows.get(arm if arm == "sac_true" else f"{arm}/{teacher}")  # sac_true: no teacher
+        row = rows.get(arm if arm in NO_TEACHER_ARMS else f"{arm}/{teacher}")
         if row:
             parts.append(
                 f"{name} {row['final_iqm']:.1f} [{row['final_low']:.1f}, "

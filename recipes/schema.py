@@ -217,6 +217,7 @@ class PebbleConfig:
 @dataclass
 class RewardConfig:
     learned: bool = MISSING
+    constant: float | None = rule(-1e6, 1e6, null="the true reward")
     # the frame r(s_t, a_t) reads: PEBBLE's, or the state beside it
     input: str = rule(choices=("pixels", "state"))
     augment: bool = MISSING
@@ -625,6 +626,12 @@ def cross_key_rules(cfg: DictConfig) -> None:
         raise ValueError(
             "reward.augment=true augments frames, but reward.input=state reads state vectors: "
             "set reward.augment=false (PEBBLE from states)."
+        )
+    if cfg.reward.constant is not None and cfg.reward.learned:
+        raise ValueError(
+            f"reward.constant={cfg.reward.constant} replaces the reward with a constant (a "
+            "control with no reward model), but reward.learned=true learns one: set "
+            "reward.learned=false."
         )
     if cfg.reward.load is not None:
         if not cfg.reward.learned:

@@ -54,6 +54,31 @@ def run_recipe(tmp_path: Path, *overrides: str) -> Path:
     return run_dir
 
 
+def test_the_constant_reward_control_trains_sac_on_the_constant_alone(tmp_path):
+    """``reward.learned=false reward.constant=-1``: every SAC transition's reward is -1 (the
+    true reward kept beside it, not used), no label asked, and the summary says so."""
+    sys.path.insert(0, str(REPO / "recipes"))
+    from omegaconf import OmegaConf
+    from utils import make_replay_buffer, make_trajectory_store
+
+    from torchrl_pref.checkpoints import RunCheckpoints
+
+    run_dir = run_recipe(
+        tmp_path, "reward.learned=false", "reward.constant=-1.0", "checkpoint.interval=100"
+    )
+    cfg = OmegaConf.load(run_dir / "config.yaml")
+    rb, store = make_replay_buffer(cfg), make_trajectory_store(cfg)
+    RunCheckpoints(run_dir, capacity=cfg.replay_buffer.size).load(rb, store)
+    steps = rb.storage.get(slice(0, len(rb)))
+    assert len(rb) == 400
+    assert (steps["next", "reward"] == -1.0).all()
+    assert steps["true_reward"].unique().numel() > 1  # MountainCar's fuel cost, unused
+    summary = yaml.safe_load((run_dir / "summary.yaml").read_text())
+    assert summary["labels"] == 0 and summary["asked"] == 0
+    log = (tmp_path / "hydra" / "pebble_aug.log").read_text()
+    assert "trained on a constant reward of -1.0 a step (no reward model)" in log
+
+
 def read_scalar(run_dir: Path, name: str) -> list[float]:
     path = run_dir / "logs" / "pebble_aug" / "scalars" / f"{name}.csv"
     with open(path) as f:
@@ -164,6 +189,11 @@ def tiny_cfg(**changes):
         ("collector.num_workers", 0, r"collector\.num_workers"),
         ("collector.backend", "spark", r"collector\.backend must be one of \['local', 'ray'\]"),
         ("reward.input", "state", r"reward\.augment=true augments frames"),
+        (
+            "reward.constant",
+            -1.0,
+            r"reward\.constant=-1\.0 replaces the reward .* set reward\.learned=false",
+        ),
         ("teacher.bogus", 1, r"teacher\.bogus is not a key of teacher=simulated"),
         (
             "collector.num_workers",
@@ -382,7 +412,9 @@ def test_sizes_beyond_this_machine_s_memory_or_disk_are_refused_naming_the_key(m
 @pytest.mark.parametrize(
     "preset, overrides",
     [("pebble_aug", []), ("pebble_aug", ["teacher=human"]), ("demo", []),
-     ("demo", ["teacher=human"]), ("demo_study", ["arm=pebble"]), ("mountaincar", []),
+     ("demo", ["teacher=human"]), ("demo_study", ["arm=pebble"]),
+     ("demo_study", ["arm=constant_cost"]), ("demo_study", ["arm=aug_moving_all_ties"]),
+     ("mountaincar", []),
      ("quadruped_walk", []), ("sweep_into", [])],
 )  # fmt: skip
 def test_every_preset_follows_the_rules(preset, overrides, monkeypatch):

@@ -76,6 +76,7 @@ pebble:
 
 reward:
   learned: true              # false: SAC on the true reward (the ceiling; no feedback)
+  constant: null             # with learned=false: every step's reward is this number instead (a control)
   input: pixels              # pixels: CNN members on frames | state: B-Pref's MLP members on states
   augment: true              # false: the PEBBLE baseline through the same code path
   normalise: false           # standardise the learned reward over the buffer at each relabel
