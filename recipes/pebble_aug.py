@@ -449,7 +449,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
 
         # ------------------------------- end of unsupervised pre-training: its eval
         if frames >= pretrain_end and frames - n < pretrain_end:
-            evaluation = evaluate_policy(eval_env, policy, cfg.eval.episodes, goal)
+            evaluation = evaluate_policy(eval_env, policy, cfg.eval.episodes, goal, cfg.eval.seed)
             state.eval_after_pretraining = evaluation["eval/return"]
             record_evaluation(run_dir, frames, "after_pretraining", evaluation)
             metrics.update({f"{k}_after_pretraining": v for k, v in evaluation.items()})
@@ -507,7 +507,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
                     metrics.update(sac_update(loss, optimizer, target_updater, batch, encoder))
 
         if frames >= state.next_eval:
-            evaluation = evaluate_policy(eval_env, policy, cfg.eval.episodes, goal)
+            evaluation = evaluate_policy(eval_env, policy, cfg.eval.episodes, goal, cfg.eval.seed)
             record_evaluation(run_dir, frames, "periodic", evaluation)
             state.best_eval = max(state.best_eval or -math.inf, evaluation["eval/return"])
             metrics.update(evaluation)
@@ -530,7 +530,7 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
     final = None
     if not stop.requested:
         if state.final_eval is None:  # else: evaluated before a kill, in the checkpoint
-            final = evaluate_policy(eval_env, policy, cfg.eval.final_episodes, goal)
+            final = evaluate_policy(eval_env, policy, cfg.eval.final_episodes, goal, cfg.eval.seed)
             record_evaluation(run_dir, state.frames, "final", final)
             if cfg.eval.video and logger is not None:  # after the score: it changes no number
                 video = record_eval_video(cfg, policy, logger, state.frames)

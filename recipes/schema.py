@@ -248,6 +248,7 @@ class EvalConfig:
     interval: int = rule(1, MAX_FRAMES)
     episodes: int = rule(1, 10_000)
     final_episodes: int = rule(1, 10_000)
+    seed: int | None = rule(0, 2**31 - 1, null="new starts at each evaluation")
     video: bool = MISSING
 
 

@@ -55,6 +55,24 @@ def test_seeding_is_reproducible(domain):
     assert not torch.equal(a["observation"], c["observation"])
 
 
+@pytest.mark.parametrize("domain", DOMAINS)
+def test_a_seeded_reset_starts_the_same_episodes_again(domain):
+    """``env.set_seed(s)`` mid-run: the next episodes start where they did after the last
+    ``set_seed(s)``, and apart from each other (Meta-World's MT1 picks the episode's task
+    before it passes the seed on: the env seeds that pick first)."""
+    env = make_env(domain, seed=3, pixels=False, max_steps=5)
+
+    def starts():
+        env.set_seed(11)
+        return torch.stack([env.rollout(5)["observation"][0] for _ in range(3)])
+
+    first = starts()
+    env.rollout(5)  # the stream moves on between evaluations
+    assert torch.equal(first, starts())
+    assert not torch.equal(first[0], first[1])
+    env.close()
+
+
 def test_grayscale_and_frame_stack():
     env = make_env("mountaincar", grayscale=True, frame_stack=3, size=64)
     check_env_specs(env)

@@ -34,6 +34,19 @@ def test_the_return_is_the_mean_over_episodes_of_the_true_reward():
     env.close()
 
 
+def test_a_seeded_evaluation_starts_every_call_from_the_same_states():
+    """``seed``: two evaluations of one policy score alike, whatever ran between them;
+    without it each evaluation sees new starts (MountainCar's start position is random)."""
+    env = make_env("mountaincar", pixels=False, seed=3)  # swing: the flag's time is the start's
+    seeded = evaluate_policy(env, swing, episodes=3, seed=7)
+    evaluate_policy(env, still, episodes=2)  # another policy's evaluation in between
+    assert evaluate_policy(env, swing, episodes=3, seed=7) == seeded
+    assert evaluate_policy(env, swing, episodes=3, seed=8) != seeded
+    unseeded = [evaluate_policy(env, swing, episodes=3) for _ in range(2)]
+    assert unseeded[0] != unseeded[1]
+    env.close()
+
+
 def test_rollout_frames_start_at_the_reset_and_keep_the_newest_of_a_stack():
     env = make_env("mountaincar", size=32, grayscale=True, frame_stack=3, max_steps=6)
     torch.manual_seed(0)

@@ -103,6 +103,7 @@ eval:
   interval: 5000
   episodes: 2                # per periodic evaluation (and the one after pre-training)
   final_episodes: 10         # the final evaluation, the number a run is judged by
+  seed: null                 # every evaluation from the same starts, this seed's (null: new starts each time)
   video: true                # then one more episode, rendered: run_dir/videos and the logger's log_video
 
 logger:

@@ -3,7 +3,9 @@
 # GPU settings (quadruped_walk.yaml), each for the time it costs here:
 #   0.5 SAC updates per frame at batch 128 (a 2x256 SAC update: ~10 ms; at batch 256 12-18 ms);
 #   4 rounds of 25 labels (100 in all), reward training capped at 10 epochs;
-#   64x64 frames drawn without MuJoCo's floor reflection (2.0 ms a frame, not 4.4).
+#   64x64 frames drawn without MuJoCo's floor reflection (2.0 ms a frame, not 4.4);
+#   evaluations from the same seeded starts, 20 at the end: the start decides much of a
+#   return here (random actions: ~500 from an upright start, under 30 from an upturned one).
 # python recipes/pebble_aug.py --config-name quadruped_walk_cpu
 defaults:
   - pebble_aug
@@ -37,8 +39,9 @@ reward:
   batch_pairs: 128
 eval:
   interval: 10000
-  episodes: 1
-  final_episodes: 10
+  episodes: 3
+  final_episodes: 20
+  seed: 0                    # every evaluation of every run and arm from the same starts
 checkpoint:
   interval: 10000
 logger:

@@ -4,7 +4,8 @@
 #   0.25 SAC updates per frame at batch 128 (a sweep-into step with its 64x64 frame: ~12 ms);
 #   4 rounds of 10 labels (40 in all, every 10k frames), reward training capped at 10 epochs
 #   (its env steps alone, 64x64 frame included, take ~12 ms: 20 of the 30 minutes);
-#   2x256 SAC nets (B-Pref: 3x256), 64x64 frames drawn without MuJoCo's table reflection.
+#   2x256 SAC nets (B-Pref: 3x256), 64x64 frames drawn without MuJoCo's table reflection;
+#   evaluations from the same seeded starts (object and goal positions), 20 at the end.
 # python recipes/pebble_aug.py --config-name sweep_into_cpu
 defaults:
   - pebble_aug
@@ -39,7 +40,8 @@ reward:
 eval:
   interval: 10000
   episodes: 2
-  final_episodes: 10
+  final_episodes: 20
+  seed: 0                    # every evaluation of every run and arm from the same starts
 checkpoint:
   interval: 10000
 logger:

@@ -307,6 +307,10 @@ def _metaworld_fixes(
             return obs, reward, terminated, truncated, info
 
         def reset(self, **kwargs):
+            if kwargs.get("seed") is not None:
+                # MT1's task wrapper draws the episode's task before it passes the seed
+                # on: seeded first, a seeded reset starts from the same task every time
+                self.env.unwrapped.np_random = np.random.default_rng(kwargs["seed"])
             obs, _ = self.env.reset(**kwargs)
             return obs, {k: np.zeros(1, np.float32) for k in info_keys}
 

@@ -9,18 +9,30 @@ from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
 @torch.no_grad()
 def evaluate_policy(
-    env: EnvBase, policy: TensorDictModuleBase, episodes: int, terminates_at_goal: bool = False
+    env: EnvBase,
+    policy: TensorDictModuleBase,
+    episodes: int,
+    terminates_at_goal: bool = False,
+    seed: int | None = None,
 ) -> dict[str, float]:
     """Mean true return and success rate of the deterministic policy over ``episodes``.
 
     Success is the env's ``success`` flag (Meta-World) or, with ``terminates_at_goal``,
     termination before the time limit (MountainCar's flag: ``TERMINATES_AT_GOAL``).
 
+    With ``seed``, the env is seeded before the first episode, so every evaluation (of any
+    policy, run or arm) starts from the same ``episodes`` start states: their differences
+    are the policies', not the starts' (common random numbers). That matters where the start
+    decides much of the return: a quadruped-walk episode that starts upside down scores
+    under 30 with random actions, one that starts upright about 500.
+
     Args:
         env: the evaluation env (its own seed, apart from the training env's).
         policy: the policy, run in ``ExplorationType.DETERMINISTIC``.
         episodes: episodes to average over.
         terminates_at_goal: whether a terminated episode is a success.
+        seed: seeds the env's starts before the first episode; None continues the env's
+            stream (each evaluation sees new starts).
 
     Returns:
         ``{"eval/return": ...}``, and ``"eval/success"`` where success is defined.
@@ -31,8 +43,14 @@ def evaluate_policy(
         >>> still = lambda td: td.set("action", torch.zeros(1))
         >>> evaluate_policy(env, still, episodes=1, terminates_at_goal=True)
         {'eval/return': 0.0, 'eval/success': 0.0}
+        >>> push = lambda td: td.set("action", torch.ones(1))
+        >>> a = evaluate_policy(env, push, episodes=2, seed=5)
+        >>> a == evaluate_policy(env, push, episodes=2, seed=5)  # the same two starts
+        True
     """
     returns, successes = [], []
+    if seed is not None:
+        env.set_seed(seed)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
             rollout = env.rollout(10_000, policy, break_when_any_done=True)
