@@ -133,7 +133,14 @@ def test_random_policy_returns(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     assert "mountaincar: random policy, 2 episodes, IQM" in done.stdout
     rows = out.read_text().splitlines()
-    assert rows[0] == "domain,episode,return" and len(rows) == 3
+    assert rows[0] == "domain,episode,return,start_upright" and len(rows) == 3
+    assert rows[1].endswith(",")  # MountainCar has no uprightness
+    seeded = tmp_path / "seeded.csv"
+    cmd += ["--eval-seed", "3", "--repeats", "2", "--csv", str(seeded)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = [line.split(",") for line in seeded.read_text().splitlines()[1:]]
+    assert len(rows) == 4 and rows[0][2] != rows[1][2]  # two starts, played twice
 
 
 def test_the_phase_table_puts_each_sample_in_its_first_phase(monkeypatch, tmp_path, capsys):
