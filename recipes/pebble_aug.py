@@ -293,43 +293,186 @@ def main(cfg: DictConfig) -> None:
         train(cfg, closing)
 
 
+@dataclass
+class Run:
+    """What a run builds once: envs, the SAC agent, buffers, the reward's parts, counters."""
+
+    cfg: DictConfig
+    run_dir: Path
+    train_env: object
+    eval_env: object
+    goal: bool
+    policy: object
+    encoder: object
+    entropy_encoder: object
+    entropy_key: tuple[str, str]
+    loss: object
+    target_updater: object
+    optimizer: object
+    rb: object
+    store: object
+    renders: bool
+    frame: tuple[str, ...]
+    inputs: tuple[str, ...]
+    loaded: tuple | None
+    ensemble: object
+    trainer: object
+    buffer: object
+    teacher: object
+    round_: object
+    entropy: StateEntropyReward
+    state: RunState
+    stateful: dict
+    checkpoints: object
+    logger: object = None
+
+    def evaluate(self, episodes: int) -> dict[str, float]:
+        """The deterministic policy on the true reward (``eval.seed``: the same starts)."""
+        return evaluate_policy(self.eval_env, self.policy, episodes, self.goal, self.cfg.eval.seed)
+
+    def sac_batch(self) -> TensorDictBase:
+        """A SAC sample; a pixel policy's gets its frame from the trajectory store."""
+        batch = self.rb.sample()
+        if self.encoder is None:
+            return batch
+        return attach_policy_frames(batch, self.store, self.frame, self.cfg.device)
+
+    def sac_step(self, batch: TensorDictBase) -> dict[str, float]:
+        return sac_update(self.loss, self.optimizer, self.target_updater, batch, self.encoder)
+
+    def checkpoint(self) -> None:
+        self.state.reward_precision = self.ensemble.resolved_precision()
+        saved = {name: item.state_dict() for name, item in self.stateful.items()}
+        if self.logger is not None:
+            saved["logger"] = logger_state(self.logger)
+        self.checkpoints.save({**saved, "rng": rng_state()}, self.rb, self.store)
+
+
 def train(cfg: DictConfig, closing: ExitStack) -> None:
-    """The run (its config validated); each env, the collector and the teacher go on
-    ``closing`` once built."""
+    """The run (its config validated), as PEBBLE's phases; each env, the collector and the
+    teacher go on ``closing`` once built."""
     if cfg.skip_finished and not cfg.resume and finished(Path(cfg.run_dir), cfg):
         log.info(f"{cfg.run_dir} already finished {cfg.collector.total_frames} frames: skipped")
         return
     if cfg.threads:
         torch.set_num_threads(cfg.threads)  # parallel jobs must not oversubscribe the cores
     seed_everything(cfg.seed)
+    run = build_run(cfg, prepare_run_dir(cfg), closing)
+    state, teacher, round_ = run.state, run.teacher, run.round_
+    start_or_resume(run)
+    # written once the run is known to start (a refused resume leaves the old one)
+    safe_write_text(run.run_dir / "config.yaml", OmegaConf.to_yaml(cfg), run.run_dir)
+
+    seed_end = cfg.collector.init_random_frames
+    pretrain_end = seed_end + cfg.pebble.unsupervised_frames
+    collector = make_run_collector(run, closing, seed_end)
+    teacher.set_status(f"pre-training; the first queries come at frame {pretrain_end}")
+    teacher.set_budget(teacher.counts.asked, cfg.pebble.max_feedback)
+    if cfg.teacher.kind == "human":
+        log.info(f"labelling page: {teacher.url or 'served apart (teacher.serve=false)'}")
+    stop = StopRequest()
+    start, start_frames = time.perf_counter(), state.frames
+    bar = tqdm.tqdm(total=cfg.collector.total_frames, initial=state.frames, desc="pebble_aug")
+    for batch in collector or ():
+        streams, data = streams_and_steps(batch)  # [envs, T] and [envs * T], store order
+        n = data.numel()
+        state.frames += n
+        frames = state.frames
+        bar.update(n)
+        metrics: dict[str, float] = {}
+
+        # ------------------------------------------------ every phase: store the steps
+        with timeit("store"):
+            store_steps(run, streams, data, frames - n)
+        done = data["next", "done"].squeeze(-1)
+        if done.any():
+            returns = data["next", "episode_reward"].squeeze(-1)[done].tolist()
+            state.episode_returns.extend(returns)
+            metrics["train/true_return"] = returns[-1]
+
+        # ---------------------------------- 2. end of unsupervised pre-training: its eval
+        if frames >= pretrain_end and frames - n < pretrain_end:
+            evaluation = run.evaluate(cfg.eval.episodes)
+            state.eval_after_pretraining = evaluation["eval/return"]
+            record_evaluation(run.run_dir, frames, "after_pretraining", evaluation)
+            metrics.update({f"{k}_after_pretraining": v for k, v in evaluation.items()})
+            if run.loaded:  # the loaded reward is the first learned one
+                reset_critic_once(run)
+
+        # ------------------------------- 3. feedback: a round, then scores and relabel
+        budget_left = (
+            cfg.reward.learned and not run.loaded and teacher.counts.asked < cfg.pebble.max_feedback
+        )
+        due = round_.rounds == 0 or frames - state.last_round >= cfg.pebble.num_interact
+        if frames >= pretrain_end and budget_left and due:
+            with timeit("feedback"), num_threads(cfg.reward.threads):
+                metrics.update(feedback_round(run, frames))
+            teacher.set_budget(teacher.counts.asked, cfg.pebble.max_feedback)
+            teacher.set_status(
+                f"collecting experience; the next queries come near frame "
+                f"{frames + cfg.pebble.num_interact} of {cfg.collector.total_frames}"
+            )
+            reset_critic_once(run)  # PEBBLE: after the first round only
+
+        # -------------- SAC: on the state entropy while pre-training, then the learned reward
+        if frames >= seed_end:
+            with timeit("sac"):
+                for _ in range(max(1, int(n * cfg.optim.utd_ratio))):
+                    metrics.update(run.sac_step(sac_sample(run, frames < pretrain_end)))
+
+        if frames >= state.next_eval:
+            evaluation = run.evaluate(cfg.eval.episodes)
+            record_evaluation(run.run_dir, frames, "periodic", evaluation)
+            state.best_eval = max(state.best_eval or -math.inf, evaluation["eval/return"])
+            metrics.update(evaluation)
+            state.next_eval += cfg.eval.interval
+        metrics["time/steps_per_s"] = (frames - start_frames) / (time.perf_counter() - start)
+        metrics.update(timeit.todict(percall=False, prefix="time"))
+        log_metrics(run.logger, metrics, frames)
+        bar.set_postfix(labels=teacher.counts.labelled, rounds=round_.rounds)
+        if frames >= state.next_checkpoint or stop.requested:
+            state.next_checkpoint = frames + cfg.checkpoint.interval
+            run.checkpoint()
+        if stop.requested:
+            log.info(f"stopped at frame {frames}; resume with resume={run.run_dir}")
+            break
+    bar.close()
+    if collector is not None:
+        collector.shutdown()
+    teacher.set_status("the run has finished")
+    teacher.close()
+    final = None if stop.requested else finish_run(run)
+    close_run(run)
+    write_run_summary(run, final, time.perf_counter() - start)
+
+
+def prepare_run_dir(cfg: DictConfig) -> Path:
+    """The run's directory: a resume's own (it must hold a checkpoint), or a fresh one that
+    evicts no run's labels unless told to (``overwrite=true``); no link inside it."""
     if cfg.resume:
         cfg.run_dir = str(cfg.resume)
         if not make_checkpoints(cfg, Path(cfg.resume)).exists():
             raise FileNotFoundError(f"resume={cfg.resume}: no checkpoint to resume from there.")
     run_dir = Path(cfg.run_dir)
-    # before anything is written: no link inside the run (run_dir itself may be one), and
-    # a fresh start never evicts a run's labels unless told to (overwrite=true)
-    refuse_links_in_run(run_dir)
+    refuse_links_in_run(run_dir)  # before anything is written (run_dir itself may be one)
     if not cfg.resume:
         start_fresh(run_dir, cfg.overwrite)
     run_dir.mkdir(parents=True, exist_ok=True)
+    return run_dir
 
-    # ---------------------------------------------------------------- build
+
+def build_run(cfg: DictConfig, run_dir: Path, closing: ExitStack) -> Run:
+    """Every part of the run, built in one order (the nets' initial weights depend on it)."""
     train_env = make_training_environment(cfg)
     close_on_exit(closing, close_env, train_env)
-    goal = cfg.env.domain in TERMINATES_AT_GOAL
     # a state policy reads no frame: its evaluation renders none
     eval_env = make_environment(cfg, seed_offset=1000, pixels=cfg.policy.obs == "pixels")
     close_on_exit(closing, close_env, eval_env)
     policy, actor, qvalue, encoder = make_sac_agent(cfg, train_env)
     entropy_encoder = make_entropy_encoder(cfg, train_env)
-    entropy_key = ("next", "observation") if encoder is None else ("next", "entropy_features")
     loss, target_updater = make_loss_module(cfg, actor, qvalue)
     optimizer = make_sac_optimizer(cfg, loss, encoder)
     rb, store = make_replay_buffer(cfg), make_trajectory_store(cfg)
-    renders = reads_frames(cfg)  # the ceiling of a state policy renders no frame
-    frame = reward_frame(cfg)  # the frame r(s, a) reads; the store keeps it, slot for slot
-    inputs = reward_input(cfg)  # that frame, or (reward.input=state) the state beside it
     loaded = load_reward(cfg) if cfg.reward.load else None  # SAC on it, no feedback
     ensemble = loaded[0] if loaded else make_reward_model(cfg, train_env)
     trainer = make_reward_trainer(cfg, ensemble)
@@ -353,199 +496,193 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
     }
     if encoder is not None:
         stateful["encoder"] = encoder
-    checkpoints = make_checkpoints(cfg, run_dir)
-    if cfg.resume:
-        saved = checkpoints.load(rb, store, trust_legacy=cfg.checkpoint.trust_legacy)
-        for name, item in stateful.items():
-            item.load_state_dict(saved[name])
-        set_rng_state(saved["rng"])
-        if state.reward_precision is not None:  # one precision per run
-            resume_precision(cfg, ensemble, state.reward_precision)
-        logger = make_logger(cfg, saved.get("logger"))  # the same run, wandb's included
-        log.info(f"resumed {run_dir} at frame {state.frames} ({len(buffer)} labels on disk)")
-        kept = round_.catch_up()
-        if kept:  # labels committed after the checkpoint: kept, counted, never asked again
-            log.info(f"{kept} labels committed after the checkpoint count towards the budget")
-            with num_threads(cfg.reward.threads):
-                trainer.train(buffer)
-                _, state.reward_stats = relabel_replay_buffer(cfg, rb, store, ensemble)
-            state.last_round = state.frames
-    else:
-        logger = make_logger(cfg)
-    # written once the run is known to start (a refused resume leaves the old one)
-    safe_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg), run_dir)
+    return Run(
+        cfg=cfg,
+        run_dir=run_dir,
+        train_env=train_env,
+        eval_env=eval_env,
+        goal=cfg.env.domain in TERMINATES_AT_GOAL,
+        policy=policy,
+        encoder=encoder,
+        entropy_encoder=entropy_encoder,
+        entropy_key=("next", "observation") if encoder is None else ("next", "entropy_features"),
+        loss=loss,
+        target_updater=target_updater,
+        optimizer=optimizer,
+        rb=rb,
+        store=store,
+        renders=reads_frames(cfg),  # the ceiling of a state policy renders no frame
+        frame=reward_frame(cfg),  # the frame r(s, a) reads; the store keeps it, slot for slot
+        inputs=reward_input(cfg),  # that frame, or (reward.input=state) the state beside it
+        loaded=loaded,
+        ensemble=ensemble,
+        trainer=trainer,
+        buffer=buffer,
+        teacher=teacher,
+        round_=round_,
+        entropy=entropy,
+        state=state,
+        stateful=stateful,
+        checkpoints=make_checkpoints(cfg, run_dir),
+    )
 
-    def sac_batch() -> TensorDictBase:
-        """A SAC sample; a pixel policy's gets its frame from the trajectory store."""
-        batch = rb.sample()
-        return batch if encoder is None else attach_policy_frames(batch, store, frame, cfg.device)
 
-    def reset_critic_once() -> None:
-        """PEBBLE: fresh critic on the first learned reward, then reset_updates steps."""
-        if not cfg.optim.critic_reset or state.critic_was_reset:
-            return
-        reset_critic(loss, make_qvalue(cfg, train_env), optimizer)
-        state.critic_was_reset = True
-        for _ in range(cfg.optim.reset_updates):
-            sac_update(loss, optimizer, target_updater, sac_batch(), encoder)
+def start_or_resume(run: Run) -> None:
+    """A fresh run's logger; or a resume: every stateful part as checkpointed, labels
+    committed after the checkpoint trained on (never asked again), the same logger run."""
+    cfg, state = run.cfg, run.state
+    if not cfg.resume:
+        run.logger = make_logger(cfg)
+        return
+    saved = run.checkpoints.load(run.rb, run.store, trust_legacy=cfg.checkpoint.trust_legacy)
+    for name, item in run.stateful.items():
+        item.load_state_dict(saved[name])
+    set_rng_state(saved["rng"])
+    if state.reward_precision is not None:  # one precision per run
+        resume_precision(cfg, run.ensemble, state.reward_precision)
+    run.logger = make_logger(cfg, saved.get("logger"))  # the same run, wandb's included
+    log.info(f"resumed {run.run_dir} at frame {state.frames} ({len(run.buffer)} labels on disk)")
+    kept = run.round_.catch_up()
+    if kept:  # labels committed after the checkpoint: kept, counted, never asked again
+        log.info(f"{kept} labels committed after the checkpoint count towards the budget")
+        with num_threads(cfg.reward.threads):
+            run.trainer.train(run.buffer)
+            after_round(run)
 
-    def checkpoint() -> None:
-        state.reward_precision = ensemble.resolved_precision()
-        saved = {name: item.state_dict() for name, item in stateful.items()}
-        if logger is not None:
-            saved["logger"] = logger_state(logger)
-        checkpoints.save({**saved, "rng": rng_state()}, rb, store)
 
-    seed_end = cfg.collector.init_random_frames
-    pretrain_end = seed_end + cfg.pebble.unsupervised_frames
+def make_run_collector(run: Run, closing: ExitStack, seed_end: int):
+    """The collector for the frames left (None: the run's end, after a late kill)."""
+    cfg, state = run.cfg, run.state
     remaining = cfg.collector.total_frames - state.frames
-    collector = ()  # no frame left to collect: the run's end (a kill came after its last batch)
     if remaining <= 0:
-        log.info(f"no frame left to collect: {run_dir} holds {state.frames}; finishing the run")
-    else:
-        state.final_eval = None  # a run resumed past its end evaluates its new end
-        collector = make_collector(
-            cfg,
-            train_env,
-            policy,
-            total_frames=remaining,
-            random_frames=max(0, seed_end - state.frames),
+        log.info(f"no frame left to collect: {run.run_dir} holds {state.frames}; finishing the run")
+        return None
+    state.final_eval = None  # a run resumed past its end evaluates its new end
+    collector = make_collector(
+        cfg,
+        run.train_env,
+        run.policy,
+        total_frames=remaining,
+        random_frames=max(0, seed_end - state.frames),
+    )
+    close_on_exit(closing, collector.shutdown)  # Ray's: its remote collectors and instance
+    return collector
+
+
+def store_steps(run: Run, streams, data, first_step: int) -> None:
+    """New steps into the trajectory store (frames) and the SAC buffer, each with its
+    reward: the true one (the ceiling), a constant (a control), or the learned one once a
+    reward exists (before the first round: relabelled then)."""
+    cfg = run.cfg
+    if run.renders:  # the frames of queries, relabelling and a pixel policy
+        run.store.extend(segment_steps(streams, first_step=first_step, store_frame=run.frame))
+    steps = transitions(data, run.frame, run.encoder is not None, run.entropy_encoder)
+    if not cfg.reward.learned:  # the ceiling, or a constant reward's control
+        reward = steps["true_reward"]
+        if cfg.reward.constant is not None:
+            reward = torch.full_like(reward, cfg.reward.constant)
+        steps["next", "reward"] = reward
+    elif run.round_.rounds or run.loaded:
+        rewards = new_step_rewards(run.ensemble, data, run.inputs, run.state.reward_stats)
+        steps["next", "reward"] = rewards.unsqueeze(-1).to(steps.device)
+    run.rb.extend(steps)
+
+
+def feedback_round(run: Run, frames: int) -> dict[str, float]:
+    """PEBBLE's round: queries, the teacher's labels, reward training (``PreferenceRound``),
+    then :func:`after_round`; its metrics."""
+    cfg, state, teacher, ensemble = run.cfg, run.state, run.teacher, run.ensemble
+    k = min(cfg.pebble.feedback_per_round, cfg.pebble.max_feedback - teacher.counts.asked)
+    recent = state.episode_returns[-10:] or [0.0]
+    result = run.round_(k, sum(recent) / len(recent), episode_length(cfg))
+    if result.recovered:
+        log.info(f"{result.recovered} answers given while the run was away joined the buffer")
+    metrics = dict(result.metrics)
+    if state.reward_precision is None and ensemble.resolved_precision():
+        # the first training's measurement (or, had no label come, the net's)
+        state.reward_precision = ensemble.resolved_precision()
+        log.info(
+            f"reward nets in {state.reward_precision} "
+            f"(reward.precision={cfg.reward.precision}, {cpu_kind()})"
         )
-        close_on_exit(closing, collector.shutdown)  # Ray's: its remote collectors and instance
-    teacher.set_status(f"pre-training; the first queries come at frame {pretrain_end}")
-    teacher.set_budget(teacher.counts.asked, cfg.pebble.max_feedback)
-    if cfg.teacher.kind == "human":
-        log.info(f"labelling page: {teacher.url or 'served apart (teacher.serve=false)'}")
-    stop = StopRequest()
-    start, start_frames = time.perf_counter(), state.frames
-    bar = tqdm.tqdm(total=cfg.collector.total_frames, initial=state.frames, desc="pebble_aug")
-    for batch in collector:
-        streams, data = streams_and_steps(batch)  # [envs, T] and [envs * T], store order
-        n = data.numel()
-        state.frames += n
-        frames = state.frames
-        bar.update(n)
-        metrics = {}
+    state.reward_train_s += result.metrics.get("time/reward_train", 0.0)
+    rounds = run.round_.rounds
+    save_query_clips(cfg, result.queries, rounds - 1, run.logger, frames)
+    metrics.update(after_round(run, scores_for_round=rounds))
+    return metrics
 
-        # --------------------------------------------- every phase: store the steps
-        with timeit("store"):
-            if renders:  # the frames of queries, relabelling and a pixel policy
-                store.extend(segment_steps(streams, first_step=frames - n, store_frame=frame))
-            steps = transitions(data, frame, encoder is not None, entropy_encoder)
-            if not cfg.reward.learned:  # the ceiling, or a constant reward's control
-                reward = steps["true_reward"]
-                if cfg.reward.constant is not None:
-                    reward = torch.full_like(reward, cfg.reward.constant)
-                steps["next", "reward"] = reward
-            elif round_.rounds or loaded:
-                rewards = new_step_rewards(ensemble, data, inputs, state.reward_stats)
-                steps["next", "reward"] = rewards.unsqueeze(-1).to(steps.device)
-            rb.extend(steps)
-        done = data["next", "done"].squeeze(-1)
-        if done.any():
-            returns = data["next", "episode_reward"].squeeze(-1)[done].tolist()
-            state.episode_returns.extend(returns)
-            metrics["train/true_return"] = returns[-1]
 
-        # ------------------------------- end of unsupervised pre-training: its eval
-        if frames >= pretrain_end and frames - n < pretrain_end:
-            evaluation = evaluate_policy(eval_env, policy, cfg.eval.episodes, goal, cfg.eval.seed)
-            state.eval_after_pretraining = evaluation["eval/return"]
-            record_evaluation(run_dir, frames, "after_pretraining", evaluation)
-            metrics.update({f"{k}_after_pretraining": v for k, v in evaluation.items()})
-            if loaded:  # the loaded reward is the first learned one
-                reset_critic_once()
-
-        # ------------------------------------------ feedback: a round, then relabel
-        budget_left = (
-            cfg.reward.learned and not loaded and teacher.counts.asked < cfg.pebble.max_feedback
-        )
-        due = round_.rounds == 0 or frames - state.last_round >= cfg.pebble.num_interact
-        if frames >= pretrain_end and budget_left and due:
-            with timeit("feedback"), num_threads(cfg.reward.threads):
-                k = min(
-                    cfg.pebble.feedback_per_round, cfg.pebble.max_feedback - teacher.counts.asked
-                )
-                recent = state.episode_returns[-10:] or [0.0]
-                result = round_(k, sum(recent) / len(recent), episode_length(cfg))
-                if result.recovered:
-                    log.info(
-                        f"{result.recovered} answers given while the run was away joined the buffer"
-                    )
-                metrics.update(result.metrics)
-                if state.reward_precision is None and ensemble.resolved_precision():
-                    # the first training's measurement (or, had no label come, the net's)
-                    state.reward_precision = ensemble.resolved_precision()
-                    log.info(
-                        f"reward nets in {state.reward_precision} "
-                        f"(reward.precision={cfg.reward.precision}, {cpu_kind()})"
-                    )
-                state.reward_train_s += result.metrics.get("time/reward_train", 0.0)
-                save_query_clips(cfg, result.queries, round_.rounds - 1, logger, frames)
-                if len(buffer):
-                    state.reward_heldout = heldout_scores(cfg, store, ensemble, round_.rounds)
-                    metrics.update(state.reward_heldout)
-                    seconds, state.reward_stats = relabel_replay_buffer(cfg, rb, store, ensemble)
-                    metrics["time/relabel"] = seconds
-                state.last_round = frames
-            teacher.set_budget(teacher.counts.asked, cfg.pebble.max_feedback)
-            teacher.set_status(
-                f"collecting experience; the next queries come near frame "
-                f"{frames + cfg.pebble.num_interact} of {cfg.collector.total_frames}"
+def after_round(run: Run, scores_for_round: int | None = None) -> dict[str, float]:
+    """After the reward trained (a round, or a resume's late labels): its held-out scores
+    (for a round), then the SAC buffer relabelled with it; the round's frame noted."""
+    state, metrics = run.state, {}
+    if len(run.buffer):
+        if scores_for_round is not None:
+            state.reward_heldout = heldout_scores(
+                run.cfg, run.store, run.ensemble, scores_for_round
             )
-            reset_critic_once()
+            metrics.update(state.reward_heldout)
+        seconds, state.reward_stats = relabel_replay_buffer(
+            run.cfg, run.rb, run.store, run.ensemble
+        )
+        if scores_for_round is not None:
+            metrics["time/relabel"] = seconds
+    state.last_round = state.frames
+    return metrics
 
-        # ------------------- SAC: on the state entropy while pre-training, then learned
-        if frames >= seed_end:
-            with timeit("sac"):
-                for _ in range(max(1, int(n * cfg.optim.utd_ratio))):
-                    batch = sac_batch()
-                    if frames < pretrain_end:
-                        reference = rb.storage.get(slice(None)).get(entropy_key)
-                        intrinsic = entropy(batch[entropy_key], reference).unsqueeze(-1)
-                        batch.set(("next", "reward"), intrinsic)
-                    metrics.update(sac_update(loss, optimizer, target_updater, batch, encoder))
 
-        if frames >= state.next_eval:
-            evaluation = evaluate_policy(eval_env, policy, cfg.eval.episodes, goal, cfg.eval.seed)
-            record_evaluation(run_dir, frames, "periodic", evaluation)
-            state.best_eval = max(state.best_eval or -math.inf, evaluation["eval/return"])
-            metrics.update(evaluation)
-            state.next_eval += cfg.eval.interval
-        metrics["time/steps_per_s"] = (frames - start_frames) / (time.perf_counter() - start)
-        metrics.update(timeit.todict(percall=False, prefix="time"))
-        log_metrics(logger, metrics, frames)
-        bar.set_postfix(labels=teacher.counts.labelled, rounds=round_.rounds)
-        if frames >= state.next_checkpoint or stop.requested:
-            state.next_checkpoint = frames + cfg.checkpoint.interval
-            checkpoint()
-        if stop.requested:
-            log.info(f"stopped at frame {frames}; resume with resume={run_dir}")
-            break
-    bar.close()
-    if remaining > 0:
-        collector.shutdown()
-    teacher.set_status("the run has finished")
-    teacher.close()
-    final = None
-    if not stop.requested:
-        if state.final_eval is None:  # else: evaluated before a kill, in the checkpoint
-            final = evaluate_policy(eval_env, policy, cfg.eval.final_episodes, goal, cfg.eval.seed)
-            record_evaluation(run_dir, state.frames, "final", final)
-            if cfg.eval.video and logger is not None:  # after the score: it changes no number
-                video = record_eval_video(cfg, policy, logger, state.frames)
-                log.info(f"evaluation video: {video}")
-            log_metrics(logger, {f"{k}_final": v for k, v in final.items()}, state.frames)
-            state.final_eval = final
-        final = state.final_eval
-        checkpoint()  # then the reward model and the summary: a resume writes them again
-        if cfg.reward.learned and round_.rounds:  # for any TorchRL pipeline: LearnedReward.load
-            ensemble.save(run_dir / "reward_model", stats=state.reward_stats)
-    if not train_env.is_closed:  # a local collector closes the env it stepped
-        train_env.close()
-    eval_env.close()
-    if logger is not None:
-        logger.close()  # wandb: the run finishes (its summary written), a resume reopens it
+def reset_critic_once(run: Run) -> None:
+    """PEBBLE: a fresh critic on the first learned reward, then ``optim.reset_updates``
+    steps on it; once a run (``optim.critic_reset``)."""
+    cfg, state = run.cfg, run.state
+    if not cfg.optim.critic_reset or state.critic_was_reset:
+        return
+    reset_critic(run.loss, make_qvalue(cfg, run.train_env), run.optimizer)
+    state.critic_was_reset = True
+    for _ in range(cfg.optim.reset_updates):
+        run.sac_step(run.sac_batch())
+
+
+def sac_sample(run: Run, pretraining: bool) -> TensorDictBase:
+    """A SAC batch; while pre-training its reward is the kNN state entropy against every
+    state in the buffer (PEBBLE's unsupervised phase)."""
+    batch = run.sac_batch()
+    if pretraining:
+        reference = run.rb.storage.get(slice(None)).get(run.entropy_key)
+        intrinsic = run.entropy(batch[run.entropy_key], reference).unsqueeze(-1)
+        batch.set(("next", "reward"), intrinsic)
+    return batch
+
+
+def finish_run(run: Run) -> dict[str, float]:
+    """The final evaluation (once: a run killed after it keeps it), the checkpoint, then
+    the reward model for any TorchRL pipeline (``LearnedReward.load``)."""
+    cfg, state = run.cfg, run.state
+    if state.final_eval is None:  # else: evaluated before a kill, in the checkpoint
+        final = run.evaluate(cfg.eval.final_episodes)
+        record_evaluation(run.run_dir, state.frames, "final", final)
+        if cfg.eval.video and run.logger is not None:  # after the score: it changes no number
+            video = record_eval_video(cfg, run.policy, run.logger, state.frames)
+            log.info(f"evaluation video: {video}")
+        log_metrics(run.logger, {f"{k}_final": v for k, v in final.items()}, state.frames)
+        state.final_eval = final
+    run.checkpoint()  # then the reward model and the summary: a resume writes them again
+    if cfg.reward.learned and run.round_.rounds:
+        run.ensemble.save(run.run_dir / "reward_model", stats=state.reward_stats)
+    return state.final_eval
+
+
+def close_run(run: Run) -> None:
+    if not run.train_env.is_closed:  # a local collector closes the env it stepped
+        run.train_env.close()
+    run.eval_env.close()
+    if run.logger is not None:
+        run.logger.close()  # wandb: the run finishes (its summary written), a resume reopens it
+
+
+def write_run_summary(run: Run, final: dict[str, float] | None, wall_s: float) -> None:
+    """``summary.yaml`` (``report.write_summary``) and the run described in plain words."""
+    cfg, state, teacher = run.cfg, run.state, run.teacher
     times = timeit.todict(percall=False)
     summary = {
         "frames": state.frames,
@@ -558,15 +695,15 @@ def train(cfg: DictConfig, closing: ExitStack) -> None:
         "labels": teacher.counts.labelled,
         "asked": teacher.counts.asked,
         "equal_labels": teacher.counts.equal,  # ties: labels that carry no preference
-        "wall_s": round(time.perf_counter() - start, 1),
+        "wall_s": round(wall_s, 1),
         "reward_train_s": round(state.reward_train_s, 1),
         "feedback_s": round(times.get("feedback", 0.0), 1),
         "sac_s": round(times.get("sac", 0.0), 1),
         **cpu_kind(),
-        "reward_precision": ensemble.resolved_precision() or "unused",
-        "run_dir": str(run_dir.resolve()),
+        "reward_precision": run.ensemble.resolved_precision() or "unused",
+        "run_dir": str(run.run_dir.resolve()),
     }
-    write_summary(run_dir, summary)
+    write_summary(run.run_dir, summary)
     log.info("summary: %s", summary)
     log.info("%s", describe_run(summary, cfg))
 
