@@ -100,13 +100,13 @@ check-precision: install
 # The tests of every precision branch again, with this machine's native-bf16 answer
 # flipped (TORCHRL_PREF_NATIVE_BF16): an AVX2-only CPU runs the branch of native bf16 (and
 # of every bf16 GPU), emulated, and a bf16 CPU the float32-only one. CI runs it.
-PRECISION_TESTS := tests/test_precision.py tests/test_relabel.py tests/test_learned_reward.py \
-	tests/test_reward.py tests/test_reward_trainer.py tests/test_queries.py tests/test_scores.py
+PRECISION_TESTS := tests/modules/test_precision.py tests/feedback/test_relabel.py tests/transforms/test_learned_reward.py \
+	tests/modules/test_reward.py tests/feedback/test_reward_trainer.py tests/feedback/test_queries.py tests/feedback/test_scores.py
 check-precision-branches: install
 	TORCHRL_PREF_NATIVE_BF16=$$($(BIN)/python -c "from torchrl_pref.modules.precision import \
 	hardware_bf16; print(0 if hardware_bf16('cpu') else 1)") $(BIN)/python -m pytest -q \
 	$(PRECISION_TESTS) torchrl_pref/modules torchrl_pref/feedback \
-	tests/test_recipe.py::test_a_resume_runs_the_precision_its_run_chose
+	tests/recipes/test_pebble_aug.py::test_a_resume_runs_the_precision_its_run_chose
 
 bench-collection: install
 	$(BIN)/python benchmarks/collection.py --csv docs/data/collection_bench.csv \

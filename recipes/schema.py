@@ -11,7 +11,7 @@ Two layers, both naming the key at fault:
 * **Every key's rule, on its field**: each field of the dataclasses below carries its
   :class:`Rule` (bounds, choices taken from their owners' constants, lengths, what null
   means); :func:`validate_config`, the recipe's first call, applies them all generically
-  (``tests/test_recipe.py`` checks that every field has one), then the few rules that
+  (``tests/recipes/test_pebble_aug.py`` checks that every field has one), then the few rules that
   tie keys together (:func:`cross_key_rules`: a segment within an episode, the buffers'
   sizes against this machine's memory and disk, ...). All of it runs before a run
   directory, an env or a net exists, so a bad override costs nothing and leaves nothing

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from .test_recipe import REPO
+from tests.recipes.test_pebble_aug import REPO
 
 
 def run_example(example: str, tmp_path) -> subprocess.CompletedProcess:

@@ -125,3 +125,52 @@ def test_the_face_follows_pebble_s_phases_and_moved_names_still_import():
         warnings.simplefilter("error")
         with pytest.raises(AttributeError, match="no attribute 'nothing'"):
             torchrl_pref.nothing  # noqa: B018
+
+
+TESTS = REPO / "tests"
+
+#: Modules whose tests live in another module's test file (the module -> that file).
+TESTED_ELSEWHERE = {
+    "data/errors.py": "tests/data/test_ring_checkpoint.py (the errors it raises)",
+    "data/integrity.py": "tests/e2e/test_hostile_run_dir.py (every file of a run damaged)",
+    "labelling/clips.py": "tests/labelling/test_server.py (the clips a page serves)",
+    "labelling/db.py": "tests/labelling/test_server.py, tests/e2e/test_hostile_run_dir.py",
+    "studies/textures.py": "tests/envs/test_scenery.py",
+    "teachers/base.py": "tests/teachers/test_simulated.py, tests/teachers/test_human.py",
+    "transforms/_motion_numba.py": "tests/transforms/test_motion_kernels.py (its kernel)",
+    "transforms/perturbations.py": "tests/transforms/test_motion_mask.py",
+    "transforms/state_entropy.py": "tests/modules/test_exploration.py (the kNN reward)",
+}
+
+
+def test_every_module_has_its_test_file_or_says_where_it_is_tested():
+    """``torchrl_pref/<sub>/<module>.py`` -> ``tests/<sub>/test_<module>.py`` (a leading
+    underscore dropped), or a line of ``TESTED_ELSEWHERE`` naming a file that exists."""
+    missing, stale = [], []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(PACKAGE)
+        if path.name in ("__init__.py", "__main__.py"):
+            continue
+        mirror = TESTS / rel.parent / f"test_{path.stem.lstrip('_')}.py"
+        if mirror.exists():
+            if rel.as_posix() in TESTED_ELSEWHERE:
+                stale.append(rel.as_posix())
+            continue
+        where = TESTED_ELSEWHERE.get(rel.as_posix())
+        if where is None or not (REPO / where.split(" ")[0].rstrip(",")).exists():
+            missing.append(f"{rel} (expected {mirror.relative_to(REPO)})")
+    assert not missing, f"modules without a test file: {missing}"
+    assert not stale, f"listed in TESTED_ELSEWHERE but tested in their own file: {stale}"
+
+
+def test_the_tests_mirror_the_package_s_folders():
+    """A test folder is a subpackage's, or one of the folders for what is not a module:
+    the recipes, the scripts, and end-to-end runs."""
+    subpackages = {p.parent.name for p in PACKAGE.glob("*/__init__.py")}
+    folders = {p.name for p in TESTS.iterdir() if p.is_dir() and p.name != "__pycache__"}
+    assert folders <= subpackages | {"recipes", "scripts", "e2e"}, folders - subpackages
+    assert not sorted(p.name for p in TESTS.glob("test_*.py") if p.stem not in ROOT_TESTS)
+
+
+#: Tests at the root: the root modules' (``checkpoints``, ``_extras``) and the project's.
+ROOT_TESTS = {"test_checkpoints", "test_extras", "test_layout", "test_docs"}

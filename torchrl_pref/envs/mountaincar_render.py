@@ -7,7 +7,7 @@ step costs (a state step: 0.5 ms), 40% of the demo's wall time.
 :func:`draw_mountaincar` draws the same scene (gymnasium's coordinates: track,
 car body, wheels, flag) directly at ``supersample x size`` and averages it down
 to ``size``: the frame a ``PrepareFrames`` resize of gymnasium's render gives, to
-within anti-aliasing (``tests/test_mountaincar_render.py`` bounds the difference),
+within anti-aliasing (``tests/envs/test_mountaincar_render.py`` bounds the difference),
 at a fraction of the cost (``benchmarks/render.py``). :class:`DrawnMountainCar`
 makes it the env's ``render()``; ``make_env("mountaincar", fast_render=True)`` (the
 default) uses it, ``fast_render=False`` keeps gymnasium's pygame frames.

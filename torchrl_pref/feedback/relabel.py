@@ -108,7 +108,7 @@ def relabel(
         rewards = (rewards - offset) / scale
     # Storage slots [0, len) are exactly the live transitions, wrapped or not. They are
     # written through the storage's view: Storage.set on slots already written counts
-    # them as new ones in torchrl 0.15 (len grows; tests/test_relabel.py keeps a strict
+    # them as new ones in torchrl 0.15 (len grows; tests/feedback/test_relabel.py keeps a strict
     # xfail reproduction so we learn when that is fixed).
     live = replay_buffer.storage.get(slice(0, len(store)))
     target = live.get(reward_key)

@@ -34,7 +34,7 @@ import httpx2
 import pytest
 import yaml
 
-from tests.test_recipe import REPO, TINY
+from tests.recipes.test_pebble_aug import REPO, TINY
 from torchrl_pref import PreferenceBuffer
 from torchrl_pref.data.integrity import pair_checksums
 from torchrl_pref.labelling import LabelDB, QueryArchive

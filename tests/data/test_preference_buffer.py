@@ -20,7 +20,7 @@ from tests._synthetic import make_pairs, plant_link
 from torchrl_pref import PreferenceBuffer
 from torchrl_pref.data.integrity import IntegrityError
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def assert_intact(pairs: TensorDict) -> None:
@@ -193,7 +193,7 @@ def test_the_package_imports_where_fcntl_does_not_exist(tmp_path):
     import subprocess
     import sys
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     done = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
 

@@ -22,7 +22,7 @@ from torchrl_pref import PreferenceBuffer
 from torchrl_pref.data.steps import segment_steps, transitions
 from torchrl_pref.envs import DOMAINS
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TINY = [
     "collector.total_frames=400",
     "collector.frames_per_batch=100",

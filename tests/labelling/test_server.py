@@ -465,10 +465,9 @@ def test_exports_are_strict_json_even_of_times_an_older_version_stored(setup):
 def test_an_emptied_database_beside_published_rounds_is_refused(tmp_path):
     """Measured before: labels.sqlite truncated to 0 bytes opened as a new database, and the
     next publish overwrote round_00000.pt (its answers would be asked for again)."""
+    from tests.teachers.test_human import make_pairs
     from torchrl_pref import HumanTeacher
     from torchrl_pref.data.integrity import IntegrityError
-
-    from .test_teachers_human import make_pairs
 
     root = tmp_path / "human"
     teacher = HumanTeacher(root, serve=False)
@@ -489,10 +488,9 @@ def test_a_database_older_than_its_rounds_is_refused_before_any_overwrite(tmp_pa
     """An older copy of labels.sqlite restored (one round published, the rounds after it on
     disk): its next publish would overwrite round_00001.pt. A round saved but never
     published (the run killed in between) is still written again."""
+    from tests.teachers.test_human import make_pairs
     from torchrl_pref import HumanTeacher
     from torchrl_pref.data.integrity import IntegrityError
-
-    from .test_teachers_human import make_pairs
 
     root = tmp_path / "human"
     teacher = HumanTeacher(root, serve=False)

@@ -350,7 +350,7 @@ RECIPE_RUN = ["pebble.max_feedback=24", "eval.video=true"]
 @pytest.fixture(scope="module")
 def recipe_run(tmp_path_factory):
     """One small run of the recipe, stopped at frame 300 with a checkpoint."""
-    from tests.test_recipe import run_recipe
+    from tests.recipes.test_pebble_aug import run_recipe
 
     return run_recipe(tmp_path_factory.mktemp("recipe"), *RECIPE_RUN, "collector.total_frames=300")
 
@@ -358,7 +358,7 @@ def recipe_run(tmp_path_factory):
 def resume_recipe(run_dir: Path) -> None:
     """``resume=run_dir`` to frame 400 (another round, the final evaluation and its video,
     the reward model, the summary), in this process: a refusal comes before any env."""
-    from tests.test_recipe import train_in_process
+    from tests.recipes.test_pebble_aug import train_in_process
 
     train_in_process(*RECIPE_RUN, f"resume={run_dir}")
 

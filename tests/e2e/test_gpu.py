@@ -209,7 +209,7 @@ def test_a_tiny_recipe_run_on_cuda_saves_a_reward_that_runs_on_the_cpu(tmp_path)
     """recipes/pebble_aug.py at the smoke tests' size with ``device=cuda``: it finishes,
     auto resolved on the GPU, and its saved reward model loads and rewards on the CPU
     (as any TorchRL pipeline there would) as it does on the GPU."""
-    from tests.test_recipe import read_scalar, run_recipe
+    from tests.recipes.test_pebble_aug import read_scalar, run_recipe
 
     run_dir = run_recipe(tmp_path, "device=cuda", "reward.precision=auto", "reward.normalise=true")
     summary = yaml.safe_load((run_dir / "summary.yaml").read_text())

@@ -9,9 +9,8 @@ import time
 
 import pytest
 
+from tests.recipes.test_pebble_aug import REPO, TINY
 from torchrl_pref import PreferenceBuffer
-
-from .test_recipe import REPO, TINY
 
 CHROMIUM = next(
     (p for p in map(shutil.which, ("chromium", "chromium-browser", "google-chrome")) if p), None

@@ -10,7 +10,7 @@ import sys
 import pytest
 import torch
 
-from .test_recipe import REPO
+from tests.recipes.test_pebble_aug import REPO
 
 TINY = [
     "episodes=6",

@@ -10,7 +10,7 @@ import pytest
 import yaml
 from scipy import stats
 
-from .test_recipe import REPO
+from tests.recipes.test_pebble_aug import REPO
 
 
 @pytest.fixture

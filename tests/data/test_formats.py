@@ -12,7 +12,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from tests.test_hostile_run_dir import extend, pairs, stores
+from tests.e2e.test_hostile_run_dir import extend, pairs, stores
 from torchrl_pref import PreferenceBuffer, RewardEnsemble, TrajectoryStore
 from torchrl_pref.checkpoints import RunCheckpoints
 from torchrl_pref.data.formats import FORMAT_VERSIONS, versions

@@ -227,7 +227,7 @@ def test_a_saved_reward_in_a_fresh_process_rewards_a_collector_as_relabel_does(t
 
     model = ensemble.save(tmp_path / "reward_model", stats=STATS)
     out = tmp_path / "batch.pt"
-    repo = str(Path(__file__).resolve().parents[1])
+    repo = str(Path(__file__).resolve().parents[2])
     script = textwrap.dedent(FRESH.format(repo=repo, model=str(model), out=str(out)))
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-2000:]

@@ -180,7 +180,7 @@ def test_killing_the_labelling_run_mid_round_keeps_the_answers(tmp_path):
     script = f"""
 import sys, torch
 sys.path.insert(0, {os.path.dirname(__file__)!r})
-from test_teachers_human import make_pairs
+from test_human import make_pairs
 from torchrl_pref import HumanTeacher
 teacher = HumanTeacher({str(tmp_path / "human")!r}, port=0, timeout_s=600)
 print(teacher.url, flush=True)

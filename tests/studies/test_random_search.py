@@ -51,9 +51,8 @@ def test_the_quadruped_recipe_writes_snapshots_the_study_renders(tmp_path):
     import subprocess
     import sys
 
+    from tests.recipes.test_pebble_aug import REPO
     from torchrl_pref.studies import EpisodeCache
-
-    from .test_recipe import REPO
 
     ars = tmp_path / "ars"
     cmd = [sys.executable, str(REPO / "recipes" / "quadruped_behaviours.py")]

@@ -19,9 +19,8 @@ import pytest
 import torch
 import yaml
 
+from tests.recipes.test_pebble_aug import REPO
 from torchrl_pref.modules.precision import cpu_model
-
-from .test_recipe import REPO
 
 SEEDS = (0, 1)
 pytestmark = pytest.mark.slow
