@@ -67,6 +67,7 @@ demo-study: install
 	$(STUDY) arm=aug_moving,pebble seed=$(SEEDS10)
 	$(STUDY) arm=aug_static,sac_true seed=$(SEEDS5)
 	$(STUDY) arm=aug_moving,pebble teacher.preset=oracle seed=$(SEEDS5)
+	$(STUDY) arm=constant_cost,aug_moving_all_ties seed=$(SEEDS10)
 	$(BIN)/python recipes/learning_curves.py runs/demo_study
 
 # The figures and tables again from the committed CSVs (docs/data/demo_*.csv; demo_20k_*:

@@ -54,8 +54,10 @@ def read_csv(path: Path, text_columns: tuple[str, ...] = ()) -> list[dict]:
 
 
 def write_csv(path: Path, rows: list[dict], columns=None) -> None:
-    """All rows, atomically: a kill mid-write leaves the previous file."""
-    columns = list(columns or rows[0])
+    """All rows, atomically: a kill mid-write leaves the previous file. Without
+    ``columns``, every key any row has, in order of first appearance (rows written before
+    a column existed get it empty, and a new row's new column is never dropped)."""
+    columns = list(columns or dict.fromkeys(key for row in rows for key in row))
     tmp = Path(path).with_suffix(".csv.tmp")
     with open(tmp, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")

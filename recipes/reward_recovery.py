@@ -69,7 +69,16 @@ from torchrl_pref.modules.exploration import HeldRandomPolicy
 from torchrl_pref.studies import EpisodeCache, episode_record
 from torchrl_pref.studies.aggregate import iqm_interval, labels_to_reach
 from torchrl_pref.studies.behaviours import EnergyPolicy, LinearPolicy, MetaWorldScriptedPolicy
-from torchrl_pref.studies.distractor import VIEWS, cued_pairs, heldout_views, with_visible_reward
+from torchrl_pref.studies.distractor import (
+    PAIRED_VIEWS,
+    VIEWS,
+    cued_pairs,
+    flip_rate,
+    heldout_views,
+    paired_views,
+    segment_returns,
+    with_visible_reward,
+)
 from torchrl_pref.studies.textures import cue_families, luminance, textures
 from torchrl_pref.transforms.perturbations import ColourJitter, GaussianBlur, RandomOverlay
 
@@ -489,10 +498,37 @@ def distractor_group(r: dict) -> tuple:
     """``(cue, strength, budget, variant's index in VARIANTS, lambda_I)`` of a distractor
     run: the cell its table row and its bar average it into (issue 13's CSVs lack the first,
     second and last columns: colour, 100%, 0.6)."""
+    mode = r.get("cue_mode") or "label"
+    cue = r.get("cue", "colour") if mode == "label" else f"{r['cue']} ({mode})"
     return (
-        r.get("cue", "colour"), float(r.get("strength", 1.0)), int(r["budget"]),
+        cue, float(r.get("strength", 1.0)), int(r["budget"]),
         list(VARIANTS).index(r["variant"]), float(r.get("lambda_inv", 0.6)),
     )  # fmt: skip
+
+
+def paired_table(cued: list[dict]) -> list[str]:
+    """Per model (each seed its own row): accuracy on the paired views and the flip rate,
+    so a reliance on the cue that changes sign from seed to seed stays visible."""
+    rows = [r for r in cued if r.get("flip_rate") not in (None, "")]
+    if not rows:
+        return []
+    lines = [
+        "**Per model, on paired views** (one base texture behind both segments; only the cue "
+        "changes: kept, absent, inverted; flip rate: the share of pairs whose predicted order "
+        "the cue's swap changes)",
+        "",
+        "| cue | on pairs | labels | variant | lambda_I | seed | cue kept | cue absent "
+        "| cue inverted | flip rate |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(rows, key=lambda r: (distractor_group(r), int(r["seed"]))):
+        cue, strength, budget, variant, lam = distractor_group(r)
+        values = " | ".join(f"{float(r[f'accuracy_{v}']):.2f}" for v in PAIRED_VIEWS)
+        lines.append(
+            f"| {cue} | {strength:.0%} | {budget} | {list(VARIANTS)[variant]} | {lam:g} | "
+            f"{r['seed']} | {values} | {float(r['flip_rate']):.2f} |"
+        )
+    return lines
 
 
 def distractor_table(cued: list[dict], domain: str) -> list[str]:
@@ -520,7 +556,8 @@ def distractor_table(cued: list[dict], domain: str) -> list[str]:
         )
     rules = sorted({r.get("training_rule", "B-Pref's rule, at most 4 epochs") for r in cued})
     lines += ["", f"Training: {'; '.join(rules)}."]
-    return lines
+    paired = paired_table(cued)
+    return [*lines, "", *paired] if paired else lines
 
 
 def plot(summary: list[dict], out_dir: Path, domain: str) -> None:
@@ -696,7 +733,7 @@ def distractor_cell(row: dict) -> tuple:
     return (
         row["cue"], float(row["strength"]), row["variant"], float(row["lambda_inv"]),
         int(row["budget"]), int(row["seed"]), row["training_rule"], str(row["use_action"]),
-        row.get("reward", "env"),
+        row.get("reward", "env"), row.get("cue_mode") or "label",
     )  # fmt: skip
 
 
@@ -713,6 +750,12 @@ def distractor(cfg: DictConfig, data: tuple, path: Path) -> list[dict]:
     on held-out pairs clean, with the cue kept, absent and inverted. ``drop = absent -
     inverted``: how much the model follows the scenery rather than the agent. Each
     augmented variant runs at every ``distractor.lambdas``.
+
+    The same held-out pairs are also scored on paired views (one base texture behind both
+    segments, only the cue changing: ``accuracy_paired_*``) and per model by
+    ``flip_rate``, the share of pairs whose predicted order the cue's swap changes.
+    ``distractor.cue_modes``: ``label`` (the cue follows the label) and the control
+    ``decorrelated`` (the cue on the pairs, independent of their labels).
     """
     train_store, heldout_store, _, frame_shape, _ = data
     d = cfg.distractor
@@ -727,10 +770,10 @@ def distractor(cfg: DictConfig, data: tuple, path: Path) -> list[dict]:
     truth, _ = SimulatedTeacher.from_preset("oracle").label(pairs)
     action_dim = pairs["segments", "action"].shape[-1] if d.use_action else 0
 
-    def cell_of(cue, strength, variant, lam, budget, seed) -> tuple:
+    def cell_of(cue, mode, strength, variant, lam, budget, seed) -> tuple:
         """``distractor_cell`` of the row this run would write."""
         row = {"cue": cue, "strength": strength, "variant": variant, "lambda_inv": lam}
-        row.update(budget=budget, seed=seed, training_rule=training_rule)
+        row.update(budget=budget, seed=seed, training_rule=training_rule, cue_mode=mode)
         return distractor_cell({**row, "use_action": bool(d.use_action), "reward": d.reward})
 
     runs = [
@@ -738,54 +781,63 @@ def distractor(cfg: DictConfig, data: tuple, path: Path) -> list[dict]:
         for variant in d.variants
         for lam in ([0.0] if variant == "none" else d.lambdas)
     ]
-    for cue in d.cues:
+    grid = [
+        (cue, mode, strength) for cue in d.cues for mode in d.cue_modes for strength in d.strengths
+    ]
+    for cue, mode, strength in grid:
         families = cue_families(cue, d.textures, frame_shape[-1])
         views = heldout_views(pairs, truth, families, torch.Generator().manual_seed(777))
-        for strength in d.strengths:
-            for seed in seeds(cfg):
-                todo = [
-                    (b, v, lam)
-                    for b in d.budgets
-                    for v, lam in runs
-                    if cell_of(cue, strength, v, lam, b, seed) not in done
-                ]
-                if not todo:
-                    continue
-                pool = train_store.sample_pairs(
-                    max(d.budgets), cfg.segment, torch.Generator().manual_seed(2000 + seed)
+        paired = cue_families(cue, d.textures, frame_shape[-1], paired=True)
+        views.update(paired_views(pairs, truth, paired, torch.Generator().manual_seed(778)))
+        for seed in seeds(cfg):
+            todo = [
+                (b, v, lam)
+                for b in d.budgets
+                for v, lam in runs
+                if cell_of(cue, mode, strength, v, lam, b, seed) not in done
+            ]
+            if not todo:
+                continue
+            pool = train_store.sample_pairs(
+                max(d.budgets), cfg.segment, torch.Generator().manual_seed(2000 + seed)
+            )
+            pool = with_visible_reward(pool, d.reward)
+            labels, answered = SimulatedTeacher.from_preset("oracle", seed=seed).label(pool)
+            pool["label"] = labels
+            pool = cued_pairs(pool, families, strength, torch.Generator().manual_seed(seed), mode)
+            for budget, variant, lam in todo:
+                tic = time.perf_counter()
+                chosen = pool[:budget][answered[:budget]]
+                ensemble, epochs = train(
+                    cfg, variant, chosen, frame_shape, action_dim, seed, lam, rule
                 )
-                pool = with_visible_reward(pool, d.reward)
-                labels, answered = SimulatedTeacher.from_preset("oracle", seed=seed).label(pool)
-                pool["label"] = labels
-                pool = cued_pairs(pool, families, strength, torch.Generator().manual_seed(seed))
-                for budget, variant, lam in todo:
-                    tic = time.perf_counter()
-                    chosen = pool[:budget][answered[:budget]]
-                    ensemble, epochs = train(
-                        cfg, variant, chosen, frame_shape, action_dim, seed, lam, rule
+                accuracy = {
+                    f"accuracy_{name}": reward_scores(ensemble, views[name])["accuracy"]
+                    for name in (*VIEWS, *PAIRED_VIEWS)
+                }
+                flips = flip_rate(
+                    segment_returns(ensemble, views["paired_kept"]),
+                    segment_returns(ensemble, views["paired_inverted"]),
+                )
+                row = {"domain": cfg.domain, "teacher": "oracle", "cue": cue, "cue_mode": mode}
+                row.update(strength=float(strength), variant=variant, lambda_inv=float(lam))
+                row.update(budget=budget, seed=seed, **accuracy)
+                row["drop"] = accuracy["accuracy_neutral"] - accuracy["accuracy_inverted"]
+                row["flip_rate"] = flips
+                row.update(epochs=epochs, training_rule=training_rule)
+                row.update(use_action=bool(d.use_action), reward=d.reward, scores="float32")
+                row["train_s"] = round(time.perf_counter() - tic, 1)
+                rows.append(row)
+                print(
+                    f"distractor {cue} ({mode}) x{strength:g} seed {seed} budget {budget} "
+                    f"{variant} lambda {lam:g}: "
+                    + " ".join(
+                        f"{k.removeprefix('accuracy_')} {v:.3f}" for k, v in accuracy.items()
                     )
-                    accuracy = {
-                        f"accuracy_{name}": reward_scores(ensemble, views[name])["accuracy"]
-                        for name in VIEWS
-                    }
-                    row = {"domain": cfg.domain, "teacher": "oracle", "cue": cue}
-                    row.update(strength=float(strength), variant=variant, lambda_inv=float(lam))
-                    row.update(budget=budget, seed=seed, **accuracy)
-                    row["drop"] = accuracy["accuracy_neutral"] - accuracy["accuracy_inverted"]
-                    row.update(epochs=epochs, training_rule=training_rule)
-                    row.update(use_action=bool(d.use_action), reward=d.reward, scores="float32")
-                    row["train_s"] = round(time.perf_counter() - tic, 1)
-                    rows.append(row)
-                    print(
-                        f"distractor {cue} x{strength:g} seed {seed} budget {budget} "
-                        f"{variant} lambda {lam:g}: "
-                        + " ".join(
-                            f"{k.removeprefix('accuracy_')} {v:.3f}" for k, v in accuracy.items()
-                        )
-                        + f" ({epochs} epochs, {row['train_s']:.0f} s)",
-                        flush=True,
-                    )
-                    write_results(path, rows)
+                    + f" flip rate {flips:.3f} ({epochs} epochs, {row['train_s']:.0f} s)",
+                    flush=True,
+                )
+                write_results(path, rows)
     return rows
 
 
@@ -809,7 +861,7 @@ def plot_returns(infos: list[dict], path: Path, domain: str) -> None:
     plt.close(fig)
 
 
-TEXT_COLUMNS = ("domain", "teacher", "variant")
+TEXT_COLUMNS = ("domain", "teacher", "variant", "cue_mode")
 
 
 def read_results(path: Path) -> list[dict]:

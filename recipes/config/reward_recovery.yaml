@@ -43,6 +43,7 @@ distractor:                # the scenery-cue test (distractor.csv); budgets: [] 
   lambdas: [0.6]           # lambda_I of each augmented variant (none: 0)
   cues: [colour]           # colour (warm vs cool: blur keeps it) | pattern (checkerboard phases: blur removes it)
   strengths: [1.0]         # fraction of training pairs showing the cue (the rest: neutral)
+  cue_modes: [label]       # label (the cue follows it) | decorrelated (the cue on the pairs, telling nothing: a control)
   textures: 16             # per family
   use_action: false        # r(s): an action would let the reward tell behaviours apart without the pixels
   reward: env              # what labels the pairs: env (its own reward) | height (MountainCar: the car's height, which frames show)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 import subprocess
 import sys
 
@@ -123,16 +124,20 @@ def test_distractor_test_alone_writes_its_rows_and_table(tmp_path):
         "budgets=[]", "ablations=[]", "seeds=1", "distractor.budgets=[12]",
         "distractor.variants=[none,static_overlay]", "distractor.lambdas=[2]",
         "distractor.cues=[pattern]", "distractor.strengths=[0.8]", "distractor.textures=2",
-        "distractor.epochs=2",
+        "distractor.epochs=2", "distractor.cue_modes=[label,decorrelated]",
     ]  # fmt: skip
     run_study(tmp_path, *extra)
     with open(tmp_path / "out" / "distractor.csv") as f:
         rows = list(csv.DictReader(f))
-    assert [(r["variant"], r["lambda_inv"]) for r in rows] == [
-        ("none", "0.0"),
-        ("static_overlay", "2.0"),
+    assert [(r["cue_mode"], r["variant"], r["lambda_inv"]) for r in rows] == [
+        ("label", "none", "0.0"),
+        ("label", "static_overlay", "2.0"),
+        ("decorrelated", "none", "0.0"),
+        ("decorrelated", "static_overlay", "2.0"),
     ]
     for row in rows:
+        paired = [float(row[f"accuracy_paired_{v}"]) for v in ("kept", "absent", "inverted")]
+        assert all(0 <= v <= 1 for v in [*paired, float(row["flip_rate"])])
         assert (row["cue"], row["strength"], row["use_action"], row["scores"]) == (
             "pattern", "0.8", "False", "float32",
         )  # fmt: skip
@@ -147,6 +152,9 @@ def test_distractor_test_alone_writes_its_rows_and_table(tmp_path):
         )
     table = (tmp_path / "out" / "tables.md").read_text()
     assert "| pattern | 80% | 12 | static_overlay | 2 | 1 | " in table
+    assert "| pattern (decorrelated) | 80% | 12 | static_overlay | 2 | 1 | " in table
+    assert "**Per model, on paired views**" in table
+    assert re.search(r"\| pattern \(decorrelated\) \| 80% \| 12 \| none \| 0 \| 0 \|", table)
     assert not (tmp_path / "out" / "results.csv").exists()
     again = run_study(tmp_path, *extra)  # finished cells are not redone
     assert "distractor pattern" not in again

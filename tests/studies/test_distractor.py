@@ -8,7 +8,14 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_pref.studies.distractor import VIEWS, cued_pairs, heldout_views
+from torchrl_pref.studies.distractor import (
+    PAIRED_VIEWS,
+    VIEWS,
+    cued_pairs,
+    flip_rate,
+    heldout_views,
+    paired_views,
+)
 from torchrl_pref.studies.textures import checkerboard_textures, cue_families
 
 SIZE = 16
@@ -118,3 +125,80 @@ def test_height_labels_follow_the_car_and_env_keeps_the_reward():
     assert with_visible_reward(pairs, "env") is pairs
     with pytest.raises(ValueError, match="reward 'fuel'"):
         with_visible_reward(pairs, "fuel")
+
+
+def test_paired_families_share_their_base_and_differ_by_the_cue_alone():
+    """Paired colour families map one noise and palette through two tones: the green
+    channel (which the tone leaves alone) is the same texture in all three; unpaired, not."""
+    a, b, neutral = cue_families("colour", 4, SIZE, paired=True)
+    assert torch.equal(a[:, 1], b[:, 1]) and torch.equal(a[:, 1], neutral[:, 1])
+    assert (a[:, 0].float().mean() > b[:, 0].float().mean()) and not torch.equal(a, b)
+    unpaired = cue_families("colour", 4, SIZE)
+    assert not torch.equal(unpaired[0][:, 1], unpaired[1][:, 1])
+
+
+@pytest.mark.parametrize("cue", ["colour", "pattern"])
+def test_paired_views_change_only_the_cue(cue):
+    """One base texture per pair: kept and inverted are the same two textures swapped;
+    absent shows the base's neutral texture behind both segments."""
+    n = 30
+    truth = (torch.arange(n) % 3 / 2).float()  # 0, 0.5, 1: ties too
+    families = cue_families(cue, 5, SIZE, paired=True)
+    pairs = scenery_pairs(n, truth).exclude("label")
+    views = paired_views(pairs, truth, families, torch.Generator().manual_seed(0))
+    assert tuple(views) == PAIRED_VIEWS
+    kept, absent, inverted = (views[name]["segments", "pixels"] for name in PAIRED_VIEWS)
+    assert torch.equal(kept.flip(1), inverted)
+    assert torch.equal(absent[:, 0], absent[:, 1])
+    for i in range(n):
+        preferred = 0 if truth[i] < 0.5 else 1
+        assert family_of(kept[i, preferred], families) == "a"
+        assert family_of(kept[i, 1 - preferred], families) == "b"
+        assert family_of(absent[i, 0], families) == "neutral"
+        index = [
+            int(j)
+            for j in range(5)
+            if torch.equal(
+                kept[i, preferred, 0], with_texture(kept[i, preferred, 0], families[0][j])
+            )
+        ]
+        assert len(index) == 1  # one base texture i for the pair's three views
+        assert torch.equal(absent[i, 0, 0], with_texture(absent[i, 0, 0], families[2][index[0]]))
+    with pytest.raises(ValueError, match="families of one size"):
+        paired_views(pairs, truth, (families[0], families[1][:2], families[2]), torch.Generator())
+
+
+def with_texture(frame: torch.Tensor, texture: torch.Tensor) -> torch.Tensor:
+    """``frame`` ``[3, H, W]`` with ``texture`` in its scenery half (``scenery_pairs``)."""
+    out = frame.clone()
+    out[:, :, : SIZE // 2] = texture[:, :, : SIZE // 2]
+    return out
+
+
+def test_a_decorrelated_cue_is_on_every_pair_and_tells_nothing():
+    n = 400
+    labels = (torch.arange(n) % 2).float()
+    families = cue_families("pattern", 3, SIZE)
+    out = cued_pairs(scenery_pairs(n, labels), families, 1.0, torch.Generator(), "decorrelated")
+    pixels = out["segments", "pixels"]
+    follows = 0
+    for i in range(n):
+        preferred = int(labels[i])
+        kinds = (
+            family_of(pixels[i, preferred], families),
+            family_of(pixels[i, 1 - preferred], families),
+        )
+        assert kinds in {("a", "b"), ("b", "a")}  # the cue is on every pair
+        follows += kinds == ("a", "b")
+    assert abs(follows / n - 0.5) < 0.08  # ... and follows the label half the time
+    with pytest.raises(ValueError, match="cue mode"):
+        cued_pairs(scenery_pairs(2, torch.ones(2)), families, 1.0, torch.Generator(), "lying")
+
+
+def test_the_flip_rate_is_the_share_of_pairs_whose_order_the_cue_swap_changes():
+    kept = torch.tensor([[0.0, 1.0], [2.0, 1.0], [1.0, 1.0], [0.0, 3.0]])
+    inverted = torch.tensor([[0.0, 2.0], [1.0, 2.0], [1.0, 0.0], [4.0, 3.0]])
+    assert flip_rate(kept, inverted) == 0.75  # pair 0 keeps its order
+    assert flip_rate(kept, kept) == 0.0
+    with pytest.raises(ValueError, match=r"\[N, 2\]"):
+        flip_rate(kept, kept[:, :1])

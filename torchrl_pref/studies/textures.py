@@ -89,7 +89,7 @@ CUE_KINDS = ("colour", "pattern")
 
 
 def cue_families(
-    kind: str, count: int, size: int
+    kind: str, count: int, size: int, paired: bool = False
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The distractor test's textures: ``(family_a, family_b, neutral)``, each ``[count, 3, H, W]``.
 
@@ -99,16 +99,23 @@ def cue_families(
     textures with the checkerboard in phase 0, in phase 1, and without it (the same
     means: a blur of the static pixels removes the cue).
 
+    ``paired=True``: texture ``i`` of the three families is one base texture with the cue
+    set three ways, so a view that swaps ``family_a[i]`` for ``family_b[i]`` changes the
+    cue and nothing else (:func:`~torchrl_pref.studies.distractor.paired_views`). The
+    pattern families are paired already; the colour ones are then drawn from one seed,
+    the warm and cool tones mapping the same noise and palette.
+
     Examples:
         >>> a, b, neutral = cue_families("pattern", 2, 8)
         >>> a.shape, bool((a.float().mean((1, 2, 3)) - b.float().mean((1, 2, 3))).abs().max() < 1)
         (torch.Size([2, 3, 8, 8]), True)
     """
     if kind == "colour":
+        seeds = (3, 3, 3) if paired else (1, 2, 3)
         return (
-            textures(count, size, seed=1, tone="warm"),
-            textures(count, size, seed=2, tone="cool"),
-            textures(count, size, seed=3),
+            textures(count, size, seed=seeds[0], tone="warm"),
+            textures(count, size, seed=seeds[1], tone="cool"),
+            textures(count, size, seed=seeds[2]),
         )
     if kind == "pattern":
         amplitude = 40
