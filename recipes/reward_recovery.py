@@ -68,6 +68,7 @@ from torchrl_pref.envs.scenery import colour_background, rollout_with_background
 from torchrl_pref.modules.exploration import HeldRandomPolicy
 from torchrl_pref.studies import EpisodeCache, episode_record
 from torchrl_pref.studies.aggregate import iqm_interval, labels_to_reach
+from torchrl_pref.studies.baselines import action_cost_scores
 from torchrl_pref.studies.behaviours import EnergyPolicy, LinearPolicy, MetaWorldScriptedPolicy
 from torchrl_pref.studies.distractor import (
     PAIRED_VIEWS,
@@ -446,6 +447,17 @@ def write_tables(
         lines.append(
             f"| {e['teacher']} | {e['variant']} | {e['budget']} | {e['seeds']} | {values} |"
         )
+    ranker_path = out_dir / NO_PIXEL_RANKER
+    if not ranker_path.exists():
+        ranker_path = distractor_path.parent / NO_PIXEL_RANKER  # from_results: beside them
+    if ranker_path.exists():
+        ranker = read_results(ranker_path)[0]
+        values = " | ".join(
+            f"{ranker[m]:.3f}" if isinstance(ranker.get(m), float) and not math.isnan(ranker[m])
+            else "n/a"
+            for m in metrics
+        )  # fmt: skip
+        lines.append(f"| any | no pixels: -sum a^2 | none | 1 | {values} |")
     accuracy = {
         (r["teacher"], r["variant"], r["budget"], r["seed"]): r["heldout_accuracy"] for r in rows
     }
@@ -875,6 +887,9 @@ def read_results(path: Path) -> list[dict]:
 write_results = write_csv
 
 
+#: The held-out scores of the ranker that reads no pixel (``studies.baselines``).
+NO_PIXEL_RANKER = "no_pixel_ranker.csv"
+
 #: What a study writes per cell, in its out_dir.
 RESULT_FILES = ("results.csv", "distractor.csv")
 
@@ -952,6 +967,10 @@ def main(cfg: DictConfig) -> None:
     heldout_pairs = heldout_store.sample_pairs(
         cfg.heldout_pairs, cfg.segment, torch.Generator().manual_seed(12345)
     )
+    # what a reward must beat: the held-out pairs ranked by the actions alone (no pixel)
+    ranker = action_cost_scores(heldout_pairs)
+    ranker["heldout_accuracy"] = ranker.pop("accuracy")  # the results' name
+    write_results(out_dir / NO_PIXEL_RANKER, [ranker])
     data = (train_store, heldout_store, heldout, frame_shape, action_dim)
     results = out_dir / "results.csv"
     rows = recovery(cfg, data, heldout_pairs, results)

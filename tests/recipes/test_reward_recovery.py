@@ -55,6 +55,9 @@ def test_study_writes_every_run_and_the_summary(tmp_path):
     with open(tmp_path / "out" / "results.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 * (2 * 3 + 2)  # seeds x (budgets x variants + ablations)
+    assert (
+        "| any | no pixels: -sum a^2 | none | 1 | " in (tmp_path / "out" / "tables.md").read_text()
+    )
     assert {r["teacher"] for r in rows} == {"oracle"}
     main = {(v, b, s) for v in ("none", "moving", "static") for b in ("12", "24") for s in "01"}
     ablations = {(v, "12", s) for v in ("moving_sigma3", "moving_detached") for s in "01"}
@@ -156,6 +159,9 @@ def test_distractor_test_alone_writes_its_rows_and_table(tmp_path):
     assert "**Per model, on paired views**" in table
     assert re.search(r"\| pattern \(decorrelated\) \| 80% \| 12 \| none \| 0 \| 0 \|", table)
     assert not (tmp_path / "out" / "results.csv").exists()
+    with open(tmp_path / "out" / "no_pixel_ranker.csv") as f:
+        (ranker,) = list(csv.DictReader(f))  # the held-out pairs ranked by -sum a^2
+    assert 0 <= float(ranker["heldout_accuracy"]) <= 1 and int(ranker["decided_pairs"]) > 0
     again = run_study(tmp_path, *extra)  # finished cells are not redone
     assert "distractor pattern" not in again
 
