@@ -26,6 +26,7 @@ import shutil
 import warnings
 from collections.abc import Iterable
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -233,7 +234,13 @@ def _load_state(path: Path) -> dict:
 
 def rng_state() -> dict:
     """Every RNG's state as tensors and plain numbers (``torch.load(weights_only=True)``)."""
-    kind, keys, pos, has_gauss, cached = np.random.get_state()  # noqa: NPY002  (envs draw)
+    # legacy=True (the default) gives the tuple for the global MT19937; numpy's stub
+    # picks the dict overload when the argument is left out
+    state = cast(
+        tuple[str, np.ndarray, int, int, float],
+        np.random.get_state(),  # noqa: NPY002  (envs draw)
+    )
+    kind, keys, pos, has_gauss, cached = state
     version, internal, gauss = random.getstate()
     return {
         "torch": torch.get_rng_state(),

@@ -15,7 +15,7 @@ import os
 import zlib
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import torch
 from tensordict import TensorDictBase
@@ -62,7 +62,8 @@ def tensor_bytes(tensor: torch.Tensor) -> memoryview:
     """The raw bytes of a tensor (any dtype, bfloat16 and bool included), without a copy
     when it is contiguous."""
     flat = tensor.detach().cpu().contiguous().reshape(-1)
-    return memoryview(flat.view(torch.uint8).numpy())
+    # numpy's stubs declare ndarray.__buffer__ for Python >= 3.12 only
+    return memoryview(flat.view(torch.uint8).numpy())  # type: ignore[arg-type]
 
 
 def pair_checksums(pairs: TensorDictBase) -> list[int]:
@@ -112,7 +113,7 @@ def write_manifest(directory: str | os.PathLike) -> Path:
     return manifest
 
 
-def read_json(path: str | os.PathLike) -> object:
+def read_json(path: str | os.PathLike) -> Any:
     """The JSON in ``path``, or an :class:`IntegrityError` naming the file.
 
     Examples:
@@ -226,7 +227,7 @@ def refuse_links_under(
     return path
 
 
-def open_no_link(path: str | os.PathLike, flags: int, mode: int = 0o666) -> int:
+def open_no_link(path: str | os.PathLike[str], flags: int, mode: int = 0o666) -> int:
     """``os.open(path, flags | O_NOFOLLOW)``: a link at ``path`` (dangling ones included,
     which ``O_CREAT`` would otherwise create outside) is refused naming it.
 

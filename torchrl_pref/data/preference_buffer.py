@@ -12,6 +12,7 @@ import uuid
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TypeGuard
 
 import numpy as np
 import torch
@@ -21,7 +22,7 @@ from torchrl.data import TensorStorage
 try:
     import fcntl
 except ImportError:  # Windows: filelock's lock (PreferenceBuffer._locked)
-    fcntl = None
+    fcntl = None  # type: ignore[assignment]  # the module or None, checked before use
 
 from torchrl_pref.data.formats import check_format, stamp
 from torchrl_pref.data.integrity import (
@@ -43,7 +44,7 @@ _CHECKSUMS = "checksums"
 _LOCK = "lock"
 
 
-def _is_count(value) -> bool:
+def _is_count(value) -> TypeGuard[int]:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
@@ -133,6 +134,8 @@ class PreferenceBuffer:
         refuse_symlinks(self.directory, self.root)
         self.sync = sync
         self.lock_timeout = lock_timeout
+        self.capacity: int
+        self.num_slots: int
         self._storage: TensorStorage | None = None
         self._data_id: str | None = None
         self._files: dict[str, int] = {}  # data file -> size, as allocated
@@ -161,6 +164,11 @@ class PreferenceBuffer:
                 if verify:
                     self._verify_checksums()
             else:
+                if capacity is None:  # the buffer seen above was deleted meanwhile
+                    raise ValueError(
+                        f"no buffer in {self.directory}: pass an integer capacity >= 1 to "
+                        "create one (got capacity=None)."
+                    )
                 self.capacity = int(capacity)
                 self.num_slots = self.capacity + (spare or min(self.capacity, 1024))
                 self._commit()
@@ -387,7 +395,7 @@ class PreferenceBuffer:
         )
         self._zero_checksums()
         slots = self._slots(torch.arange(self._end - self._start))
-        self._write_checksums(slots, pair_checksums(self._storage.get(slots)))
+        self._write_checksums(slots, pair_checksums(self._data().get(slots)))
         self._record_files()
         self._commit()
 
@@ -398,7 +406,7 @@ class PreferenceBuffer:
         slots = self._slots(torch.arange(self._end - self._start))
         for first in range(0, len(slots), 256):  # bounded memory for large buffers
             chunk = slots[first : first + 256]
-            sums = pair_checksums(self._storage.get(chunk))
+            sums = pair_checksums(self._data().get(chunk))
             for slot, crc in zip(chunk.tolist(), sums, strict=True):
                 if int(stored[slot]) != crc:
                     position = first + chunk.tolist().index(slot)
@@ -449,7 +457,7 @@ class PreferenceBuffer:
                 self._start = self._end + n - self.num_slots
                 self._commit()
             slots = (self._end + torch.arange(n)) % self.num_slots
-            self._storage.set(slots, pairs)
+            self._data().set(slots, pairs)
             self._write_checksums(slots, pair_checksums(pairs))
             if self.sync:
                 self._sync_data()
@@ -490,6 +498,12 @@ class PreferenceBuffer:
                     f"pair; the buffer stores {tuple(want.shape[1:])} {want.dtype}."
                 )
 
+    def _data(self) -> TensorStorage:
+        # set by the first append, or when a non-empty buffer is read
+        if self._storage is None:
+            raise RuntimeError(f"the preference buffer in {self.directory} holds no data yet.")
+        return self._storage
+
     def _slots(self, positions: torch.Tensor) -> torch.Tensor:
         return (self._start + positions) % self.num_slots
 
@@ -513,7 +527,7 @@ class PreferenceBuffer:
         """
         with self._current():
             live = self._live()
-            stored = self._storage.get(slice(None))  # a view of the memory-mapped files
+            stored = self._data().get(slice(None))  # a view of the memory-mapped files
             if key not in stored.keys(True, True):
                 raise KeyError(
                     f"the buffer stores no {key!r}; it has "
@@ -525,7 +539,7 @@ class PreferenceBuffer:
         """``batch_size`` pairs drawn uniformly (with replacement) from the live ones."""
         with self._current():
             positions = torch.randint(self._live(), (batch_size,), generator=generator)
-            return self._storage.get(self._slots(positions)).clone()
+            return self._data().get(self._slots(positions)).clone()
 
     def state(self) -> dict[str, int]:
         """Counters for logging and checkpoints."""

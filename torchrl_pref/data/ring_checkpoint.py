@@ -29,6 +29,7 @@ import secrets
 import shutil
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -95,7 +96,7 @@ def _read_schema(path: Path) -> list[dict]:
         raise IntegrityError(f"{path} is not a valid schema ({err}).") from err
 
 
-def _checked_schema(schema: object) -> list[dict]:
+def _checked_schema(schema: Any) -> list[dict]:
     """``schema`` if every entry names a key, a known dtype and a shape; ValueError otherwise."""
     try:
         for entry in schema:
@@ -285,7 +286,7 @@ class RingCheckpointer:
         try:
             index = json.loads(where.read_text())
             capacity, written = int(index["capacity"]), int(index["written"])
-            segments = [
+            segments: list[dict[str, Any]] = [
                 {"name": str(s["name"]), "first": int(s["first"]), "last": int(s["last"])}
                 for s in index["segments"]
             ]

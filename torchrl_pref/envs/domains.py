@@ -27,7 +27,7 @@ import atexit
 import contextlib
 import os
 import weakref
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -169,8 +169,9 @@ def _no_reflections(scene) -> None:
 
 
 def _close_renderer_of(wrapper: weakref.ref) -> None:
-    if wrapper() is not None:
-        wrapper().close_renderer()
+    pixels = wrapper()
+    if pixels is not None:
+        pixels.close_renderer()
 
 
 def _dm_control_pixels(env, size: int, camera: int, reflections: bool):
@@ -242,6 +243,8 @@ def _dm_control(
             if hasattr(self._env, "close_renderer"):
                 self._env.close_renderer()  # made again on the next frame
             physics = getattr(self._env, "physics", None)
+            if physics is None:
+                raise RuntimeError(f"{type(self._env).__name__} has no physics to free.")
             # Only the GL contexts: the physics stays usable (a closed TorchRL env may be
             # stepped again) and makes new contexts on its next render.
             with physics._contexts_lock:
@@ -328,7 +331,7 @@ def _metaworld_fixes(
             """The scenery pixels of the current frame (``torchrl_pref.envs.scenery``)."""
             from torchrl_pref.envs.scenery import scenery_mask, static_geoms
 
-            base = self.env.unwrapped
+            base: Any = self.env.unwrapped  # a MuJoCo env: gym.Env declares no model, data
             with _restore_egl_context():
                 if self.segmentation_renderer is None:
                     renderer = mujoco.Renderer(base.model, height=size, width=size)
@@ -372,7 +375,8 @@ def _sweep_into(
         height=size,
     )
     if fast_render:
-        _fast_render(raw.unwrapped.model)
+        # a MuJoCo env: gym.Env declares no model
+        _fast_render(raw.unwrapped.model)  # type: ignore[attr-defined]
     wrapped = _metaworld_fixes(raw, size, reflections=reflections)
     # Its declared bounds have low == high on 3 dims and are left by real states.
     wrapped.observation_space = gym.spaces.Box(

@@ -136,4 +136,6 @@ class DrawnMountainCar(gym.Wrapper):
         self.size = size
 
     def render(self) -> np.ndarray:
-        return draw_mountaincar(float(self.unwrapped.state[0]), self.size)
+        # MountainCarEnv's (position, velocity); gym.Env declares no state
+        position = self.unwrapped.state[0]  # type: ignore[attr-defined]
+        return draw_mountaincar(float(position), self.size)

@@ -17,6 +17,8 @@ The distractor textures that replace it live in :mod:`torchrl_pref.studies.textu
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 import torch
 from tensordict import TensorDictBase
@@ -99,6 +101,7 @@ def rollout_with_background(
         if td["next", "done"].any():
             break
         td = step_mdp(td)
-    rollout = torch.stack(steps)
+    # tensordict overrides torch.stack for TensorDicts; torch's stubs only know tensors
+    rollout = cast(TensorDictBase, torch.stack(steps))
     rollout["next", "background"] = torch.stack(masks).unsqueeze(-3)
     return rollout

@@ -199,7 +199,8 @@ class PreferenceRound:
         """``n`` pairs from the store (fewer if ``max_draws`` draws found no more), none of
         them asked before and no two the same."""
         asked, seen = self._asked_ids(), set()
-        parts, found = [], 0
+        parts: list[TensorDictBase] = []
+        found = 0
         for _ in range(self.max_draws):
             drawn = self.store.sample_pairs(n - found, self.segment_length)
             keep = []
@@ -220,7 +221,8 @@ class PreferenceRound:
                 n,
                 self.max_draws,
             )
-        return torch.cat(parts)
+        # tensordict overrides torch.cat for TensorDicts; torch's stubs only know tensors
+        return torch.cat(parts)  # type: ignore[arg-type, return-value]
 
     def candidates(self, selector: QuerySelector, k: int) -> TensorDictBase:
         """Candidate pairs ``[N]`` with what ``selector`` reads, none of them asked before."""
@@ -261,7 +263,9 @@ class PreferenceRound:
         selector = self.first_selector if self.rounds == 0 else self.selector
         candidates = self.candidates(selector, num_queries)
         if candidates.batch_size[0] == 0:  # every pair the store can give was asked
-            metrics = {f"feedback/{k}": v for k, v in self.teacher.counts.as_dict().items()}
+            metrics: dict[str, float] = {
+                f"feedback/{k}": v for k, v in self.teacher.counts.as_dict().items()
+            }
             return RoundResult(queries=candidates, metrics=metrics, recovered=recovered)
         chosen = selector.select(candidates, num_queries, self.labelled(selector))
         queries = candidates[chosen].exclude(selector.probs_key, selector.features_key)

@@ -116,9 +116,9 @@ def check_time(value: object, name: str = "shown_at") -> float | None:
     """
     if value is None:
         return None
-    number = isinstance(value, int | float) and not isinstance(value, bool)
     if (
-        not number
+        not isinstance(value, int | float)
+        or isinstance(value, bool)
         or not (isinstance(value, int) or math.isfinite(value))
         or not (0 <= value <= MAX_TIME_S)
     ):
@@ -455,6 +455,7 @@ class LabelDB:
             except BaseException:
                 self._conn.execute("ROLLBACK")
                 raise
+        assert cursor.lastrowid is not None  # set by the INSERT above
         return cursor.lastrowid
 
     def undo(self, annotator: str, session: str | None = None) -> int:
@@ -504,8 +505,9 @@ class LabelDB:
         out: dict[int, list[float]] = {}
         for position, choice in rows:
             labels = out.setdefault(position, [])
-            if choice is not None and CHOICES[choice] is not None:
-                labels.append(CHOICES[choice])
+            label = None if choice is None else CHOICES[choice]
+            if label is not None:
+                labels.append(label)
         return out
 
     def round_done(self, round_index: int) -> bool:

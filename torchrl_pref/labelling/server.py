@@ -264,7 +264,8 @@ def make_app(
                 _Guard, token=token, allowed_hosts=allowed_hosts, csp=content_security_policy(page)
             )
         ],
-        exception_handlers={AnswerError: refused},
+        # Starlette types every handler for any Exception; this one is keyed to AnswerError
+        exception_handlers={AnswerError: refused},  # type: ignore[dict-item]
     )
 
 

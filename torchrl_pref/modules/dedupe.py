@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import torch
 
-_COEFFICIENTS: dict[tuple[int, str], torch.Tensor] = {}
+# keyed by (words per row, part, device)
+_COEFFICIENTS: dict[tuple[int, int, str], torch.Tensor] = {}
 
 
 def _row_bytes(rows: torch.Tensor) -> torch.Tensor:

@@ -56,6 +56,7 @@ class HeldRandomPolicy(TensorDictModuleBase):
         ).to(low.device)
         if self._action is None or self._action.shape != fresh.shape:
             self._action, self._age = fresh, torch.zeros(batch, dtype=torch.long)
+        assert self._age is not None  # set together with _action
         start = tensordict.get("is_init", None)
         redraw = self._age >= self.repeat
         if start is not None:

@@ -223,7 +223,7 @@ def cache_path() -> Path:
         >>> cache_path().name
         'precision.json'
     """
-    root = os.environ.get(CACHE_ENV)
+    root: str | Path | None = os.environ.get(CACHE_ENV)
     if not root:
         base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
         root = Path(base) / "torchrl_pref"

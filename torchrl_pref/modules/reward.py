@@ -126,6 +126,8 @@ class PixelRewardNet(nn.Module):
         with torch.autocast(device_type=features.device.type, enabled=False):
             features = features.float()
             if self.action_dim:
+                if action is None:
+                    raise ValueError(f"this net reads an action of size {self.action_dim}.")
                 features = torch.cat([features, action.float()], dim=-1)
             return self.head(features).squeeze(-1)
 
@@ -169,6 +171,8 @@ class StateRewardNet(nn.Module):
         """Rewards ``[N]`` (float32) of states ``[N, D]``."""
         x = states.float()
         if self.action_dim:
+            if action is None:
+                raise ValueError(f"this net reads an action of size {self.action_dim}.")
             x = torch.cat([x, action.float()], dim=-1)
         return self.net(x).squeeze(-1)
 
@@ -267,7 +271,8 @@ class RewardEnsemble(nn.Module):
             for _ in range(num_members)
         )
         if channels_last:
-            self.to(memory_format=torch.channels_last)
+            # Module.to takes memory_format at runtime; torch's overloads omit it
+            self.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
 
     @property
     def num_members(self) -> int:
@@ -523,8 +528,9 @@ class RewardEnsemble(nn.Module):
                 f"this ensemble reads an action of size {self.action_dim}: pass `action` "
                 f"[E={self.num_members}, *B, {self.action_dim}]."
             )
+        actions = action if self.action_dim else None  # not None when read: checked above
         outputs = [
-            self(frames[e], None if not self.action_dim else action[e], members=[e])[..., 0]
+            self(frames[e], None if actions is None else actions[e], members=[e])[..., 0]
             for e in range(self.num_members)
         ]
         return torch.stack(outputs)
@@ -582,8 +588,10 @@ class RewardModel(TensorDictModuleBase):
         pixels_key = ensemble.input_key if pixels_key is None else pixels_key
         self.pixels_key, self.action_key = pixels_key, action_key
         self.member_rewards_key, self.reward_key = member_rewards_key, reward_key
-        self.in_keys = [pixels_key] + ([action_key] if ensemble.action_dim else [])
-        self.out_keys = [member_rewards_key, reward_key]
+        in_keys = [pixels_key] + ([action_key] if ensemble.action_dim else [])
+        # tensordict annotates keys as str | tuple[str], too narrow for nested keys
+        self.in_keys = in_keys  # type: ignore[assignment]
+        self.out_keys = [member_rewards_key, reward_key]  # type: ignore[list-item]
 
     @property
     def num_members(self) -> int:

@@ -259,7 +259,8 @@ def load_reward_model(
         config.get("format_version"),
         config.get("versions"),
     )
-    model_class = MODEL_CLASSES.get(config.get("class"))
+    # "" for a missing class: no model class is named that, so it is unknown too
+    model_class = MODEL_CLASSES.get(config.get("class", ""))
     if model_class is None:
         raise IntegrityError(
             f"{directory}: unknown reward model class {config.get('class')!r} "

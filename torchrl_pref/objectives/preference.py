@@ -217,6 +217,7 @@ class PreferenceLoss(LossModule):
         return rewards[:, :, :, 0], rewards[:, :, :, 1:]
 
     def _augment_inputs(self, segments: TensorDictBase) -> list[NestedKey]:
+        assert self.augment is not None  # called only once an augment is known to be set
         keys = [self.augment.in_keys[0]]
         for flag in (self.augment.init_key, self.augment.done_key):
             if flag in segments.keys(True, True):

@@ -9,6 +9,8 @@ time this same step.
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
@@ -99,7 +101,7 @@ def sac_update(
     else:
         losses = pixel_sac_losses(loss, encoder, batch)
     optimizer.zero_grad()
-    sum(losses).backward()
+    cast(torch.Tensor, sum(losses)).backward()  # sum starts from 0: a tensor all the same
     optimizer.step()
     target_updater.step()
     return {"train/loss_qvalue": losses[1].item(), "train/alpha": loss.log_alpha.exp().item()}

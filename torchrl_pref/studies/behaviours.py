@@ -121,6 +121,13 @@ class LinearPolicy(TensorDictModuleBase):
         torch.Size([2, 2])
     """
 
+    # buffers, registered in __init__
+    weight: torch.Tensor
+    mean: torch.Tensor
+    std: torch.Tensor
+    low: torch.Tensor
+    high: torch.Tensor
+
     def __init__(self, weight, mean, std, low=-1.0, high=1.0) -> None:
         super().__init__()
         self.in_keys, self.out_keys = ["observation"], ["action"]

@@ -21,7 +21,7 @@ import mmap
 import threading
 from collections.abc import Iterator, Sequence
 from functools import lru_cache
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -158,7 +158,9 @@ def ieee_float32_convolutions(device: torch.device) -> Iterator[None]:
     if device.type != "cuda":
         yield
         return
-    cudnn = torch.backends.cudnn
+    # torch swaps the module for a CudnnModule at import; its per-op ``conv``/``rnn``
+    # precision properties are missing from the module's stubs.
+    cudnn: Any = torch.backends.cudnn
     before = (cudnn.conv.fp32_precision, cudnn.rnn.fp32_precision)
     cudnn.allow_tf32 = False
     try:

@@ -75,8 +75,8 @@ class PrepareFrames(ObservationTransform):
         batch = frames.shape[:-3]
         flat = frames.reshape(-1, *frames.shape[-3:]).cpu().numpy()
         out = np.stack([self._prepare(frame) for frame in flat]) if len(flat) else flat
-        out = torch.from_numpy(np.ascontiguousarray(out)).permute(0, 3, 1, 2).contiguous()
-        return out.reshape(*batch, self.channels, self.size, self.size).to(frames.device)
+        prepared = torch.from_numpy(np.ascontiguousarray(out)).permute(0, 3, 1, 2).contiguous()
+        return prepared.reshape(*batch, self.channels, self.size, self.size).to(frames.device)
 
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase

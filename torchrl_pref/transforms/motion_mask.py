@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Literal
+from typing import Literal, cast
 
 import torch
 from tensordict import TensorDictBase, unravel_key
@@ -198,7 +198,9 @@ class MotionMaskAugment(Transform):
             if region not in REGIONS:
                 raise ValueError(f"Unknown region={region!r}; expected one of {REGIONS}.")
             perturbations = {region: (GaussianBlur(),)}
-        self.perturbations = check_perturbations(perturbations)
+        # Mapping's key type is invariant: a Mapping[Region, ...] is a Mapping[str, ...]
+        chains = cast(Mapping[str, Sequence[Perturbation]], perturbations)
+        self.perturbations = check_perturbations(chains)
         # what each region gets, (moving, static): fixed once the chains are checked
         self._blur, self._pointwise = blurs(self.perturbations), needs_pointwise(self.perturbations)
         if not (
@@ -277,6 +279,7 @@ class MotionMaskAugment(Transform):
             td.set(self._mask_out_key(out_key), mask)
 
     def _mask_out_key(self, out_key: NestedKey) -> NestedKey:
+        assert self.mask_key is not None  # _write asks only when there is a mask to write
         if isinstance(out_key, tuple) and out_key[0] == "next":
             return unravel_key(("next", self.mask_key))
         return self.mask_key
@@ -349,6 +352,7 @@ class MotionMaskAugment(Transform):
                 f"got a tensordict with batch_size {tuple(tensordict.batch_size)}. Set the "
                 "tensordict's batch_size to [*B, T], or use time_dim=None for transitions."
             )
+        assert self.time_dim is not None  # forward sends time_dim=None to _forward_transitions
         time_dim = self.time_dim if self.time_dim >= 0 else self.time_dim + ndim
         if not 0 <= time_dim < ndim:
             raise ValueError(
@@ -477,7 +481,8 @@ def _as_list(keys) -> list:
 
 def _suffixed(key: NestedKey, suffix: str) -> NestedKey:
     if isinstance(key, tuple):
-        return (*key[:-1], key[-1] + suffix)
+        # only called on unravelled keys, whose parts are all str
+        return (*key[:-1], cast(str, key[-1]) + suffix)
     return key + suffix
 
 

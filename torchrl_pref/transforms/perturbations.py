@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import torch
 
@@ -175,7 +175,10 @@ def check_perturbations(
     return out
 
 
-def find(chain: Sequence[Perturbation], kind: type) -> Perturbation | None:
+_Kind = TypeVar("_Kind", bound="GaussianBlur | ColourJitter | RandomOverlay")
+
+
+def find(chain: Sequence[Perturbation], kind: type[_Kind]) -> _Kind | None:
     return next((item for item in chain if isinstance(item, kind)), None)
 
 
@@ -257,15 +260,17 @@ def draw_parameters(
 
 def needs_pointwise(chains: Mapping[str, Sequence[Perturbation]]) -> tuple[bool, bool]:
     """Per region: whether it is jittered or overlaid (not only blurred)."""
-    return tuple(
+    moving, static = (
         any(isinstance(p, (ColourJitter, RandomOverlay)) for p in chains.get(r, ()))
         for r in REGIONS
     )
+    return moving, static
 
 
 def blurs(chains: Mapping[str, Sequence[Perturbation]]) -> tuple[bool, bool]:
     """Per region: whether it is blurred."""
-    return tuple(find(chains.get(r, ()), GaussianBlur) is not None for r in REGIONS)
+    moving, static = (find(chains.get(r, ()), GaussianBlur) is not None for r in REGIONS)
+    return moving, static
 
 
 def describe(chains: Mapping[str, Sequence[Perturbation]]) -> str:

@@ -37,7 +37,8 @@ class StateEntropyReward:
             raise ValueError(f"k must be >= 1, got {k}.")
         self.k, self.chunk, self.momentum = k, chunk, momentum
         self.standardise = standardise
-        self.mean = self.std = None
+        self.mean: torch.Tensor | None = None
+        self.std: torch.Tensor | None = None
 
     @torch.no_grad()
     def distances(self, states: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
@@ -56,6 +57,8 @@ class StateEntropyReward:
             dist = torch.cdist(states, reference[start : start + self.chunk])
             best = dist if best is None else torch.cat([best, dist], dim=1)
             best = best.topk(min(kth, best.shape[1]), dim=1, largest=False).values
+        if best is None:
+            raise ValueError("reference holds no states to measure distances to.")
         return best[:, -1]
 
     def __call__(
@@ -69,6 +72,8 @@ class StateEntropyReward:
         if self.std is None:
             self.mean, self.std = batch_mean, batch_std
         else:
+            # state_dict/load_state_dict and the branch above set mean and std together.
+            assert self.mean is not None
             self.mean = self.mean.lerp(batch_mean, self.momentum)
             self.std = self.std.lerp(batch_std, self.momentum)
         # Equal distances (a grid, a stuck agent) have std 0: floor it by the mean's scale.
