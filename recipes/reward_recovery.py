@@ -677,9 +677,20 @@ def plot_distractor(cued: list[dict], path: Path, domain: str) -> None:
     plt.close(fig)
 
 
-def recovery(cfg: DictConfig, data: tuple, heldout_pairs, results: Path) -> list[dict]:
+class StudyData(NamedTuple):
+    """The episodes a study trains and scores on, split once by ``data_seed``."""
+
+    train_store: TrajectoryStore  # the training episodes' steps: query pairs come from it
+    heldout_store: TrajectoryStore  # the held-out episodes' steps: scored pairs
+    heldout_episodes: list[TensorDict]  # the same episodes whole: per-step scores
+    frame_shape: tuple[int, ...]
+    action_dim: int  # 0: the reward reads no action (``use_action: false``)
+
+
+def recovery(cfg: DictConfig, data: StudyData, heldout_pairs, results: Path) -> list[dict]:
     """Every (teacher, seed, budget, variant) cell not in ``results``; rows written as they end."""
-    train_store, _, heldout, frame_shape, action_dim = data
+    train_store, heldout = data.train_store, data.heldout_episodes
+    frame_shape, action_dim = data.frame_shape, data.action_dim
     rows = read_results(results) if results.exists() else []
     done = {cell(row) for row in rows}
     if done:
@@ -749,7 +760,7 @@ def distractor_cell(row: dict) -> tuple:
     )  # fmt: skip
 
 
-def distractor(cfg: DictConfig, data: tuple, path: Path) -> list[dict]:
+def distractor(cfg: DictConfig, data: StudyData, path: Path) -> list[dict]:
     """The distractor test (``torchrl_pref.studies.distractor``): a scenery cue that gives
     the label away on ``strength`` of the training pairs.
 
@@ -769,7 +780,7 @@ def distractor(cfg: DictConfig, data: tuple, path: Path) -> list[dict]:
     ``distractor.cue_modes``: ``label`` (the cue follows the label) and the control
     ``decorrelated`` (the cue on the pairs, independent of their labels).
     """
-    train_store, heldout_store, _, frame_shape, _ = data
+    train_store, heldout_store, frame_shape = data.train_store, data.heldout_store, data.frame_shape
     d = cfg.distractor
     rule = distractor_rule(cfg)
     training_rule = describe_rule(rule)
@@ -971,7 +982,7 @@ def main(cfg: DictConfig) -> None:
     ranker = action_cost_scores(heldout_pairs)
     ranker["heldout_accuracy"] = ranker.pop("accuracy")  # the results' name
     write_results(out_dir / NO_PIXEL_RANKER, [ranker])
-    data = (train_store, heldout_store, heldout, frame_shape, action_dim)
+    data = StudyData(train_store, heldout_store, heldout, frame_shape, action_dim)
     results = out_dir / "results.csv"
     rows = recovery(cfg, data, heldout_pairs, results)
     if cfg.distractor.budgets:
