@@ -59,9 +59,7 @@ from torchrl_pref import (
     RewardTrainer,
     SimulatedTeacher,
     TrajectoryStore,
-    ensemble_rewards,
     reward_scores,
-    step_scores,
 )
 from torchrl_pref.envs import make_env, seed_everything
 from torchrl_pref.envs.scenery import colour_background, rollout_with_background
@@ -80,6 +78,7 @@ from torchrl_pref.studies.distractor import (
     segment_returns,
     with_visible_reward,
 )
+from torchrl_pref.studies.invariance import invariance_scores
 from torchrl_pref.studies.textures import cue_families, luminance, textures
 from torchrl_pref.transforms.perturbations import ColourJitter, GaussianBlur, RandomOverlay
 
@@ -128,7 +127,6 @@ VARIANTS = {
     "moving_sigma3": Variant({"moving": [BLUR]}, sigmas=(3.0,)),
     "moving_detached": Variant({"moving": [BLUR]}, through=False),
 }
-PERTURBATIONS = ("noise", "shift", "distractor")
 
 
 # ---------------------------------------------------------------------------- data
@@ -280,34 +278,6 @@ def train(
 # -------------------------------------------------------------------- evaluation
 
 
-def predict(ensemble, pixels: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    steps = TensorDict(pixels=pixels, action=action, batch_size=pixels.shape[:1])
-    return ensemble_rewards(ensemble, steps, chunk=2048)
-
-
-def static_mask(pixels: torch.Tensor) -> torch.Tensor:
-    """Pixels ``[H, W]`` that never change over an episode ``[T, C, H, W]``."""
-    return (pixels.amax(0) == pixels.amin(0)).all(0)
-
-
-def perturb(pixels: torch.Tensor, mask: torch.Tensor, kind: str, generator) -> torch.Tensor:
-    """The episode's frames with its static background perturbed (``mask`` pixels only)."""
-    frames = pixels.clone().short()
-    if kind == "noise":
-        noise = torch.randint(-25, 26, frames.shape[1:], generator=generator).short()
-        frames = torch.where(mask, frames + noise, frames)
-    elif kind == "shift":
-        frames = torch.where(mask, frames + 40, frames)
-    else:  # distractor: a mid-grey square where the background is static
-        size = max(3, pixels.shape[-1] // 10)
-        free = torch.nn.functional.max_pool2d((~mask).float()[None, None], size, 1)[0, 0] == 0
-        spots = free.nonzero()
-        if spots.numel():
-            y, x = spots[torch.randint(spots.shape[0], (1,), generator=generator)][0].tolist()
-            frames[..., y : y + size, x : x + size] = 128
-    return frames.clamp(0, 255).to(torch.uint8)
-
-
 def score_reward(cfg, ensemble, heldout_pairs, heldout_episodes, generator) -> dict[str, float]:
     """The package's scores (``torchrl_pref.reward_scores``, ``step_scores``) and invariances."""
     scores = reward_scores(ensemble, heldout_pairs)
@@ -317,21 +287,8 @@ def score_reward(cfg, ensemble, heldout_pairs, heldout_episodes, generator) -> d
         "pearson_segment": scores["pearson_segment"],
         "spearman_segment": scores["spearman_segment"],
     }
-    step_learned, step_true = [], []
-    changes = {kind: [] for kind in PERTURBATIONS}
-    for episode in heldout_episodes[: cfg.score_episodes or None]:
-        r = predict(ensemble, episode["pixels"], episode["action"])
-        step_learned.append(r)
-        step_true.append(episode["true_reward"])
-        mask = static_mask(episode["pixels"])
-        for kind in PERTURBATIONS:
-            frames = perturb(episode["pixels"], mask, kind, generator)
-            changes[kind].append((predict(ensemble, frames, episode["action"]) - r).abs())
-    step_learned, step_true = torch.cat(step_learned), torch.cat(step_true)
-    out.update(step_scores(step_learned, step_true))
-    scale = step_learned.std().clamp_min(1e-8)
-    for kind in PERTURBATIONS:
-        out[f"invariance_{kind}"] = (torch.cat(changes[kind]).mean() / scale).item()
+    episodes = heldout_episodes[: cfg.score_episodes or None]
+    out.update(invariance_scores(ensemble, episodes, generator))
     return out
 
 

@@ -105,22 +105,6 @@ def test_study_writes_every_run_and_the_summary(tmp_path):
     assert "another setting (members: 3 -> 2)" in refused
 
 
-def test_background_perturbations_touch_only_static_pixels():
-    sys.path.insert(0, str(REPO / "recipes"))
-    from reward_recovery import perturb, static_mask
-
-    pixels = torch.full((5, 1, 20, 20), 100, dtype=torch.uint8)
-    for t in range(5):
-        pixels[t, 0, 5:8, 2 + t : 5 + t] = 250  # a moving object
-    mask = static_mask(pixels)
-    assert not mask[5:8, 2:9].any() and mask[15:, :].all()
-    generator = torch.Generator().manual_seed(0)
-    for kind in ("noise", "shift", "distractor"):
-        out = perturb(pixels, mask, kind, generator)
-        assert torch.equal(out[..., ~mask], pixels[..., ~mask]), kind  # the object is untouched
-        assert not torch.equal(out, pixels), kind
-
-
 def test_distractor_test_alone_writes_its_rows_and_table(tmp_path):
     """``budgets=[]``: the distractor test only, every cell a row with its training rule."""
     extra = [
