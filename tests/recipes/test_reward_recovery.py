@@ -87,7 +87,7 @@ def test_study_writes_every_run_and_the_summary(tmp_path):
     none_12 = next(line for line in cells if line.startswith("| oracle | none | 12 | 2 |"))
     assert f"| {sum(group) / 2:.3f} [" in none_12
     assert any(line.startswith("| oracle | none | 24 | ") for line in cells)  # the target
-    cue_rows = [line for line in tables if line.startswith("| none | 12 | 2 |")]
+    cue_rows = [line for line in tables if line.startswith("| colour | 100% | 12 | none | 0 | 2 |")]
     clean = sum(float(r["accuracy_clean"]) for r in cued if r["variant"] == "none") / 2
     assert len(cue_rows) == 1 and f"| {clean:.3f} [" in cue_rows[0]
     again = run_study(
