@@ -76,6 +76,7 @@ demo-study: install
 curves: install
 	$(BIN)/python recipes/learning_curves.py
 	$(BIN)/python recipes/learning_curves.py --prefix demo_20k
+	$(BIN)/python recipes/learning_curves.py --prefix demo_controls
 
 lint: install
 	$(BIN)/ruff check .
