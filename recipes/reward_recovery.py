@@ -63,6 +63,7 @@ from torchrl_pref import (
 )
 from torchrl_pref.envs import make_env, seed_everything
 from torchrl_pref.envs.scenery import colour_background, rollout_with_background
+from torchrl_pref.feedback.scores import pair_scores, segment_returns, true_returns
 from torchrl_pref.modules.exploration import HeldRandomPolicy
 from torchrl_pref.studies import EpisodeCache, episode_record
 from torchrl_pref.studies.aggregate import iqm_interval, labels_to_reach
@@ -75,7 +76,6 @@ from torchrl_pref.studies.distractor import (
     flip_rate,
     heldout_views,
     paired_views,
-    segment_returns,
     with_visible_reward,
 )
 from torchrl_pref.studies.invariance import invariance_scores
@@ -761,14 +761,16 @@ def distractor(cfg: DictConfig, data: StudyData, path: Path) -> list[dict]:
         for variant in d.variants
         for lam in ([0.0] if variant == "none" else d.lambdas)
     ]
+    families, views = {}, {}
+    for cue in d.cues:  # the held-out views depend on the cue alone
+        families[cue] = cue_families(cue, d.textures, frame_shape[-1])
+        views[cue] = heldout_views(pairs, truth, families[cue], torch.Generator().manual_seed(777))
+        paired = cue_families(cue, d.textures, frame_shape[-1], paired=True)
+        views[cue].update(paired_views(pairs, truth, paired, torch.Generator().manual_seed(778)))
     grid = [
         (cue, mode, strength) for cue in d.cues for mode in d.cue_modes for strength in d.strengths
     ]
     for cue, mode, strength in grid:
-        families = cue_families(cue, d.textures, frame_shape[-1])
-        views = heldout_views(pairs, truth, families, torch.Generator().manual_seed(777))
-        paired = cue_families(cue, d.textures, frame_shape[-1], paired=True)
-        views.update(paired_views(pairs, truth, paired, torch.Generator().manual_seed(778)))
         for seed in seeds(cfg):
             todo = [
                 (b, v, lam)
@@ -784,7 +786,8 @@ def distractor(cfg: DictConfig, data: StudyData, path: Path) -> list[dict]:
             pool = with_visible_reward(pool, d.reward)
             labels, answered = SimulatedTeacher.from_preset("oracle", seed=seed).label(pool)
             pool["label"] = labels
-            pool = cued_pairs(pool, families, strength, torch.Generator().manual_seed(seed), mode)
+            generator = torch.Generator().manual_seed(seed)
+            pool = cued_pairs(pool, families[cue], strength, generator, mode)
             for budget, variant, lam in todo:
                 tic = time.perf_counter()
                 chosen = pool[:budget][answered[:budget]]
@@ -792,13 +795,17 @@ def distractor(cfg: DictConfig, data: StudyData, path: Path) -> list[dict]:
                     cfg, variant, chosen, frame_shape, action_dim, seed, lam, rule
                 )
                 accuracy = {
-                    f"accuracy_{name}": reward_scores(ensemble, views[name])["accuracy"]
-                    for name in (*VIEWS, *PAIRED_VIEWS)
+                    f"accuracy_{name}": reward_scores(ensemble, views[cue][name])["accuracy"]
+                    for name in VIEWS
                 }
-                flips = flip_rate(
-                    segment_returns(ensemble, views["paired_kept"]),
-                    segment_returns(ensemble, views["paired_inverted"]),
-                )
+                # the paired views' returns once: their accuracy and the flip rate read them
+                returns = {
+                    name: segment_returns(ensemble, views[cue][name]) for name in PAIRED_VIEWS
+                }
+                for name in PAIRED_VIEWS:
+                    scores = pair_scores(returns[name], *true_returns(views[cue][name]))
+                    accuracy[f"accuracy_{name}"] = scores["accuracy"]
+                flips = flip_rate(returns["paired_kept"], returns["paired_inverted"])
                 row = {"domain": cfg.domain, "teacher": "oracle", "cue": cue, "cue_mode": mode}
                 row.update(strength=float(strength), variant=variant, lambda_inv=float(lam))
                 row.update(budget=budget, seed=seed, **accuracy)

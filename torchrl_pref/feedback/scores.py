@@ -120,13 +120,60 @@ def reward_scores(
         >>> sorted(scores)[:3]
         ['accuracy', 'decided_pairs', 'pearson_segment']
     """
+    learned = segment_returns(ensemble, pairs, segments_key, pixels_key, action_key, chunk)
+    true, goal = true_returns(pairs, segments_key, true_reward_key, goal_key)
+    return pair_scores(learned, true, goal, tie_tol)
+
+
+def segment_returns(
+    ensemble: RewardEnsemble,
+    pairs: TensorDictBase,
+    segments_key: NestedKey = "segments",
+    pixels_key: NestedKey | None = None,
+    action_key: NestedKey = "action",
+    chunk: int = 1024,
+) -> torch.Tensor:
+    """The ensemble's mean-reward return of each segment of pairs ``[N]``: ``[N, 2]``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_pref import RewardEnsemble
+        >>> segments = TensorDict(pixels=torch.zeros(3, 2, 4, 1, 36, 36, dtype=torch.uint8),
+        ...                       batch_size=[3, 2, 4])
+        >>> pairs = TensorDict(segments=segments, batch_size=[3])
+        >>> segment_returns(RewardEnsemble((1, 36, 36), num_members=2), pairs).shape
+        torch.Size([3, 2])
+    """
     segments = pairs.get(segments_key)
-    learned = ensemble_rewards(ensemble, segments, pixels_key, action_key, chunk=chunk)
-    true = segments.get(true_reward_key).reshape(segments.batch_size)
+    return ensemble_rewards(ensemble, segments, pixels_key, action_key, chunk=chunk).sum(-1)
+
+
+def true_returns(
+    pairs: TensorDictBase,
+    segments_key: NestedKey = "segments",
+    true_reward_key: NestedKey = "true_reward",
+    goal_key: NestedKey | None = "goal",
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Each segment's true return ``[N, 2]``, and whether it reaches the goal ``[N, 2]``
+    (None where the segments hold no ``goal_key``): what :func:`pair_scores` compares with.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> segments = TensorDict(true_reward=torch.tensor([[[1.0, 2.0], [0.0, 5.0]]]),
+        ...                       goal=torch.tensor([[[False, False], [False, True]]]),
+        ...                       batch_size=[1, 2, 2])
+        >>> true, goal = true_returns(TensorDict(segments=segments, batch_size=[1]))
+        >>> true.tolist(), goal.tolist()
+        ([[3.0, 5.0]], [[False, True]])
+    """
+    segments = pairs.get(segments_key)
+    true = segments.get(true_reward_key).reshape(segments.batch_size).float().sum(-1)
     goal = None
     if goal_key is not None and goal_key in segments.keys(True, True):
         goal = segments.get(goal_key).reshape(segments.batch_size).any(-1)
-    return pair_scores(learned.sum(-1), true.float().sum(-1), goal, tie_tol)
+    return true, goal
 
 
 def step_scores(learned: torch.Tensor, true: torch.Tensor) -> dict[str, float]:

@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from torchrl_pref.feedback.scores import pair_scores
+from torchrl_pref.feedback.scores import pair_scores, true_returns
 
 
 def action_cost_returns(
@@ -43,9 +43,5 @@ def action_cost_scores(
         >>> action_cost_scores(TensorDict(segments=segments, batch_size=[1]))["accuracy"]
         1.0
     """
-    segments = pairs.get(segments_key)
-    true = segments.get(true_reward_key).reshape(segments.batch_size).double().sum(-1)
-    goal = None
-    if goal_key is not None and goal_key in segments.keys(True, True):
-        goal = segments.get(goal_key).reshape(segments.batch_size).any(-1)
+    true, goal = true_returns(pairs, segments_key, true_reward_key, goal_key)
     return pair_scores(action_cost_returns(pairs, segments_key), true, goal)

@@ -23,7 +23,6 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_pref.envs.mountaincar_render import car_height
-from torchrl_pref.modules.inference import ensemble_rewards
 from torchrl_pref.studies.textures import cue_textures, with_backgrounds
 
 VIEWS = ("clean", "consistent", "neutral", "inverted")
@@ -199,15 +198,11 @@ def paired_views(
     }
 
 
-def segment_returns(ensemble, pairs: TensorDictBase) -> torch.Tensor:
-    """The ensemble's predicted return of each segment of ``pairs``: ``[N, 2]``."""
-    return ensemble_rewards(ensemble, pairs["segments"], None, "action").sum(-1)
-
-
 def flip_rate(kept: torch.Tensor, inverted: torch.Tensor) -> float:
     """The share of pairs whose predicted order changes between two views of them.
 
-    ``kept`` and ``inverted`` are :func:`segment_returns` ``[N, 2]`` of two
+    ``kept`` and ``inverted`` are the segment returns ``[N, 2]``
+    (:func:`torchrl_pref.feedback.scores.segment_returns`) of two
     :func:`paired_views` of the same pairs, which differ by which segment the cue is
     behind: a reward that ignores the cue orders every pair the same way in both (0.0),
     one that follows the cue alone flips every pair (1.0). A pair scored equal in one view
